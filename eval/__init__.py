@@ -1,0 +1,1 @@
+"""Layer 2: ground truth, protocols, metrics, baselines, plots, reports and benchmarks."""

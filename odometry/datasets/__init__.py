@@ -1,0 +1,82 @@
+"""Sequence readers behind a registry keyed by URI scheme.
+
+``open_sequence("kitti:/data/kitti?seq=00")`` picks the reader registered for ``kitti``. A URI is
+``scheme:path?key=value&key=value``; a bare path with no scheme is opened by `detect_scheme`.
+Readers are imported only when their scheme is used, so optional dependencies (rosbags, trimesh) are
+needed only by those who use them.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import parse_qsl
+
+from loopclosure.errors import UnknownSchemeError
+from odometry.frame import Sequence
+
+#: scheme -> "module:factory"; each factory takes a `SequenceURI` and returns a `Sequence`.
+READERS: dict[str, str] = {
+    "kitti": "odometry.datasets.kitti:open_kitti",
+    "folder": "odometry.datasets.folder:open_folder",
+    "nclt": "odometry.datasets.nclt:open_nclt",
+    "arvc": "odometry.datasets.arvc:open_arvc",
+    "pnv": "odometry.datasets.oxford:open_pnv",
+    "oxford": "odometry.datasets.oxford:open_pnv",
+    "usyd": "odometry.datasets.usyd:open_usyd",
+    "rosbag": "odometry.datasets.rosbag:open_rosbag",
+    "sim": "odometry.sim:open_sim",
+}
+
+
+@dataclass(frozen=True)
+class SequenceURI:
+    """A parsed sequence URI: ``scheme``, ``path`` and the ``?key=value`` options."""
+
+    scheme: str
+    path: str
+    options: dict[str, str] = field(default_factory=dict)
+    text: str = ""
+
+    def option(self, key: str, default: str | None = None) -> str | None:
+        return self.options.get(key, default)
+
+
+def parse_uri(uri: str) -> SequenceURI:
+    text = str(uri)
+    head, _, query = text.partition("?")
+    scheme, sep, path = head.partition(":")
+    if not sep or len(scheme) < 2 or "/" in scheme or "\\" in scheme:
+        # A bare path (a one-letter "scheme" would be a Windows drive letter).
+        scheme, path = detect_scheme(Path(head)), head
+    options = dict(parse_qsl(query, keep_blank_values=True))
+    return SequenceURI(scheme=scheme.lower(), path=path, options=options, text=text)
+
+
+def detect_scheme(path: Path) -> str:
+    """Guess the reader of a bare path from what is on disk."""
+    if path.suffix in {".bag", ".mcap", ".db3"} or (path / "metadata.yaml").is_file():
+        return "rosbag"
+    if (path / "sequences").is_dir() or (path / "velodyne").is_dir():
+        return "kitti"
+    if (path / "velodyne_sync").is_dir():
+        return "nclt"
+    return "folder"
+
+
+def open_sequence(uri: str) -> Sequence:
+    """Open a recording by URI (see the module docstring); raises `UnknownSchemeError` for a bad scheme."""
+    parsed = parse_uri(uri)
+    target = READERS.get(parsed.scheme)
+    if target is None:
+        known = ", ".join(sorted(READERS))
+        raise UnknownSchemeError(f"unknown sequence scheme {parsed.scheme!r} in {uri!r}; known schemes: {known}")
+    module_name, _, factory = target.partition(":")
+    module = importlib.import_module(module_name)
+    sequence = getattr(module, factory)(parsed)
+    sequence.uri = parsed.text
+    return sequence
+
+
+__all__ = ["READERS", "SequenceURI", "detect_scheme", "open_sequence", "parse_uri"]

@@ -1,0 +1,26 @@
+"""Reading flat binary point records (KITTI, USyd and Oxford ``.bin`` files)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from loopclosure.errors import DataError, FileFormatError
+
+
+def read_float_records(path: Path, dtype: type[np.floating], fields: int) -> np.ndarray:
+    """Read ``path`` as rows of ``fields`` values of ``dtype``; a size that is not a whole number of
+    records is reported as a truncated file rather than silently reshaped."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("scan file does not exist", path=path)
+    record = np.dtype(dtype).itemsize * fields
+    size = path.stat().st_size
+    if size % record:
+        raise FileFormatError(
+            f"size {size} bytes is not a multiple of the {record}-byte record "
+            f"({fields} x {np.dtype(dtype).name}): truncated or wrong format",
+            path=path,
+        )
+    return np.fromfile(path, dtype=dtype).reshape(-1, fields)

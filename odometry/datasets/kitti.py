@@ -1,0 +1,126 @@
+"""KITTI odometry layout: ``sequences/XX/velodyne/*.bin``, ``calib.txt``, ``times.txt``, ``poses/XX.txt``.
+
+URI: ``kitti:ROOT?seq=00`` where ROOT holds ``sequences/`` (and optionally ``poses/``), or
+``kitti:ROOT/sequences/00`` directly. Ground truth is given in the cam0 frame; it is converted to the
+LiDAR frame as ``inv(Tr) @ P @ Tr``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from loopclosure.errors import DataError, FileFormatError, PoseMismatchError
+from loopclosure.geometry import invert, read_kitti_poses
+from odometry.datasets import SequenceURI
+from odometry.datasets.binary import read_float_records
+from odometry.frame import Frame, Sequence, make_frame
+from odometry.sensors import SensorProfile, get_sensor
+
+
+def read_calib_tr(path: Path) -> np.ndarray:
+    """The ``Tr`` (velodyne -> cam0) matrix of a KITTI ``calib.txt`` as 4x4."""
+    if not path.is_file():
+        raise FileFormatError("calibration file does not exist", path=path)
+    for line in path.read_text().splitlines():
+        key, _, values = line.partition(":")
+        if key.strip() in {"Tr", "Tr_velo_cam"}:
+            numbers = values.split()
+            if len(numbers) != 12:
+                raise FileFormatError(f"Tr has {len(numbers)} values, expected 12", path=path)
+            tr = np.eye(4)
+            tr[:3, :4] = np.asarray(numbers, dtype=np.float64).reshape(3, 4)
+            return tr
+    raise FileFormatError("no Tr entry in calibration file", path=path)
+
+
+def cam0_to_lidar_poses(cam_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    """LiDAR-frame poses from KITTI cam0 poses: inv(Tr) @ P @ Tr."""
+    return invert(tr) @ cam_poses @ tr
+
+
+def lidar_to_cam0_poses(lidar_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    return tr @ lidar_poses @ invert(tr)
+
+
+class KittiSequence(Sequence):
+    def __init__(self, seq_dir: Path, poses_file: Path | None, sensor: SensorProfile, name: str):
+        self.seq_dir = seq_dir
+        self.name = name
+        self.sensor = sensor
+        velodyne = seq_dir / "velodyne"
+        if not velodyne.is_dir():
+            raise DataError("no velodyne/ folder in KITTI sequence", path=seq_dir)
+        self.scan_files = sorted(velodyne.glob("*.bin"))
+        if not self.scan_files:
+            raise DataError("velodyne/ holds no .bin scan", path=velodyne)
+
+        times_file = seq_dir / "times.txt"
+        if times_file.is_file():
+            self._stamps = np.loadtxt(times_file, dtype=np.float64, ndmin=1)
+            if len(self._stamps) < len(self.scan_files):
+                raise PoseMismatchError(f"{len(self._stamps)} stamps for {len(self.scan_files)} scans", path=times_file)
+            self._stamps = self._stamps[: len(self.scan_files)]
+        else:
+            self._stamps = np.arange(len(self.scan_files)) / sensor.rate_hz
+
+        self._gt = None
+        if poses_file is not None and poses_file.is_file():
+            cam_poses = read_kitti_poses(poses_file)
+            if len(cam_poses) != len(self.scan_files):
+                raise PoseMismatchError(f"{len(cam_poses)} poses for {len(self.scan_files)} scans", path=poses_file)
+            self._gt = cam0_to_lidar_poses(cam_poses, read_calib_tr(seq_dir / "calib.txt"))
+
+    def __len__(self) -> int:
+        return len(self.scan_files)
+
+    @property
+    def stamps(self) -> np.ndarray:
+        return self._stamps
+
+    @property
+    def gt_poses(self) -> np.ndarray | None:
+        return self._gt
+
+    def _load(self, index: int) -> Frame:
+        path = self.scan_files[index]
+        records = read_float_records(path, np.float32, 4)
+        return make_frame(
+            records[:, :3],
+            records[:, 3],
+            stamp=self._stamps[index],
+            gt_pose=None if self._gt is None else self._gt[index],
+            index=index,
+            source=path,
+        )
+
+
+def open_kitti(uri: SequenceURI) -> KittiSequence:
+    root = Path(uri.path).expanduser()
+    seq = uri.option("seq")
+    if seq is not None:
+        seq = f"{int(seq):02d}" if seq.isdigit() else seq
+        seq_dir = root / "sequences" / seq
+        if not seq_dir.is_dir():
+            seq_dir = root / seq
+    else:
+        seq_dir = root
+        seq = root.name
+    if not seq_dir.is_dir():
+        raise DataError(f"KITTI sequence {seq} not found", path=seq_dir)
+    poses_file = uri.option("poses")
+    candidates = (
+        [Path(poses_file)]
+        if poses_file
+        else [
+            seq_dir.parent.parent / "poses" / f"{seq}.txt",
+            seq_dir / "poses.txt",
+            root / "poses" / f"{seq}.txt",
+        ]
+    )
+    found = next((p for p in candidates if p.is_file()), None)
+    if poses_file and found is None:
+        raise FileFormatError("poses file does not exist", path=poses_file)
+    sensor = get_sensor(uri.option("sensor", "hdl64"))
+    return KittiSequence(seq_dir, found, sensor, name=f"kitti-{seq}")

@@ -1,0 +1,164 @@
+"""The two types every reader produces: one LiDAR sweep (`Frame`) and a recording (`Sequence`)."""
+
+from __future__ import annotations
+
+import warnings
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass
+from os import PathLike
+from typing import Literal
+
+import numpy as np
+
+from loopclosure.errors import DataError, EmptyScanError, NonFiniteError
+from loopclosure.geometry import path_length
+from odometry.sensors import SensorProfile
+
+NonFinitePolicy = Literal["drop", "raise"]
+
+#: What readers do with NaN or infinite points: drop them with a warning that counts them (the default,
+#: since real drivers emit NaN for missing returns), or raise `NonFiniteError`.
+DEFAULT_NONFINITE_POLICY: NonFinitePolicy = "drop"
+
+
+class NonFinitePointsWarning(UserWarning):
+    """Some points of a scan were NaN or infinite and were dropped."""
+
+
+@dataclass
+class Frame:
+    """One LiDAR sweep.
+
+    Attributes:
+        points: (N, 3) float64 metres in the sensor frame.
+        intensity: (N,) float32 in the sensor's own scale (the descriptor normalises), or None.
+        times: (N,) float64 seconds since the sweep start, or None when the format has no per-point time.
+        stamp: float64 seconds of the sweep.
+        gt_pose: (4, 4) ground-truth ``T_world_sensor``, or None.
+        index: position in the sequence.
+        ring: (N,) int16 beam index, or None.
+    """
+
+    points: np.ndarray
+    intensity: np.ndarray | None = None
+    times: np.ndarray | None = None
+    stamp: float = 0.0
+    gt_pose: np.ndarray | None = None
+    index: int = 0
+    ring: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def make_frame(
+    points: np.ndarray,
+    intensity: np.ndarray | None = None,
+    times: np.ndarray | None = None,
+    *,
+    stamp: float = 0.0,
+    gt_pose: np.ndarray | None = None,
+    index: int = 0,
+    ring: np.ndarray | None = None,
+    source: str | PathLike[str] | None = None,
+    nonfinite: NonFinitePolicy = DEFAULT_NONFINITE_POLICY,
+) -> Frame:
+    """Validate raw reader output and build a `Frame`.
+
+    Casts to the documented dtypes, checks that the per-point arrays have one entry per point, applies
+    the non-finite policy, and raises `EmptyScanError` for a scan with no point left. Errors name
+    ``source`` (the file) and the frame index.
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise DataError(f"points must be (N, 3), got shape {points.shape}", path=source, frame=index)
+    points = points.astype(np.float64, copy=False)
+    per_point = {"intensity": intensity, "times": times, "ring": ring}
+    for name, values in per_point.items():
+        if values is not None and len(values) != len(points):
+            raise DataError(f"{len(values)} {name} values for {len(points)} points", path=source, frame=index)
+    if len(points) == 0:
+        raise EmptyScanError("scan holds no point", path=source, frame=index)
+
+    finite = np.isfinite(points).all(axis=1)
+    if intensity is not None:
+        finite &= np.isfinite(intensity)
+    bad = int((~finite).sum())
+    if bad:
+        if nonfinite == "raise":
+            raise NonFiniteError(f"{bad} of {len(points)} points are NaN or infinite", path=source, frame=index)
+        warnings.warn(
+            f"{source or 'scan'} frame {index}: dropped {bad} of {len(points)} NaN/inf points",
+            NonFinitePointsWarning,
+            stacklevel=2,
+        )
+        points = points[finite]
+        per_point = {k: None if v is None else np.asarray(v)[finite] for k, v in per_point.items()}
+        if len(points) == 0:
+            raise EmptyScanError("no finite point in the scan", path=source, frame=index)
+
+    intensity, times, ring = per_point["intensity"], per_point["times"], per_point["ring"]
+    return Frame(
+        points=np.ascontiguousarray(points),
+        intensity=None if intensity is None else np.asarray(intensity, dtype=np.float32),
+        times=None if times is None else np.asarray(times, dtype=np.float64),
+        stamp=float(stamp),
+        gt_pose=None if gt_pose is None else np.asarray(gt_pose, dtype=np.float64),
+        index=int(index),
+        ring=None if ring is None else np.asarray(ring, dtype=np.int16),
+    )
+
+
+class Sequence(ABC):
+    """A recording: indexing and iteration yield `Frame`s in time order.
+
+    Subclasses implement `__len__` and `_load(index)`, and set `name`, `sensor`, `stamps` and, where the
+    dataset has them, `gt_poses` (M, 4, 4) or `positions` (M, 3) (GPS-only datasets).
+    """
+
+    name: str = "sequence"
+    sensor: SensorProfile
+    uri: str = ""
+
+    @abstractmethod
+    def __len__(self) -> int: ...
+
+    @abstractmethod
+    def _load(self, index: int) -> Frame: ...
+
+    @property
+    def stamps(self) -> np.ndarray:
+        return np.arange(len(self), dtype=np.float64) / self.sensor.rate_hz
+
+    @property
+    def gt_poses(self) -> np.ndarray | None:
+        return None
+
+    @property
+    def positions(self) -> np.ndarray | None:
+        """(M, 3) ground-truth positions: the translation of `gt_poses`, or GPS fixes where only those exist."""
+        poses = self.gt_poses
+        return None if poses is None else poses[:, :3, 3].copy()
+
+    def __getitem__(self, index: int) -> Frame:
+        count = len(self)
+        if index < 0:
+            index += count
+        if not 0 <= index < count:
+            raise IndexError(f"frame {index} out of range for {self.name} with {count} frames")
+        return self._load(index)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for index in range(len(self)):
+            yield self._load(index)
+
+    def path_length(self) -> float | None:
+        poses = self.gt_poses
+        if poses is not None:
+            return path_length(poses)
+        pos = self.positions
+        return None if pos is None else float(np.linalg.norm(np.diff(pos, axis=0), axis=1).sum())
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r}, frames={len(self)}, sensor={self.sensor.name})"
