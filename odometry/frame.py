@@ -13,7 +13,7 @@ import numpy as np
 
 from loopclosure.errors import DataError, EmptyScanError, NonFiniteError
 from loopclosure.geometry import path_length
-from odometry.sensors import SensorProfile
+from loopclosure.sensors import SensorProfile
 
 NonFinitePolicy = Literal["drop", "raise"]
 

@@ -13,10 +13,10 @@ import numpy as np
 
 from loopclosure.errors import DataError, FileFormatError, PoseMismatchError
 from loopclosure.geometry import invert, read_kitti_poses
+from loopclosure.sensors import SensorProfile, get_sensor
 from odometry.datasets import SequenceURI
 from odometry.datasets.binary import read_float_records
 from odometry.frame import Frame, Sequence, make_frame
-from odometry.sensors import SensorProfile, get_sensor
 
 
 def read_calib_tr(path: Path) -> np.ndarray:
