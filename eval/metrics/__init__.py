@@ -1,0 +1,1 @@
+"""Metrics: trajectory error (`trajectory`), retrieval recall (`recall`) and loop detection (`loops`)."""
