@@ -1,0 +1,223 @@
+"""A folder of scan files, one sweep per file: ``.pcd``, ``.ply``, ``.bin``, ``.npy`` or ``.npz``.
+
+URI: ``folder:PATH?key=value...`` (a bare path with no scheme lands here too). Options:
+
+- ``ext=pcd``: which extension to read when the folder mixes several (otherwise an error says so).
+- ``fields=x,y,z,intensity``: column names of headerless tables: ``.bin`` records (default
+  ``x,y,z,intensity``, KITTI's layout) and plain 2-D ``.npy``/``.npz`` arrays (default ``x,y,z`` for 3
+  columns, ``x,y,z,intensity`` for 4). Names follow `odometry.datasets.common`; ``_`` skips a column.
+- ``dtype=float32|float64``: ``.bin`` value type (default float32).
+- ``poses=FILE`` and ``poses_format=auto|kitti|tum``: ground truth, one pose per scan (a different count is a
+  `PoseMismatchError`); TUM stamps become the frame stamps.
+- ``sensor=generic``, ``nonfinite=drop|raise``, ``time_unit=auto|s|ms|us|ns``.
+
+Files are sorted by number when every name is a number, otherwise by name. Frame stamps come from the TUM
+poses, else from names that are epoch stamps (``1326652795280148.pcd``), else from ``times.txt`` in the
+folder, else from the index and the sensor rate. ``.npz`` files hold either ``points`` (N, 3|4) plus
+optional per-point arrays (``intensity``, ``time``, ``ring``...), or one array per named field.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from loopclosure.errors import ConfigError, DataError, FileFormatError, PoseMismatchError
+from loopclosure.geometry import read_trajectory
+from loopclosure.sensors import SensorProfile
+from odometry.datasets import SequenceURI
+from odometry.datasets.binary import read_float_records
+from odometry.datasets.common import (
+    frame_from_fields,
+    list_option,
+    nonfinite_option,
+    sensor_option,
+    stamp_from_name,
+    structured_to_fields,
+    time_unit_option,
+)
+from odometry.datasets.pcd import read_pcd
+from odometry.datasets.ply import read_ply
+from odometry.frame import Frame, NonFinitePolicy, Sequence
+
+_DTYPES = {"float32": np.float32, "float64": np.float64}
+
+
+@dataclass(frozen=True)
+class TableLayout:
+    """How to name the columns of a headerless table (``fields``; ``dtype`` for ``.bin``)."""
+
+    fields: tuple[str, ...] | None = None
+    dtype: type[np.floating] = np.float32
+
+
+def columns_to_fields(table: np.ndarray, names: tuple[str, ...], path: Path) -> dict[str, np.ndarray]:
+    if table.ndim != 2 or table.shape[1] != len(names):
+        raise FileFormatError(f"array of shape {table.shape} does not match fields {','.join(names)}", path=path)
+    return {name: table[:, k] for k, name in enumerate(names) if name != "_"}
+
+
+def _default_names(columns: int, path: Path) -> tuple[str, ...]:
+    if columns == 3:
+        return ("x", "y", "z")
+    if columns == 4:
+        return ("x", "y", "z", "intensity")
+    raise FileFormatError(f"{columns}-column array: name the columns with the fields= option", path=path)
+
+
+def read_bin(path: Path, layout: TableLayout) -> dict[str, np.ndarray]:
+    names = layout.fields or ("x", "y", "z", "intensity")
+    return columns_to_fields(read_float_records(path, layout.dtype, len(names)), names, path)
+
+
+def _array_fields(array: np.ndarray, layout: TableLayout, path: Path) -> dict[str, np.ndarray]:
+    if array.dtype.names:
+        return structured_to_fields(array)
+    if array.ndim != 2:
+        raise FileFormatError(f"expected an (N, C) array, got shape {array.shape}", path=path)
+    return columns_to_fields(array, layout.fields or _default_names(array.shape[1], path), path)
+
+
+def read_npy(path: Path, layout: TableLayout) -> dict[str, np.ndarray]:
+    return _array_fields(_load_numpy(path), layout, path)
+
+
+def read_npz(path: Path, layout: TableLayout) -> dict[str, np.ndarray]:
+    with _load_numpy(path) as archive:
+        arrays = {key: archive[key] for key in archive.files}
+    if "points" not in arrays:
+        return arrays
+    fields = _array_fields(arrays.pop("points"), layout, path)
+    return fields | arrays
+
+
+def _load_numpy(path: Path):
+    if not path.is_file():
+        raise DataError("scan file does not exist", path=path)
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as err:
+        raise FileFormatError(f"not a readable numpy file: {err}", path=path) from None
+
+
+SCAN_READERS: dict[str, Callable[[Path, TableLayout], dict[str, np.ndarray]]] = {
+    ".pcd": lambda path, _: read_pcd(path),
+    ".ply": lambda path, _: read_ply(path),
+    ".bin": read_bin,
+    ".npy": read_npy,
+    ".npz": read_npz,
+}
+
+
+def list_scans(folder: Path, ext: str | None) -> list[Path]:
+    if not folder.is_dir():
+        raise DataError("scan folder does not exist", path=folder)
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SCAN_READERS]
+    if ext is not None:
+        suffix = "." + ext.lower().lstrip(".")
+        if suffix not in SCAN_READERS:
+            raise ConfigError(f"ext={ext!r}: supported are {', '.join(sorted(SCAN_READERS))}", path=folder)
+        files = [p for p in files if p.suffix.lower() == suffix]
+    if not files:
+        raise DataError(f"no scan file ({', '.join(sorted(SCAN_READERS))}) in the folder", path=folder)
+    suffixes = sorted({p.suffix.lower() for p in files})
+    if len(suffixes) > 1:
+        raise ConfigError(f"folder mixes {', '.join(suffixes)} files: pick one with ext=", path=folder)
+    return sort_by_name(files)
+
+
+def sort_by_name(files: list[Path]) -> list[Path]:
+    """By number when every stem is a number (so ``9`` sorts before ``10``), otherwise by name."""
+    try:
+        return sorted(files, key=lambda p: (float(p.stem), p.name))
+    except ValueError:
+        return sorted(files)
+
+
+def scan_stamps(files: list[Path], folder: Path, rate_hz: float) -> np.ndarray:
+    from_names = [stamp_from_name(p.stem) for p in files]
+    if all(stamp is not None for stamp in from_names):
+        return np.asarray(from_names, dtype=np.float64)
+    times_file = folder / "times.txt"
+    if times_file.is_file():
+        stamps = np.loadtxt(times_file, dtype=np.float64, ndmin=1)
+        if len(stamps) != len(files):
+            raise PoseMismatchError(f"{len(stamps)} stamps for {len(files)} scans", path=times_file)
+        return stamps
+    return np.arange(len(files), dtype=np.float64) / rate_hz
+
+
+class FolderSequence(Sequence):
+    def __init__(
+        self,
+        folder: Path,
+        files: list[Path],
+        sensor: SensorProfile,
+        layout: TableLayout,
+        stamps: np.ndarray,
+        gt_poses: np.ndarray | None = None,
+        nonfinite: NonFinitePolicy = "drop",
+        time_unit: str = "auto",
+    ):
+        self.folder = folder
+        self.name = folder.name
+        self.files = files
+        self.sensor = sensor
+        self.layout = layout
+        self._stamps = stamps
+        self._gt = gt_poses
+        self.nonfinite = nonfinite
+        self.time_unit = time_unit
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    @property
+    def stamps(self) -> np.ndarray:
+        return self._stamps
+
+    @property
+    def gt_poses(self) -> np.ndarray | None:
+        return self._gt
+
+    def _load(self, index: int) -> Frame:
+        path = self.files[index]
+        fields = SCAN_READERS[path.suffix.lower()](path, self.layout)
+        return frame_from_fields(
+            fields,
+            source=path,
+            index=index,
+            stamp=self._stamps[index],
+            gt_pose=None if self._gt is None else self._gt[index],
+            nonfinite=self.nonfinite,
+            time_unit=self.time_unit,
+        )
+
+
+def read_poses_for(path: Path, count: int, fmt: str) -> tuple[np.ndarray | None, np.ndarray]:
+    """(stamps or None, poses) of a trajectory file that must hold exactly ``count`` poses."""
+    stamps, poses = read_trajectory(path, fmt)
+    if len(poses) != count:
+        raise PoseMismatchError(f"{len(poses)} poses for {count} scans", path=path)
+    return stamps, poses
+
+
+def open_folder(uri: SequenceURI) -> FolderSequence:
+    folder = Path(uri.path).expanduser()
+    files = list_scans(folder, uri.option("ext"))
+    sensor = sensor_option(uri, "generic")
+    dtype_name = uri.option("dtype", "float32")
+    if dtype_name not in _DTYPES:
+        raise ConfigError(f"dtype={dtype_name!r} in {uri.text!r}: expected float32 or float64")
+    fields = list_option(uri, "fields", ())
+    layout = TableLayout(fields=fields or None, dtype=_DTYPES[dtype_name])
+    gt, stamps = None, None
+    poses_file = uri.option("poses")
+    if poses_file:
+        stamps, gt = read_poses_for(Path(poses_file).expanduser(), len(files), uri.option("poses_format", "auto"))
+    if stamps is None:
+        stamps = scan_stamps(files, folder, sensor.rate_hz)
+    return FolderSequence(folder, files, sensor, layout, stamps, gt, nonfinite_option(uri), time_unit_option(uri))
