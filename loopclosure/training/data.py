@@ -1,0 +1,203 @@
+"""Training data: scans with positions from sequences, cached on disk, turned into sparse batches.
+
+A `ScanSet` lists every element (which sequence, which frame, where, which sensor) without reading a scan.
+Scans are read once (the simulator renders them; real readers decode them) and cached as ``.npz`` files of
+float32 points and intensity, so later epochs only pay for loading, augmenting and voxelising.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from loopclosure.errors import DataError
+from loopclosure.geometry import atomic_write
+from loopclosure.preprocess import PreprocessConfig, Voxels, prepare_points, quantize
+from loopclosure.sensors import SensorProfile
+from loopclosure.training.augment import Augmenter
+from loopclosure.training.tuples import sequence_positions
+
+
+@dataclass
+class ScanSet:
+    """Elements of a training or evaluation set, drawn from one or more sequences.
+
+    Attributes:
+        sequences: the sources (anything with ``__getitem__`` -> frame with ``points``/``intensity``,
+            ``sensor``, ``name``, ``positions`` or ``gt_poses``).
+        source: (M,) index into ``sequences`` of each element.
+        frame: (M,) frame index of each element in its sequence.
+        positions: (M, 2) planar positions, metres.
+        cache_dir: where scans are cached (None: no cache, every access reads the sequence).
+    """
+
+    sequences: list
+    source: np.ndarray
+    frame: np.ndarray
+    positions: np.ndarray
+    cache_dir: Path | None = None
+    _keys: list[str] = field(default_factory=list, repr=False)
+
+    def __post_init__(self) -> None:
+        self._keys = [_sequence_key(seq) for seq in self.sequences]
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+    def sensor(self, i: int) -> SensorProfile:
+        return self.sequences[int(self.source[i])].sensor
+
+    def session(self) -> np.ndarray:
+        """(M,) source index of every element (the session id in multi-session worlds)."""
+        return self.source.copy()
+
+    def subset(self, indices: np.ndarray) -> ScanSet:
+        indices = np.asarray(indices, dtype=np.int64)
+        return ScanSet(
+            self.sequences, self.source[indices], self.frame[indices], self.positions[indices], self.cache_dir
+        )
+
+    def cache_path(self, i: int) -> Path | None:
+        if self.cache_dir is None:
+            return None
+        return self.cache_dir / self._keys[int(self.source[i])] / f"{int(self.frame[i]):06d}.npz"
+
+    def scan(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """(points (N, 3) float32, intensity (N,) float32 or None) of element i, from the cache when there."""
+        path = self.cache_path(i)
+        if path is not None and path.exists():
+            try:
+                with np.load(path) as data:
+                    intensity = data["intensity"] if "intensity" in data.files else None
+                    return data["points"], intensity
+            except (OSError, ValueError, KeyError) as err:
+                raise DataError(f"unreadable cached scan ({err}); delete it to re-read", path=path) from err
+        frame = self.sequences[int(self.source[i])][int(self.frame[i])]
+        points = np.asarray(frame.points, dtype=np.float32)
+        intensity = None if frame.intensity is None else np.asarray(frame.intensity, dtype=np.float32)
+        if path is not None:
+            arrays = {"points": points} if intensity is None else {"points": points, "intensity": intensity}
+            with atomic_write(path, "wb") as handle:
+                np.savez(handle, **arrays)
+        return points, intensity
+
+    def fill_cache(self, progress: Callable[[], None] | None = None) -> None:
+        """Read (render) every element not cached yet."""
+        for i in range(len(self)):
+            path = self.cache_path(i)
+            if path is None or not path.exists():
+                self.scan(i)
+            if progress is not None:
+                progress()
+
+
+def _sequence_key(sequence) -> str:
+    # The cache folder of a sequence: its URI (which fixes seed, sensor, session...) when it has one.
+    ident = getattr(sequence, "uri", "") or f"{getattr(sequence, 'name', 'sequence')}-{len(sequence)}"
+    digest = hashlib.sha1(ident.encode()).hexdigest()[:12]
+    safe = "".join(c if c.isalnum() else "_" for c in getattr(sequence, "name", "seq"))[:40]
+    return f"{safe}-{digest}"
+
+
+def spaced_frames(positions: np.ndarray, min_spacing: float) -> np.ndarray:
+    """Indices of frames kept when walking the trajectory and keeping one every ``min_spacing`` metres."""
+    if min_spacing <= 0:
+        return np.arange(len(positions))
+    kept = [0]
+    for i in range(1, len(positions)):
+        if np.linalg.norm(positions[i] - positions[kept[-1]]) >= min_spacing:
+            kept.append(i)
+    return np.asarray(kept, dtype=np.int64)
+
+
+def scan_set(sequences: Sequence, min_spacing: float = 0.0, cache_dir: str | os.PathLike | None = None) -> ScanSet:
+    """All frames of ``sequences`` (spatially subsampled to one every ``min_spacing`` metres)."""
+    source, frame, positions = [], [], []
+    for k, seq in enumerate(sequences):
+        xy = sequence_positions(seq)
+        kept = spaced_frames(xy, min_spacing)
+        source.append(np.full(len(kept), k, dtype=np.int64))
+        frame.append(kept)
+        positions.append(xy[kept])
+    if not source:
+        raise DataError("no sequence given to build a scan set from")
+    cache = None if cache_dir is None else Path(cache_dir).expanduser()
+    return ScanSet(list(sequences), np.concatenate(source), np.concatenate(frame), np.concatenate(positions), cache)
+
+
+@dataclass
+class VoxelBatcher:
+    """Turns elements of a `ScanSet` into voxels, augmented or not, with per-element seeds.
+
+    The randomness of element j of a batch comes from ``default_rng([seed, epoch, step, j])`` alone, so the
+    result does not depend on worker counts or on where a resumed run restarts.
+    """
+
+    scans: ScanSet
+    preprocess: PreprocessConfig
+    augmenter: Augmenter | None = None
+
+    def voxels(self, i: int, rng: np.random.Generator | None = None, transform: np.ndarray | None = None) -> Voxels:
+        points, intensity = self.scans.scan(i)
+        sensor = self.scans.sensor(i)
+        config = self.preprocess
+        if rng is not None and config.shuffle_seed is not None:
+            config = _with_shuffle(config, int(rng.integers(2**31)))
+        augment = self.augmenter is not None and rng is not None and self.augmenter.config.enabled
+        if augment and self.augmenter.config.space == "cartesian":
+            points, intensity = self._augment(points.astype(np.float64), intensity, rng, transform)
+        prepared = prepare_points(points, intensity, sensor, config, frame=int(self.scans.frame[i]))
+        if augment and self.augmenter.config.space == "spherical":
+            prepared.coordinates, prepared.features = self._augment(
+                prepared.coordinates, prepared.features, rng, transform
+            )
+        return quantize(prepared, config.quantization_for(sensor), config.voxel_feature)
+
+    def _augment(self, coords, features, rng, transform):
+        if features is None:
+            features = np.ones(len(coords), dtype=np.float32)
+        coords, features = self.augmenter.element(coords, features, rng)
+        return coords @ transform, features
+
+    def batch(self, indices: Iterable[int], seed: Sequence[int] | None = None) -> list[Voxels]:
+        """Voxels of the elements; with ``seed`` (e.g. [seed, epoch, step]) augmented, else plain."""
+        indices = list(indices)
+        if seed is None or self.augmenter is None:
+            return [self.voxels(i) for i in indices]
+        transform = self.augmenter.batch_transform(np.random.default_rng([*seed, -1]))
+        return [self.voxels(i, np.random.default_rng([*seed, j]), transform) for j, i in enumerate(indices)]
+
+
+def _with_shuffle(config: PreprocessConfig, seed: int) -> PreprocessConfig:
+    return replace(config, shuffle_seed=seed)
+
+
+@dataclass
+class SparseChunk:
+    """One chunk of clouds as the network's input: batched coordinates (N, 4) int32 and features (N, C)."""
+
+    coordinates: torch.Tensor
+    features: torch.Tensor
+    size: int
+
+    def __len__(self) -> int:
+        return self.size
+
+
+def collate(voxels: Sequence[Voxels], device: str | torch.device = "cpu") -> SparseChunk:
+    """Batch voxel sets into one chunk (batch index prepended, like ME.utils.batched_coordinates)."""
+    from loopclosure.sparse import batched_coordinates
+
+    coordinates = batched_coordinates([v.coordinates for v in voxels], dtype=torch.int32)
+    features = torch.from_numpy(np.concatenate([v.features for v in voxels], axis=0))
+    return SparseChunk(coordinates.to(device), features.to(device), len(voxels))
+
+
+def chunked(items: Sequence, size: int) -> list:
+    return [items[i : i + size] for i in range(0, len(items), size)]
