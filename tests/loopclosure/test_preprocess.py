@@ -1,0 +1,172 @@
+import numpy as np
+import pytest
+
+from loopclosure.errors import DataError, EmptyScanError, NonFiniteError
+from loopclosure.preprocess import (
+    CARTESIAN_QUANTIZATION,
+    SPHERICAL_QUANTIZATION,
+    PreparedPoints,
+    PreprocessConfig,
+    equalize_intensity,
+    prepare_points,
+    preprocess,
+    quantize,
+    to_spherical,
+)
+from loopclosure.sensors import get_sensor
+
+
+def random_scan(n=2000, seed=0, scale=20.0):
+    rng = np.random.default_rng(seed)
+    points = rng.normal(size=(n, 3)) * [scale, scale, 2.0]
+    intensity = rng.integers(0, 256, size=n).astype(np.float64)
+    return points, intensity
+
+
+def test_spherical_conversion_matches_the_papers_example():
+    r, theta, phi = to_spherical(np.array([[2.0, 2.0, 2.0]]))[0]
+    assert r == pytest.approx(3.4641, abs=1e-4)
+    assert theta == pytest.approx(45.0)
+    assert phi == pytest.approx(54.7356, abs=1e-4)
+
+
+def test_theta_lies_in_0_360_and_phi_offset_is_subtracted():
+    points = np.array([[1.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 1.0], [1.0, -1e-12, 0.0]])
+    sph = to_spherical(points, phi_offset_deg=88.0)
+    np.testing.assert_allclose(sph[:3, 1], [315.0, 180.0, 90.0])
+    assert 0.0 <= sph[3, 1] < 360.0
+    np.testing.assert_allclose(sph[:, 2], [90.0 - 88.0, 90.0 - 88.0, 45.0 - 88.0, 2.0])
+    prepared = prepare_points(np.array([[2.0, 2.0, 2.0]]), np.array([0.5]), "hdl64")
+    assert prepared.coordinates[0, 2] == pytest.approx(54.7356 - 88.0, abs=1e-4)
+
+
+def reference_equalization(values, bins=256):
+    # The definition in the paper: CDF of a 256-bin histogram over [min, max], read at the bin centres.
+    counts, edges = np.histogram(values, bins=bins, range=(values.min(), values.max()))
+    cdf = np.cumsum(counts) / counts.sum()
+    centres = (edges[:-1] + edges[1:]) / 2
+    return np.interp(values, centres, cdf)
+
+
+def test_equalisation_is_in_unit_interval_monotone_and_matches_the_definition():
+    rng = np.random.default_rng(3)
+    raw = np.concatenate([rng.gamma(2.0, 300.0, 5000), [0.0, 4095.0]])
+    out = equalize_intensity(raw)
+    assert out.min() > 0.0 and out.max() == pytest.approx(1.0)
+    order = np.argsort(raw, kind="stable")
+    assert np.all(np.diff(out[order]) >= 0.0)
+    np.testing.assert_allclose(out, reference_equalization(raw), atol=1e-12)
+
+
+def test_equalisation_runs_only_where_the_sensor_needs_it():
+    points, intensity = random_scan()
+    vlp16 = prepare_points(points, intensity, "vlp16", PreprocessConfig(range_filter=False))
+    np.testing.assert_allclose(vlp16.features, reference_equalization(intensity), atol=1e-6)
+    reflectance = intensity / 255.0
+    kitti = prepare_points(points, reflectance, "hdl64", PreprocessConfig(range_filter=False))
+    np.testing.assert_allclose(kitti.features, reflectance.astype(np.float32))
+    # A "normalised" sensor that reports values outside [0, 1] is equalised all the same (documented fallback).
+    mislabeled = prepare_points(points, intensity, "hdl64", PreprocessConfig(range_filter=False))
+    assert mislabeled.features.max() <= 1.0 and mislabeled.features.min() > 0.0
+    never = prepare_points(points, intensity, "vlp16", PreprocessConfig(range_filter=False, equalize="never"))
+    np.testing.assert_allclose(never.features, intensity)
+
+
+def test_range_filter_uses_the_sensor_limits_and_drops_origin_points():
+    points = np.array([[1.0, 0, 0], [0, 30.0, 0], [70.0, 0, 0], [0, 0, 59.0], [0, 0, 0], [2e-5, 0, 0]])
+    intensity = np.arange(len(points), dtype=float)
+    kept = prepare_points(points, intensity, "os1_128", PreprocessConfig(equalize="never"))
+    np.testing.assert_allclose(kept.features, [1.0, 3.0])
+    unfiltered = prepare_points(points, intensity, "os1_128", PreprocessConfig(equalize="never", range_filter=False))
+    np.testing.assert_allclose(unfiltered.features, [0.0, 1.0, 2.0, 3.0])
+    custom = prepare_points(points, intensity, "os1_128", PreprocessConfig(equalize="never", max_range=80.0))
+    np.testing.assert_allclose(custom.features, [1.0, 2.0, 3.0])
+
+
+def reference_quantize(coords, features, sizes):
+    first, sums, counts = {}, {}, {}
+    for c, f in zip(coords, features, strict=True):
+        key = tuple(int(v) for v in np.floor(c / sizes))
+        first.setdefault(key, f)
+        sums[key] = sums.get(key, 0.0) + f
+        counts[key] = counts.get(key, 0) + 1
+    keys = list(first)
+    return np.array(keys), np.array([first[k] for k in keys]), np.array([sums[k] / counts[k] for k in keys])
+
+
+def test_quantisation_keeps_first_occurrence_order_and_floors_negatives():
+    rng = np.random.default_rng(1)
+    coords = rng.uniform(-1.0, 1.0, size=(3000, 3))
+    features = rng.random(3000).astype(np.float32)
+    sizes = np.array([0.1, 0.25, 0.5])
+    keys, first, mean = reference_quantize(coords, features, sizes)
+    voxels = quantize(PreparedPoints(coords, features), sizes, "first")
+    np.testing.assert_array_equal(voxels.coordinates, keys)
+    np.testing.assert_array_equal(voxels.features[:, 0], first)
+    assert voxels.coordinates.dtype == np.int32 and voxels.coordinates.min() < 0
+    averaged = quantize(PreparedPoints(coords, features), sizes, "mean")
+    np.testing.assert_array_equal(averaged.coordinates, keys)
+    np.testing.assert_allclose(averaged.features[:, 0], mean, rtol=1e-6)
+    assert quantize(
+        PreparedPoints(np.array([[-0.05, 0.0, 0.05]]), np.ones(1)), np.full(3, 0.1)
+    ).coordinates.tolist() == [[-1, 0, 0]]
+
+
+def test_quantisation_sizes_come_from_config_then_sensor_then_defaults():
+    vlp16 = get_sensor("vlp16")
+    np.testing.assert_allclose(PreprocessConfig().quantization_for(vlp16), SPHERICAL_QUANTIZATION)
+    tuned = vlp16.with_overrides(quantization=(2.5, 2.0, 0.42))
+    np.testing.assert_allclose(PreprocessConfig().quantization_for(tuned), (2.5, 2.0, 0.42))
+    explicit = PreprocessConfig(quantization=(0.2, 1.0, 1.0))
+    np.testing.assert_allclose(explicit.quantization_for(tuned), (0.2, 1.0, 1.0))
+    np.testing.assert_allclose(PreprocessConfig.variant("i").quantization_for(tuned), CARTESIAN_QUANTIZATION)
+
+
+def test_variants_choose_coordinates_and_features():
+    points, intensity = random_scan()
+    config = dict(range_filter=False)
+    s = preprocess(points, None, "vlp16", PreprocessConfig.variant("s", **config))
+    assert np.all(s.features == 1.0)
+    i = prepare_points(points, intensity, "vlp16", PreprocessConfig.variant("i", **config))
+    np.testing.assert_allclose(i.coordinates, points)
+    assert i.features.max() <= 1.0 and len(np.unique(i.features)) > 10
+    si = prepare_points(points, intensity, "vlp16", PreprocessConfig.variant("si", **config))
+    np.testing.assert_allclose(si.coordinates, to_spherical(points, 75.0))
+    cart = preprocess(points, None, "vlp16", PreprocessConfig.variant("cartesian", **config))
+    assert {tuple(c) for c in cart.coordinates} == {tuple(c) for c in np.floor(points / 0.1).astype(int)}
+    with pytest.raises(DataError):
+        PreprocessConfig.variant("xyz")
+
+
+def test_seeded_shuffle_is_reproducible_and_keeps_the_voxel_set():
+    points, intensity = random_scan(5000)
+    config = PreprocessConfig(shuffle_seed=7, range_filter=False, quantization=(2.0, 10.0, 10.0))
+    a = preprocess(points, intensity, "vlp16", config)
+    b = preprocess(points, intensity, "vlp16", config)
+    np.testing.assert_array_equal(a.coordinates, b.coordinates)
+    np.testing.assert_array_equal(a.features, b.features)
+    plain = preprocess(points, intensity, "vlp16", PreprocessConfig(range_filter=False, quantization=(2.0, 10.0, 10.0)))
+    assert {tuple(c) for c in plain.coordinates} == {tuple(c) for c in a.coordinates}
+    assert not np.array_equal(np.sort(plain.features[:, 0]), np.sort(a.features[:, 0]))
+
+
+def test_config_round_trips_through_a_dict():
+    config = PreprocessConfig.variant("s", quantization=(0.2, 1.0, 1.0), voxel_feature="mean")
+    assert PreprocessConfig.from_dict(config.to_dict()) == config
+
+
+def test_bad_scans_raise_clear_errors():
+    with pytest.raises(EmptyScanError, match="no points"):
+        preprocess(np.zeros((0, 3)), np.zeros(0), "vlp16")
+    with pytest.raises(EmptyScanError, match="range limits"):
+        preprocess(np.array([[0.5, 0.0, 0.0], [100.0, 0.0, 0.0]]), np.ones(2), "os1_128")
+    points, intensity = random_scan(50)
+    points[3, 1] = np.nan
+    with pytest.raises(NonFiniteError, match="NaN"):
+        preprocess(points, intensity, "vlp16")
+    with pytest.raises(DataError, match="intensity"):
+        preprocess(random_scan(50)[0], None, "vlp16")
+    with pytest.raises(DataError, match="49 intensity values for 50 points"):
+        preprocess(random_scan(50)[0], np.ones(49), "vlp16")
+    with pytest.raises(DataError, match="shape"):
+        preprocess(np.ones((10, 2)), np.ones(10), "vlp16")
