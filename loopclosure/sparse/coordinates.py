@@ -1,0 +1,299 @@
+"""Coordinate sets and kernel maps, with MinkowskiEngine's conventions.
+
+Coordinates are integer rows ``[batch, c0, c1, ..., c_{D-1}]``; a set at tensor stride ``s`` holds multiples
+of ``s``. Lookups linearise the rows into int64 keys (batch most significant) and use ``sort`` +
+``searchsorted``, so building a kernel map is a handful of vectorised ops per kernel offset and never loops
+over points. The manager caches every coordinate set by its key and every kernel map it builds, so the layers
+of a network share them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from loopclosure.errors import ConfigError, DataError
+
+_INT64_KEY_LIMIT = 2**62  # headroom below 2**63 so that key + offset delta never overflows
+
+
+@dataclass(frozen=True)
+class CoordinateKey:
+    """Names one coordinate set of a manager: its tensor stride and a tag (``""`` for the canonical set)."""
+
+    tensor_stride: tuple[int, ...]
+    tag: str = ""
+
+
+def as_tuple(value: int | tuple[int, ...] | list[int], dimension: int, name: str) -> tuple[int, ...]:
+    """An int or a per-axis sequence as a tuple of ``dimension`` positive ints."""
+    values = (int(value),) * dimension if isinstance(value, int) else tuple(int(v) for v in value)
+    if len(values) != dimension or any(v < 1 for v in values):
+        raise ConfigError(f"{name} must be a positive int or {dimension} positive ints, got {value!r}")
+    return values
+
+
+def kernel_offsets(kernel_size: tuple[int, ...], step: tuple[int, ...]) -> torch.Tensor:
+    """Offsets (kernel_volume, D) in MinkowskiEngine's order: the first spatial axis varies fastest.
+
+    Odd sizes are centred, ``(i - K//2) * step``; even sizes start at the site, ``i * step``, as ME's
+    ``kernel_region`` does (so a 2x2x2 kernel with stride 2 gathers the children of a parent).
+    """
+    axes = [(torch.arange(k) - (k // 2 if k % 2 else 0)) * s for k, s in zip(kernel_size, step, strict=True)]
+    grids = torch.meshgrid(*reversed(axes), indexing="ij")  # last meshgrid axis = spatial axis 0 = fastest
+    return torch.stack([g.reshape(-1) for g in reversed(grids)], dim=1)
+
+
+def validate_coordinates(coordinates: torch.Tensor, tensor_stride: tuple[int, ...]) -> None:
+    """Raise DataError unless ``coordinates`` are integer rows [batch >= 0, multiples of the stride]."""
+    if coordinates.dtype.is_floating_point or coordinates.dtype.is_complex or coordinates.dtype == torch.bool:
+        raise DataError(
+            f"coordinates must be an integer tensor, got {coordinates.dtype}; "
+            "floor them with batched_coordinates or sparse_quantize first"
+        )
+    dimension = len(tensor_stride)
+    if coordinates.ndim != 2 or coordinates.shape[1] != dimension + 1:
+        raise DataError(
+            f"coordinates must be (N, 1+{dimension}) rows [batch, c0..c{dimension - 1}], got {tuple(coordinates.shape)}"
+        )
+    if coordinates.shape[0] == 0:
+        return
+    if int(coordinates[:, 0].min()) < 0:
+        raise DataError(f"batch column out of range: batch indices must be >= 0, got {int(coordinates[:, 0].min())}")
+    stride = torch.tensor(tensor_stride, device=coordinates.device, dtype=coordinates.dtype)
+    if bool((torch.remainder(coordinates[:, 1:], stride) != 0).any()):
+        raise DataError(f"coordinates must be multiples of the tensor stride {tensor_stride}")
+
+
+@dataclass(frozen=True)
+class Linearizer:
+    """Maps integer rows into int64 keys, batch most significant, so sorting keys sorts rows lexicographically.
+
+    The box covers the rows it was built from, widened by ``pad`` on each spatial side, so that adding an
+    offset within ``pad`` to a row equals adding ``delta(offset)`` to its key.
+    """
+
+    low: torch.Tensor  # (1+D,) int64
+    span: torch.Tensor  # (1+D,) int64
+    multiplier: torch.Tensor  # (1+D,) int64
+
+    @staticmethod
+    def covering(rows: list[torch.Tensor], pad: torch.Tensor | None = None) -> Linearizer:
+        stacked = torch.cat([r.to(torch.int64) for r in rows])
+        columns = rows[0].shape[1]
+        device = rows[0].device
+        pad_full = torch.zeros(columns, dtype=torch.int64, device=device)
+        if pad is not None:
+            pad_full[1:] = pad.to(device=device, dtype=torch.int64)
+        if stacked.shape[0] == 0:
+            low = torch.zeros(columns, dtype=torch.int64, device=device)
+            span = torch.ones(columns, dtype=torch.int64, device=device)
+        else:
+            low = stacked.min(0).values - pad_full
+            span = stacked.max(0).values + pad_full - low + 1
+        spans = [int(v) for v in span.cpu()]
+        total = 1
+        multipliers = []
+        for s in reversed(spans):
+            multipliers.append(total)
+            total *= s
+        if total >= _INT64_KEY_LIMIT:
+            raise DataError(f"coordinates span {spans} (batch, axes) too large to linearise into int64 keys")
+        multiplier = torch.tensor(list(reversed(multipliers)), dtype=torch.int64, device=device)
+        return Linearizer(low, span, multiplier)
+
+    def keys(self, rows: torch.Tensor) -> torch.Tensor:
+        return ((rows.to(torch.int64) - self.low) * self.multiplier).sum(1)
+
+    def delta(self, offsets: torch.Tensor) -> torch.Tensor:
+        """Key change of each spatial offset row (K, D)."""
+        return (offsets.to(self.multiplier.device, torch.int64) * self.multiplier[1:]).sum(1)
+
+    def rows(self, keys: torch.Tensor) -> torch.Tensor:
+        """Inverse of ``keys``."""
+        remainder = keys.clone()
+        columns = []
+        for multiplier in self.multiplier:
+            columns.append(torch.div(remainder, multiplier, rounding_mode="floor"))
+            remainder = remainder - columns[-1] * multiplier
+        return torch.stack(columns, 1) + self.low
+
+
+@dataclass
+class KernelMap:
+    """Per kernel offset k, the pairs ``out[out_maps[k]] += in[in_maps[k]] @ W[k]``.
+
+    For every offset an output row appears at most once (and an input row at most once), which makes the
+    per-offset scatter collision free, hence deterministic on every device. ``identity`` names the offset whose
+    pairs are (i, i) for all rows (the centre of a submanifold convolution); its maps are left empty and the
+    convolution uses a plain matmul for it.
+    """
+
+    in_maps: list[torch.Tensor]
+    out_maps: list[torch.Tensor]
+    n_in: int
+    n_out: int
+    identity: int | None = None
+
+    @property
+    def kernel_volume(self) -> int:
+        return len(self.in_maps)
+
+    def pair_counts(self) -> list[int]:
+        """Number of (input, output) pairs per offset, the identity offset counting every row."""
+        return [self.n_out if k == self.identity else int(m.numel()) for k, m in enumerate(self.in_maps)]
+
+    def transposed(self) -> KernelMap:
+        """The map of the transposed operation (input and output swapped)."""
+        return KernelMap(self.out_maps, self.in_maps, self.n_out, self.n_in, self.identity)
+
+
+def build_kernel_map(
+    in_coordinates: torch.Tensor, out_coordinates: torch.Tensor, offsets: torch.Tensor, same_set: bool = False
+) -> KernelMap:
+    """Pairs (i, o) with ``in[i] == out[o] + offsets[k]`` for each offset k (batch columns equal)."""
+    n_in, n_out = in_coordinates.shape[0], out_coordinates.shape[0]
+    device = in_coordinates.device
+    offsets = offsets.to(device)
+    empty = torch.zeros(0, dtype=torch.int64, device=device)
+    identity = None
+    if same_set:
+        zero = (offsets == 0).all(1).nonzero().flatten()
+        identity = int(zero[0]) if zero.numel() else None
+    if n_in == 0 or n_out == 0:
+        return KernelMap([empty] * len(offsets), [empty] * len(offsets), n_in, n_out, identity)
+    linearizer = Linearizer.covering([in_coordinates, out_coordinates], pad=offsets.abs().max(0).values)
+    in_keys = linearizer.keys(in_coordinates)
+    sorted_keys, order = torch.sort(in_keys)
+    out_keys = linearizer.keys(out_coordinates)
+    deltas = linearizer.delta(offsets)
+    in_maps, out_maps = [], []
+    for k in range(len(offsets)):
+        if k == identity:
+            in_maps.append(empty)
+            out_maps.append(empty)
+            continue
+        query = out_keys + deltas[k]
+        position = torch.searchsorted(sorted_keys, query).clamp_(max=n_in - 1)
+        hit = sorted_keys[position] == query
+        in_maps.append(order[position[hit]])
+        out_maps.append(hit.nonzero().flatten())
+    return KernelMap(in_maps, out_maps, n_in, n_out, identity)
+
+
+def unique_rows(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sorted unique rows and, for every input row, the index of its unique row."""
+    if rows.shape[0] == 0:
+        return rows, torch.zeros(0, dtype=torch.int64, device=rows.device)
+    linearizer = Linearizer.covering([rows])
+    keys, inverse = torch.unique(linearizer.keys(rows), sorted=True, return_inverse=True)
+    return linearizer.rows(keys).to(rows.dtype), inverse
+
+
+def strided_coordinates(coordinates: torch.Tensor, out_stride: tuple[int, ...]) -> torch.Tensor:
+    """Floor-parents ``floor(c / s) * s`` of every row (floor for negatives too), unique and sorted."""
+    stride = torch.tensor(out_stride, dtype=coordinates.dtype, device=coordinates.device)
+    parents = coordinates.clone()
+    parents[:, 1:] = torch.div(coordinates[:, 1:], stride, rounding_mode="floor") * stride
+    return unique_rows(parents)[0]
+
+
+@dataclass
+class CoordinateManager:
+    """Holds the coordinate sets of one batch at every tensor stride and caches the kernel maps between them."""
+
+    dimension: int = 3
+    _sets: dict[CoordinateKey, torch.Tensor] = field(default_factory=dict, repr=False)
+    _strided: dict[tuple[CoordinateKey, tuple[int, ...]], CoordinateKey] = field(default_factory=dict, repr=False)
+    _kernel_maps: dict[tuple, KernelMap] = field(default_factory=dict, repr=False)
+
+    def insert(self, coordinates: torch.Tensor, tensor_stride: tuple[int, ...]) -> CoordinateKey:
+        """Register a validated, duplicate-free coordinate set; the first set of a stride gets the tag ``""``."""
+        validate_coordinates(coordinates, tensor_stride)
+        if coordinates.shape[0] and unique_rows(coordinates)[0].shape[0] != coordinates.shape[0]:
+            raise DataError("coordinates hold duplicate rows; merge them with sparse_quantize first")
+        for key, existing in self._sets.items():
+            if key.tensor_stride == tensor_stride and existing is coordinates:
+                return key
+        tag, count = "", len(self._sets)
+        while CoordinateKey(tensor_stride, tag) in self._sets:
+            tag, count = str(count), count + 1
+        key = CoordinateKey(tensor_stride, tag)
+        self._sets[key] = coordinates
+        return key
+
+    def coordinates(self, key: CoordinateKey) -> torch.Tensor:
+        if key not in self._sets:
+            raise ConfigError(f"coordinate key {key} is not in this coordinate manager")
+        return self._sets[key]
+
+    def keys(self) -> list[CoordinateKey]:
+        return list(self._sets)
+
+    def stride(self, key: CoordinateKey, stride: tuple[int, ...]) -> CoordinateKey:
+        """The key of the floor-parent set of ``key`` at ``tensor_stride * stride`` (built once)."""
+        cached = self._strided.get((key, stride))
+        if cached is not None:
+            return cached
+        out_stride = tuple(s * t for s, t in zip(key.tensor_stride, stride, strict=True))
+        parents = strided_coordinates(self.coordinates(key), out_stride)
+        canonical = CoordinateKey(out_stride)
+        existing = self._sets.get(canonical)
+        if existing is not None and existing.shape == parents.shape and torch.equal(existing, parents):
+            out_key = canonical
+        else:
+            out_key = self.insert(parents, out_stride)
+        self._strided[(key, stride)] = out_key
+        return out_key
+
+    def finer(self, key: CoordinateKey, stride: tuple[int, ...]) -> CoordinateKey:
+        """The existing canonical set at ``tensor_stride / stride``, which a transposed convolution writes onto."""
+        if any(s % t for s, t in zip(key.tensor_stride, stride, strict=True)):
+            raise ConfigError(f"transposed stride {stride} does not divide the tensor stride {key.tensor_stride}")
+        fine = CoordinateKey(tuple(s // t for s, t in zip(key.tensor_stride, stride, strict=True)))
+        if fine not in self._sets:
+            raise ConfigError(
+                f"no coordinate set at tensor stride {fine.tensor_stride} to write the transposed convolution onto"
+            )
+        return fine
+
+    def origin(self, batch_size: int, tensor_stride: tuple[int, ...]) -> CoordinateKey:
+        """The set of rows ``[b, 0, ..., 0]`` for b < batch_size (outputs of global pooling), built once."""
+        key = CoordinateKey(tensor_stride, f"origin{batch_size}")
+        if key not in self._sets:
+            rows = torch.zeros(batch_size, self.dimension + 1, dtype=torch.int32, device=self._device())
+            rows[:, 0] = torch.arange(batch_size)
+            self._sets[key] = rows
+        return key
+
+    def _device(self) -> torch.device:
+        return next(iter(self._sets.values())).device if self._sets else torch.device("cpu")
+
+    def kernel_map(
+        self,
+        in_key: CoordinateKey,
+        out_key: CoordinateKey,
+        kernel_size: tuple[int, ...],
+        dilation: tuple[int, ...],
+        transpose: bool = False,
+    ) -> KernelMap:
+        """The cached kernel map of a convolution from ``in_key`` to ``out_key``.
+
+        Regular: the region around each output site, offsets scaled by the input stride. Transposed: the
+        transpose of the regular map from the finer output set onto the coarser input set (ME's definition).
+        """
+        cache_key = (in_key, out_key, kernel_size, dilation, transpose)
+        cached = self._kernel_maps.get(cache_key)
+        if cached is not None:
+            return cached
+        if transpose:
+            kernel_map = self.kernel_map(out_key, in_key, kernel_size, dilation).transposed()
+        else:
+            step = tuple(s * d for s, d in zip(in_key.tensor_stride, dilation, strict=True))
+            offsets = kernel_offsets(kernel_size, step)
+            kernel_map = build_kernel_map(
+                self.coordinates(in_key), self.coordinates(out_key), offsets, same_set=in_key == out_key
+            )
+        self._kernel_maps[cache_key] = kernel_map
+        return kernel_map

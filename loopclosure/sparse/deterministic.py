@@ -1,0 +1,106 @@
+"""Reductions whose summation order does not depend on the thread count (or the device's scheduling).
+
+BLAS keeps the sum order of ``a @ w`` fixed across thread counts while the reduced dimension (columns of
+``a``) is moderate, because it parallelises over rows and columns of the result; but it splits long
+reductions across threads. So does torch's ``sum`` over rows of a narrow matrix, and with it the gradients of
+``mm`` and of a bias (sums over the N rows). The helpers here keep such long sums in fixed blocks:
+``torch.segment_reduce`` reduces each segment serially, which the tests check for 1 vs 2 threads.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+# Input-channel blocks of a product stay at most this wide (the tests check 1 vs 2 threads up to it); wider
+# products are summed block by block in a fixed order.
+MAX_REDUCTION = 1024
+# Row block of ``outer_sum``: BLAS never splits a block this short, and the blocks keep the product fast.
+ROW_BLOCK = 256
+
+
+def mm(a: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``a @ w`` with a reduction order that does not depend on the thread count."""
+    if a.shape[1] <= MAX_REDUCTION:
+        return a @ w
+    out = a[:, :MAX_REDUCTION] @ w[:MAX_REDUCTION]
+    for start in range(MAX_REDUCTION, a.shape[1], MAX_REDUCTION):
+        out = out + a[:, start : start + MAX_REDUCTION] @ w[start : start + MAX_REDUCTION]
+    return out
+
+
+def row_sum(x: torch.Tensor) -> torch.Tensor:
+    """Sum over the rows of a 2-D tensor, as (1, C), in a fixed order."""
+    if x.shape[0] == 0:
+        return x.new_zeros(1, x.shape[1])
+    return torch.segment_reduce(x, "sum", lengths=torch.tensor([x.shape[0]], device=x.device))
+
+
+def outer_sum(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a.T @ b`` summed over rows in fixed blocks, independent of the thread count."""
+    n = a.shape[0]
+    if n <= ROW_BLOCK:
+        return a.t() @ b
+    blocks = math.ceil(n / ROW_BLOCK)
+    pad = blocks * ROW_BLOCK - n
+    a = torch.nn.functional.pad(a, (0, 0, 0, pad)).view(blocks, ROW_BLOCK, -1)
+    b = torch.nn.functional.pad(b, (0, 0, 0, pad)).view(blocks, ROW_BLOCK, -1)
+    partial = torch.bmm(a.transpose(1, 2), b)
+    return row_sum(partial.flatten(1)).view(partial.shape[1:])
+
+
+class LinearFunction(torch.autograd.Function):
+    """``x @ w (+ bias)`` whose backward sums over rows with ``outer_sum`` / ``row_sum``."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        ctx.save_for_backward(x, w)
+        ctx.bias_shape = None if bias is None else bias.shape
+        out = mm(x, w)
+        return out + bias if bias is not None else out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        x, w = ctx.saved_tensors
+        grad = grad.contiguous()
+        grad_x = mm(grad, w.t()) if ctx.needs_input_grad[0] else None
+        grad_w = outer_sum(x, grad) if ctx.needs_input_grad[1] else None
+        grad_b = row_sum(grad).view(ctx.bias_shape) if ctx.bias_shape is not None and ctx.needs_input_grad[2] else None
+        return grad_x, grad_w, grad_b
+
+
+class ScaleShiftFunction(torch.autograd.Function):
+    """``x * scale + shift`` per channel (scale, shift broadcast over rows) with fixed-order parameter gradients."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, scale: torch.Tensor | None, shift: torch.Tensor | None) -> torch.Tensor:
+        ctx.save_for_backward(x, scale)
+        ctx.shapes = (None if scale is None else scale.shape, None if shift is None else shift.shape)
+        out = x if scale is None else x * scale
+        return out if shift is None else out + shift
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        x, scale = ctx.saved_tensors
+        scale_shape, shift_shape = ctx.shapes
+        grad = grad.contiguous()
+        grad_x = grad_scale = grad_shift = None
+        if ctx.needs_input_grad[0]:
+            grad_x = grad if scale is None else grad * scale
+        if scale_shape is not None and ctx.needs_input_grad[1]:
+            grad_scale = row_sum(grad * x).view(scale_shape)
+        if shift_shape is not None and ctx.needs_input_grad[2]:
+            grad_shift = row_sum(grad).view(shift_shape)
+        return grad_x, grad_scale, grad_shift
+
+
+def linear(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    return LinearFunction.apply(x, w, bias)
+
+
+def scale_shift(x: torch.Tensor, scale: torch.Tensor | None, shift: torch.Tensor | None) -> torch.Tensor:
+    """``x * scale + shift`` on (N, C) rows; either may be None."""
+    return ScaleShiftFunction.apply(x, scale, shift)
