@@ -106,7 +106,7 @@ class _ConvolutionBase(nn.Module):
             if self.bias is not None:
                 self.bias.uniform_(-bound, bound)
 
-    def _apply(self, x: SparseTensor, kernel_map: KernelMap, out_key) -> SparseTensor:
+    def _convolve(self, x: SparseTensor, kernel_map: KernelMap, out_key) -> SparseTensor:
         if self.use_mm:
             return SparseTensor(
                 linear(x.F, self.kernel, self.bias), coordinate_manager=x.coordinate_manager, coordinate_key=out_key
@@ -143,7 +143,7 @@ class MinkowskiConvolution(_ConvolutionBase):
         kernel_map = None
         if not self.use_mm:
             kernel_map = manager.kernel_map(x.coordinate_key, out_key, self.kernel_size, self.dilation)
-        return self._apply(x, kernel_map, out_key)
+        return self._convolve(x, kernel_map, out_key)
 
 
 class MinkowskiConvolutionTranspose(_ConvolutionBase):
@@ -167,4 +167,4 @@ class MinkowskiConvolutionTranspose(_ConvolutionBase):
         kernel_map = None
         if not self.use_mm:
             kernel_map = manager.kernel_map(x.coordinate_key, out_key, self.kernel_size, self.dilation, transpose=True)
-        return self._apply(x, kernel_map, out_key)
+        return self._convolve(x, kernel_map, out_key)
