@@ -1,0 +1,219 @@
+"""Recall@N / Recall@1%, loop PR metrics and ground truth against brute force and scikit-learn."""
+
+import json
+
+import numpy as np
+import pytest
+
+from eval.groundtruth import (
+    LoopParams,
+    RetrievalParams,
+    load_ground_truth,
+    loop_ground_truth,
+    neighbours_within,
+    retrieval_ground_truth,
+    save_ground_truth,
+)
+from eval.metrics.loops import (
+    LoopQueries,
+    binary_pr_curve,
+    loop_detection_curve,
+    loop_precision_recall,
+    recall_at_1,
+)
+from eval.metrics.recall import one_percent_threshold, recall_at_n
+from loopclosure.errors import DataError, FileFormatError
+
+
+def _brute_recall(database, queries, truth, n_max=25):
+    """The PointNetVLAD loop, written with a full distance matrix instead of a tree."""
+    threshold = max(int(round(len(database) / 100)), 1)
+    dist = np.linalg.norm(queries[:, None] - database[None], axis=2)
+    per_rank, one_percent, evaluated = np.zeros(n_max), 0, 0
+    for i, true in enumerate(truth):
+        if len(true) == 0:
+            continue
+        evaluated += 1
+        ranked = np.argsort(dist[i])[:n_max]
+        for j, index in enumerate(ranked):
+            if index in true:
+                per_rank[j] += 1
+                break
+        if set(ranked[:threshold]) & set(true):
+            one_percent += 1
+    return np.cumsum(per_rank) / evaluated * 100, one_percent / evaluated * 100, threshold
+
+
+@pytest.mark.parametrize(("size", "threshold"), [(250, 2), (350, 4), (50, 1), (450, 4), (149, 1), (151, 2)])
+def test_one_percent_threshold_rounds_half_to_even(size, threshold):
+    assert one_percent_threshold(size) == threshold
+
+
+@pytest.mark.parametrize("size", [250, 350, 50])
+def test_recall_equals_brute_force(size):
+    rng = np.random.default_rng(size)
+    database = rng.normal(size=(size, 8))
+    source = rng.integers(0, size, 120)
+    queries = database[source] + rng.normal(scale=0.5, size=(120, 8))
+    # Places on a line: database entries within 2 places of the query's own place are true neighbours.
+    truth = [np.flatnonzero(np.abs(np.arange(size) - s) <= 2) for s in source]
+    truth[0] = np.zeros(0, dtype=int)  # one query without a true neighbour: not evaluated
+    result = recall_at_n(database, queries, truth)
+    expected, one_percent, threshold = _brute_recall(database, queries, truth)
+    assert result.threshold == threshold
+    assert result.evaluated == 119
+    np.testing.assert_allclose(result.recall, expected, atol=1e-9)
+    assert result.one_percent == pytest.approx(one_percent)
+    assert 0 < result.recall_at_1 < 100  # the noise makes the problem neither trivial nor hopeless
+
+
+def test_recall_small_database_and_bad_input():
+    rng = np.random.default_rng(1)
+    database = rng.normal(size=(10, 4))
+    result = recall_at_n(database, database.copy(), [np.array([i]) for i in range(10)])
+    assert result.recall[0] == 100.0 and result.recall[-1] == 100.0 and len(result.recall) == 25
+    with pytest.raises(DataError, match="database is empty"):
+        recall_at_n(np.zeros((0, 4)), database, [np.array([0])] * 10)
+    with pytest.raises(DataError, match="query set is empty"):
+        recall_at_n(database, np.zeros((0, 4)), [])
+    with pytest.raises(DataError, match="4 values, queries 3"):
+        recall_at_n(database, database[:, :3], [np.array([0])] * 10)
+
+
+def test_binary_pr_curve_equals_sklearn():
+    metrics = pytest.importorskip("sklearn.metrics")
+    rng = np.random.default_rng(3)
+    labels = rng.random(300) < 0.3
+    scores = np.round(labels * 0.6 + rng.normal(size=300), 1)  # rounding creates ties
+    curve = binary_pr_curve(scores, labels)
+    precision, recall, thresholds = metrics.precision_recall_curve(labels, scores)
+    np.testing.assert_allclose(curve.thresholds, thresholds)
+    np.testing.assert_allclose(curve.precision, precision[:-1])
+    np.testing.assert_allclose(curve.recall, recall[:-1])
+    assert curve.average_precision == pytest.approx(metrics.average_precision_score(labels, scores))
+    f1 = 2 * precision * recall / np.maximum(precision + recall, 1e-300)
+    assert curve.f1max == pytest.approx(f1.max())
+
+
+def _random_loop_queries(count=400, seed=5):
+    rng = np.random.default_rng(seed)
+    match_distance = rng.choice([0.5, 2.0, 10.0, 30.0, 80.0], size=count)
+    distance = np.round(match_distance / 40 + rng.random(count), 2)
+    has_revisit = (match_distance <= 3.0) | (rng.random(count) < 0.3)
+    return LoopQueries(np.arange(count), np.zeros(count, int), distance, match_distance, has_revisit)
+
+
+def test_loop_detection_curve_equals_a_threshold_sweep():
+    queries = _random_loop_queries()
+    curve = loop_detection_curve(queries)
+    best_f1, steps, previous_recall = 0.0, [], 0.0
+    for tau in np.unique(queries.distance):
+        detected = queries.distance <= tau
+        tp = np.sum(detected & (queries.match_distance <= 3.0))
+        fp = np.sum(detected & (queries.match_distance > 20.0))
+        fn = np.sum(~detected & queries.has_revisit)
+        p = tp / (tp + fp) if tp + fp else 1.0
+        r = tp / (tp + fn)
+        best_f1 = max(best_f1, 2 * p * r / (p + r) if p + r else 0.0)
+        steps.append((r - previous_recall) * p)
+        previous_recall = r
+    assert curve.f1max == pytest.approx(best_f1)
+    assert curve.average_precision == pytest.approx(sum(steps))
+    assert 0.2 < curve.f1max < 1.0
+    revisit = queries.has_revisit
+    assert recall_at_1(queries) == pytest.approx(np.mean(queries.match_distance[revisit] <= 3.0) * 100)
+
+
+def test_loop_detection_curve_rejects_empty_input():
+    empty = LoopQueries(*(np.zeros(0) for _ in range(4)), np.zeros(0, bool))
+    with pytest.raises(DataError, match="exclusion window"):
+        loop_detection_curve(empty)
+    no_revisit = LoopQueries(np.arange(3), np.zeros(3, int), np.ones(3), np.full(3, 50.0), np.zeros(3, bool))
+    with pytest.raises(DataError, match="revisit"):
+        loop_detection_curve(no_revisit)
+
+
+def test_loop_precision_recall_of_accepted_closures():
+    positions = np.column_stack([np.arange(100.0), np.zeros(100), np.zeros(100)])
+    positions[80:] = positions[:20] + [0.5, 0, 0]  # frames 80..99 revisit 0..19
+    accepted = np.array([[85, 5], [90, 10], [95, 40]])
+    result = loop_precision_recall(accepted, positions, revisit_frames=np.arange(80, 100))
+    assert result["true_positives"] == 2 and result["false_positives"] == 1
+    assert result["precision"] == pytest.approx(2 / 3)
+    assert result["recall"] == pytest.approx(2 / 20)
+    with pytest.raises(DataError, match="outside"):
+        loop_precision_recall(np.array([[150, 2]]), positions, np.arange(80, 100))
+
+
+def test_retrieval_ground_truth_matches_brute_force(tmp_path):
+    rng = np.random.default_rng(7)
+    database, queries = rng.uniform(0, 200, (300, 2)), rng.uniform(0, 200, (50, 2))
+    gt = retrieval_ground_truth(database, queries, RetrievalParams(positive_radius=10.0, non_negative_radius=25.0))
+    dist = np.linalg.norm(queries[:, None] - database[None], axis=2)
+    for i in range(len(queries)):
+        np.testing.assert_array_equal(gt.positives[i], np.flatnonzero(dist[i] <= 10.0))
+        np.testing.assert_array_equal(gt.non_negatives[i], np.flatnonzero(dist[i] <= 25.0))
+    assert 0 < gt.evaluated < len(queries)
+    for suffix in (".json", ".npz"):
+        back = load_ground_truth(save_ground_truth(tmp_path / f"gt{suffix}", gt))
+        assert back.params == gt.params and back.database_size == 300
+        assert all(np.array_equal(a, b) for a, b in zip(back.positives, gt.positives, strict=True))
+
+
+def _figure_eight(count=400, speed=1.0):
+    """A route that passes its start twice: frames ~0 and ~count/2 and ~count-1 are the same place."""
+    t = np.linspace(0, 2 * np.pi, count)
+    return np.column_stack([60 * np.sin(t), 30 * np.sin(2 * t), np.zeros(count)]), np.arange(count) / speed
+
+
+def test_loop_ground_truth_matches_brute_force(tmp_path):
+    positions, stamps = _figure_eight()
+    params = LoopParams(revisit_radius=3.0, exclusion_s=30.0)
+    gt = loop_ground_truth(positions, stamps, params)
+    expected = {
+        (q, m)
+        for q in range(len(positions))
+        for m in range(len(positions))
+        if stamps[m] <= stamps[q] - 30.0 and np.linalg.norm(positions[q] - positions[m]) <= 3.0
+    }
+    assert {tuple(p) for p in gt.pairs} == expected and len(expected) > 0
+    for q in (0, 29, 30, 31, 399):
+        assert gt.candidate_end[q] == np.sum(stamps <= stamps[q] - 30.0)
+    by_distance = loop_ground_truth(positions, stamps, LoopParams(exclusion_s=0, exclusion_m=100.0))
+    travelled = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
+    assert by_distance.candidate_end[250] == np.sum(travelled <= travelled[250] - 100.0)
+    back = load_ground_truth(save_ground_truth(tmp_path / "loops.npz", gt))
+    np.testing.assert_array_equal(back.pairs, gt.pairs)
+    assert back.params == params
+
+
+def test_loop_ground_truth_with_overlap_criterion():
+    positions, stamps = _figure_eight(120)
+    plain = loop_ground_truth(positions, stamps)
+    allowed = {tuple(p) for p in plain.pairs[::2]}
+    strict = loop_ground_truth(
+        positions, stamps, LoopParams(min_overlap=0.5), overlap=lambda q, m: 1.0 if (q, m) in allowed else 0.0
+    )
+    assert {tuple(p) for p in strict.pairs} == allowed
+    with pytest.raises(DataError, match="overlap function"):
+        loop_ground_truth(positions, stamps, LoopParams(min_overlap=0.5))
+
+
+def test_ground_truth_files_with_wrong_layout_raise(tmp_path):
+    positions, stamps = _figure_eight(50)
+    path = save_ground_truth(tmp_path / "loops.json", loop_ground_truth(positions, stamps))
+    body = json.loads(path.read_text())
+    body["schema"] = 99
+    (tmp_path / "future.json").write_text(json.dumps(body))
+    with pytest.raises(FileFormatError, match="schema 99"):
+        load_ground_truth(tmp_path / "future.json")
+    del body["arrays"]["pairs"]
+    body["schema"] = 1
+    (tmp_path / "broken.json").write_text(json.dumps(body))
+    with pytest.raises(FileFormatError, match="missing array 'pairs'"):
+        load_ground_truth(tmp_path / "broken.json")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(FileFormatError, match="junk.npz"):
+        load_ground_truth(tmp_path / "junk.npz")
+    with pytest.raises(DataError, match="holds no position"):
+        neighbours_within(np.zeros((0, 3)), np.zeros((2, 3)), 1.0)
