@@ -233,6 +233,8 @@ class CoordinateManager:
 
     def stride(self, key: CoordinateKey, stride: tuple[int, ...]) -> CoordinateKey:
         """The key of the floor-parent set of ``key`` at ``tensor_stride * stride`` (built once)."""
+        if all(s == 1 for s in stride):
+            return key
         cached = self._strided.get((key, stride))
         if cached is not None:
             return cached
