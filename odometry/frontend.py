@@ -1,0 +1,215 @@
+"""The KISS-ICP front end: per-frame odometry that keeps intensity, and keyframe selection.
+
+KISS-ICP deskews, range-crops and downsamples a scan internally and hands back xyz only, so the per-point
+intensity MinkUNeXt-SI needs can no longer be matched to its output. The front end therefore deskews the
+scan itself, with KISS-ICP's own preprocessor run with no range limit (so it keeps every point, in order)
+and the same constant-velocity motion KISS-ICP would use (``last_delta``: deskewed to the END of the scan,
+the convention since kiss-icp 1.2). It then range-filters points and intensity together and registers the
+already deskewed, already filtered scan; KISS-ICP's preprocessor has nothing left to drop, so index
+correspondence holds. Poses are ``T_world_sensor`` at the end of each sweep, in the frame of the first
+registered scan.
+
+A frame that cannot be registered (too few points in range: an empty or all-far scan, or a reader error
+reported through `Frontend.skip`) is skipped with a `SkippedFrameWarning`; its pose is the constant-velocity
+prediction and the run goes on.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from loopclosure.geometry import relative, rotation_angle
+from loopclosure.sensors import SensorProfile
+from odometry.frame import Frame
+
+
+class SkippedFrameWarning(UserWarning):
+    """A frame could not be registered and was skipped; its pose is the constant-velocity prediction."""
+
+
+class FrontendConfig(BaseModel):
+    """KISS-ICP odometry and keyframe selection settings; every default is documented below."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    max_range: float | None = Field(
+        None, gt=0, description="metres; points farther away are dropped. None: the sensor profile's max_range"
+    )
+    min_range: float | None = Field(
+        None, ge=0, description="metres; points closer are dropped (ego vehicle). None: the sensor profile's min_range"
+    )
+    voxel_size: float | None = Field(
+        None,
+        gt=0,
+        description="KISS-ICP map voxel (m); the scan is downsampled at 0.5x for the map and 1.5x for registration. "
+        "None: max_range / 100, KISS-ICP's own rule (1.2 m for an HDL-64E's 120 m)",
+    )
+    max_points_per_voxel: int = Field(20, gt=0, description="KISS-ICP local-map points per voxel")
+    deskew: bool = Field(True, description="motion-compensate scans that carry per-point times")
+    max_threads: int = Field(
+        1, ge=0, description="KISS-ICP registration threads; 1 keeps runs bit-reproducible (TBB sums are not), 0: all"
+    )
+    min_points: int = Field(100, ge=1, description="a scan with fewer points in range is skipped as unregistrable")
+    keyframe_distance_m: float = Field(
+        3.0, gt=0, description="a new keyframe once the travelled path since the last one reaches this (m)"
+    )
+    keyframe_rotation_deg: float = Field(
+        20.0, gt=0, description="... or once the rotation since the last keyframe reaches this (degrees)"
+    )
+    keyframe_voxel_size: float = Field(
+        0.5, gt=0, description="voxel (m) of the downsampled keyframe cloud kept for loop verification (ICP)"
+    )
+
+    def ranges(self, sensor: SensorProfile) -> tuple[float, float]:
+        """(min_range, max_range) in metres for this sensor."""
+        max_range = sensor.max_range if self.max_range is None else self.max_range
+        min_range = sensor.min_range if self.min_range is None else self.min_range
+        return min_range, max_range
+
+
+@dataclass
+class FrontendKeyframe:
+    """A keyframe as the front end produces it (the loop closer adds its id, descriptor and optimised pose).
+
+    Attributes:
+        frame_index: index of the frame in the sequence.
+        stamp: seconds.
+        pose: (4, 4) odometry ``T_world_sensor`` at the end of the sweep.
+        points: (N, 3) float64 deskewed, range-filtered scan in the sensor frame, for the descriptor.
+        intensity: (N,) float32 aligned with ``points`` (raw sensor scale), or None.
+        cloud_ds: (M, 3) float64 ``points`` voxel-downsampled at ``keyframe_voxel_size``, for ICP.
+    """
+
+    frame_index: int
+    stamp: float
+    pose: np.ndarray
+    points: np.ndarray
+    intensity: np.ndarray | None
+    cloud_ds: np.ndarray
+
+
+@dataclass
+class OdometryStep:
+    """What the front end reports for one frame."""
+
+    frame_index: int
+    stamp: float
+    pose: np.ndarray
+    skipped: bool = False
+    reason: str = ""
+    keyframe: FrontendKeyframe | None = None
+
+
+@dataclass
+class KeyframeSelector:
+    """Starts a keyframe when the path travelled or the rotation since the last keyframe reaches a threshold."""
+
+    distance_m: float
+    rotation_deg: float
+    _last_pose: np.ndarray | None = None
+    _previous_pose: np.ndarray | None = None
+    _travelled: float = 0.0
+
+    def update(self, pose: np.ndarray) -> bool:
+        """Feed the pose of the next registered frame; True when that frame is a keyframe."""
+        if self._last_pose is None:
+            self._last_pose = self._previous_pose = pose
+            return True
+        self._travelled += float(np.linalg.norm(pose[:3, 3] - self._previous_pose[:3, 3]))
+        self._previous_pose = pose
+        turned = math.degrees(float(rotation_angle(relative(self._last_pose, pose))))
+        if self._travelled >= self.distance_m or turned >= self.rotation_deg:
+            self._last_pose, self._travelled = pose, 0.0
+            return True
+        return False
+
+
+@dataclass
+class Frontend:
+    """KISS-ICP odometry over a stream of `Frame`s; call `register` per frame (or `skip` for a frame the
+    reader could not produce)."""
+
+    sensor: SensorProfile
+    config: FrontendConfig = field(default_factory=FrontendConfig)
+
+    def __post_init__(self) -> None:
+        from kiss_icp.kiss_icp import KissICP
+        from kiss_icp.preprocess import Preprocessor
+
+        self.min_range, self.max_range = self.config.ranges(self.sensor)
+        self.odometry = KissICP(self._kiss_config())
+        # No range limits: it only deskews, keeping every point in order so intensity stays aligned.
+        self._deskewer = Preprocessor(math.inf, -1.0, True, self.config.max_threads)
+        self.selector = KeyframeSelector(self.config.keyframe_distance_m, self.config.keyframe_rotation_deg)
+        self.poses: list[np.ndarray] = []
+        self.skipped: list[tuple[int, str]] = []
+        self.keyframe_count = 0
+        self._registered = 0
+
+    def _kiss_config(self):
+        from kiss_icp.config import load_config
+
+        cfg = load_config(None)
+        cfg.data.max_range = self.max_range
+        cfg.data.min_range = self.min_range
+        cfg.data.deskew = False  # done here, on xyz + intensity
+        cfg.mapping.voxel_size = self.voxel_size
+        cfg.mapping.max_points_per_voxel = self.config.max_points_per_voxel
+        cfg.registration.max_num_threads = self.config.max_threads
+        return cfg
+
+    @property
+    def voxel_size(self) -> float:
+        return self.max_range / 100.0 if self.config.voxel_size is None else self.config.voxel_size
+
+    def deskew(self, frame: Frame) -> tuple[np.ndarray, np.ndarray | None]:
+        """Deskew to the end of the sweep with the current motion estimate, then range-filter.
+
+        Returns (points (N,3) float64, intensity (N,) or None), aligned point for point.
+        """
+        points = frame.points
+        if self.config.deskew and frame.times is not None and len(frame.times) == len(points):
+            points = self._deskewer.preprocess(points, frame.times, self.odometry.last_delta)
+        norms = np.linalg.norm(points, axis=1)
+        keep = (norms > self.min_range) & (norms < self.max_range)
+        intensity = None if frame.intensity is None else frame.intensity[keep]
+        return np.ascontiguousarray(points[keep]), intensity
+
+    def register(self, frame: Frame) -> OdometryStep:
+        """Register one frame; returns its pose and, when it starts one, the keyframe."""
+        points, intensity = self.deskew(frame)
+        if len(points) < self.config.min_points:
+            return self.skip(frame.index, frame.stamp, f"{len(points)} points in range, need {self.config.min_points}")
+        self.odometry.register_frame(points, np.empty(0))
+        self._registered += 1
+        pose = self.odometry.last_pose.copy()
+        self.poses.append(pose)
+        step = OdometryStep(frame.index, frame.stamp, pose)
+        if self.selector.update(pose):
+            step.keyframe = self._make_keyframe(frame, pose, points, intensity)
+        return step
+
+    def skip(self, index: int, stamp: float, reason: str) -> OdometryStep:
+        """Record a frame that cannot be registered: its pose is the constant-velocity prediction."""
+        warnings.warn(f"frame {index} skipped: {reason}", SkippedFrameWarning, stacklevel=2)
+        self.skipped.append((index, reason))
+        if self._registered:
+            # Advance KISS-ICP's pose by the predicted motion so the next scan starts from the right guess.
+            self.odometry.last_pose = self.odometry.last_pose @ self.odometry.last_delta
+        pose = self.odometry.last_pose.copy()
+        self.poses.append(pose)
+        return OdometryStep(index, stamp, pose, skipped=True, reason=reason)
+
+    def _make_keyframe(
+        self, frame: Frame, pose: np.ndarray, points: np.ndarray, intensity: np.ndarray | None
+    ) -> FrontendKeyframe:
+        from kiss_icp.voxelization import voxel_down_sample
+
+        self.keyframe_count += 1
+        cloud_ds = np.asarray(voxel_down_sample(points, self.config.keyframe_voxel_size))
+        return FrontendKeyframe(frame.index, frame.stamp, pose, points, intensity, cloud_ds)
