@@ -18,11 +18,12 @@ first point of the sweep is at 0; relative times are kept as the driver wrote th
 from __future__ import annotations
 
 from os import PathLike
+from pathlib import Path
 from typing import get_args
 
 import numpy as np
 
-from loopclosure.errors import ConfigError, DataError
+from loopclosure.errors import ConfigError, DataError, FileFormatError
 from loopclosure.sensors import SensorProfile, get_sensor
 from odometry.datasets import SequenceURI
 from odometry.frame import DEFAULT_NONFINITE_POLICY, Frame, NonFinitePolicy, make_frame
@@ -152,3 +153,49 @@ def structured_to_fields(array: np.ndarray) -> dict[str, np.ndarray]:
         column = array[name]
         out[name] = column[:, 0] if column.ndim > 1 else column
     return out
+
+
+def read_csv_table(path: Path) -> tuple[list[str] | None, list[list[str]]]:
+    """(header or None, rows of strings) of a small CSV; commas or whitespace separate values, and a first
+    line that is not all numbers is the header."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("CSV file does not exist", path=path)
+    lines = [line.strip() for line in path.read_text().splitlines()]
+    lines = [line for line in lines if line and not line.startswith("#")]
+    if not lines:
+        raise FileFormatError("CSV file is empty", path=path)
+    split = (lambda line: [v.strip() for v in line.split(",")]) if "," in lines[0] else str.split
+    rows = [split(line) for line in lines]
+    header = None
+    if not all(_is_number(v) for v in rows[0]):
+        header, rows = [name.lower() for name in rows[0]], rows[1:]
+    width = len(header) if header else len(rows[0]) if rows else 0
+    for number, row in enumerate(rows, start=2 if header else 1):
+        if len(row) != width:
+            raise FileFormatError(f"line {number} has {len(row)} values, expected {width}", path=path)
+    return header, rows
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def numeric_columns(rows: list[list[str]], path: Path) -> np.ndarray:
+    try:
+        return np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)
+    except ValueError as err:
+        raise FileFormatError(f"non-numeric value: {err}", path=path) from None
+
+
+def column_index(header: list[str] | None, name: str, path: Path) -> int:
+    """Position of a column given by header name or by number."""
+    if name.isdigit():
+        return int(name)
+    if header is None or name.lower() not in header:
+        raise FileFormatError(f"no column {name!r} (columns: {header})", path=path)
+    return header.index(name.lower())

@@ -1,0 +1,101 @@
+"""Scans with GPS-like positions and no orientation: a folder of ``<timestamp>.bin`` files beside a CSV of
+``timestamp,northing,easting`` (the PointNetVLAD / MinkLoc3D-SI layout shared by Oxford and USyd).
+
+The CSV row order is the frame order; each row's file is ``<timestamp>.bin`` (matched by the timestamp
+text, or by value when the CSV writes it differently, e.g. ``1.5e15``). Files the CSV does not list are
+ignored, as the benchmark's own loaders do. Positions are (northing, easting, 0): the order of the
+benchmark pickles' ``position`` and of their KD-trees.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from loopclosure.errors import DataError, FileFormatError
+from loopclosure.sensors import SensorProfile
+from odometry.datasets.binary import read_float_records
+from odometry.datasets.common import column_index, numeric_columns, read_csv_table, stamp_from_name
+from odometry.frame import Frame, NonFinitePolicy, Sequence, make_frame
+
+
+def read_locations(csv_path: Path, scan_dir: Path) -> tuple[list[Path], np.ndarray, np.ndarray]:
+    """(scan files, stamps in seconds, positions (M, 3)) of a ``timestamp,northing,easting`` CSV."""
+    header, rows = read_csv_table(csv_path)
+    if not rows:
+        raise FileFormatError("location CSV has no row", path=csv_path)
+    names = ("timestamp", "northing", "easting")
+    columns = [column_index(header, name, csv_path) for name in names] if header else [0, 1, 2]
+    values = numeric_columns([[row[c] for c in columns[1:]] for row in rows], csv_path)
+    by_value = {float(p.stem): p for p in scan_dir.glob("*.bin") if _is_float(p.stem)}
+    files, stamps = [], []
+    for row in rows:
+        text = row[columns[0]]
+        path = scan_dir / f"{text}.bin"
+        if not path.is_file():
+            path = by_value.get(float(text)) if _is_float(text) else None
+        if path is None:
+            raise DataError(f"the scan of CSV timestamp {text} is missing from {scan_dir}", path=csv_path)
+        files.append(path)
+        stamp = stamp_from_name(text)
+        stamps.append(float(text) if stamp is None else stamp)
+    positions = np.column_stack([values, np.zeros(len(values))])
+    return files, np.asarray(stamps, dtype=np.float64), positions
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+class LocatedScanSequence(Sequence):
+    """Flat binary float records (x, y, z[, intensity]) with a position per scan and no ground-truth pose."""
+
+    def __init__(
+        self,
+        files: list[Path],
+        stamps: np.ndarray,
+        positions: np.ndarray,
+        sensor: SensorProfile,
+        name: str,
+        dtype: type[np.floating],
+        columns: int,
+        nonfinite: NonFinitePolicy = "drop",
+    ):
+        if columns not in (3, 4):
+            raise DataError(f"{columns} columns per point: expected 3 (x,y,z) or 4 (x,y,z,intensity)")
+        self.files = files
+        self._stamps = stamps
+        self._positions = positions
+        self.sensor = sensor
+        self.name = name
+        self.dtype = dtype
+        self.columns = columns
+        self.nonfinite = nonfinite
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    @property
+    def stamps(self) -> np.ndarray:
+        return self._stamps
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self._positions
+
+    def _load(self, index: int) -> Frame:
+        path = self.files[index]
+        records = read_float_records(path, self.dtype, self.columns)
+        return make_frame(
+            records[:, :3],
+            records[:, 3] if self.columns == 4 else None,
+            stamp=self._stamps[index],
+            index=index,
+            source=path,
+            nonfinite=self.nonfinite,
+        )
