@@ -1,0 +1,235 @@
+"""Vehicle trajectories: a drive planned over the street grid, or a recorded trajectory replayed.
+
+Both give the sensor pose at any time (`pose_at`), so the simulator can place each column of a sweep at its
+own firing time. A planned drive keeps to the right lane, rounds the corners, slows down for turns, and
+carries the small pitch, roll and heave of a real car (terrain, braking, road roughness).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from loopclosure.errors import ConfigError
+from loopclosure.geometry import interpolate_poses
+from odometry.sim.layout import Terrain, TownLayout
+from odometry.sim.sensors import MOUNT_HEIGHT_M
+
+
+@dataclass(frozen=True)
+class DriveStyle:
+    """How the simulated driver drives. Defaults: an urban drive like KITTI's.
+
+    Attributes:
+        cruise_mps: range of cruise speeds, drawn per street.
+        accel_mps2 / brake_mps2: longitudinal limits.
+        lateral_accel_mps2: speed in a turn of radius R is at most sqrt(a * R).
+        corner_radius_m: radius of the rounded corners.
+        revisit_after: fraction of the route after which the driver prefers streets already driven.
+    """
+
+    cruise_mps: tuple[float, float] = (9.0, 12.5)
+    accel_mps2: float = 1.5
+    brake_mps2: float = 2.0
+    lateral_accel_mps2: float = 3.0
+    corner_radius_m: float = 10.0
+    revisit_after: float = 0.45
+
+
+Node = tuple[int, int]
+
+
+def plan_walk(layout: TownLayout, length_m: float, rng: np.random.Generator, style: DriveStyle) -> list[Node]:
+    """A walk over the inner junctions of the grid (never a U-turn) covering at least ``length_m``.
+
+    The walk first prefers new streets, then, past ``revisit_after``, streets already driven (in either
+    direction), so a long route comes back to known places, sometimes the other way round.
+    """
+    nx, ny = layout.shape
+    if nx < 4 or ny < 4:
+        raise ConfigError("the street grid needs at least 4 x 4 streets")
+    inner = [(i, j) for i in range(1, nx - 1) for j in range(1, ny - 1)]
+    start = inner[len(inner) // 2]
+    walk = [start]
+    visited: set[frozenset[Node]] = set()
+    travelled = 0.0
+    previous: Node | None = None
+    while travelled < length_m:
+        here = walk[-1]
+        options = [
+            (here[0] + di, here[1] + dj)
+            for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))
+            if 1 <= here[0] + di <= nx - 2 and 1 <= here[1] + dj <= ny - 2 and (here[0] + di, here[1] + dj) != previous
+        ]
+        revisiting = travelled > style.revisit_after * length_m
+        weights = []
+        for option in options:
+            seen = frozenset((here, option)) in visited
+            weight = (4.0 if seen else 1.0) if revisiting else (0.3 if seen else 3.0)
+            if previous is not None and np.all(np.subtract(option, here) == np.subtract(here, previous)):
+                weight *= 1.5  # going straight on is the most common choice
+            weights.append(weight)
+        weights = np.asarray(weights) / np.sum(weights)
+        nxt = options[int(rng.choice(len(options), p=weights))]
+        visited.add(frozenset((here, nxt)))
+        travelled += float(np.linalg.norm(layout.node(*nxt) - layout.node(*here)))
+        previous = here
+        walk.append(nxt)
+    return walk
+
+
+def _left(v: np.ndarray) -> np.ndarray:
+    return np.array([-v[1], v[0]])
+
+
+def lane_path(points: np.ndarray, lane_offset: float, radius: float, step: float = 0.25):
+    """Right-lane path through the junction ``points`` with rounded corners.
+
+    Returns (xy (M, 2), curvature (M,), edge (M,) index of the walk edge each sample belongs to).
+    """
+    dirs = np.diff(points, axis=0)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    # Offset corner of each junction (the meeting point of the two offset lane lines).
+    corners = [points[0] - lane_offset * _left(dirs[0])]
+    for k in range(1, len(points) - 1):
+        u, w = dirs[k - 1], dirs[k]
+        corners.append(points[k] - lane_offset * (_left(u) if np.dot(u, w) > 0.5 else _left(u) + _left(w)))
+    corners.append(points[-1] - lane_offset * _left(dirs[-1]))
+
+    xy, curvature, edge = [], [], []
+    cursor = corners[0]
+    for k in range(len(dirs)):
+        u = dirs[k]
+        end = corners[k + 1]
+        turn = k + 1 < len(dirs) and np.dot(u, dirs[k + 1]) < 0.5
+        stop = end - radius * u if turn else end
+        length = float(np.dot(stop - cursor, u))
+        n = max(int(np.ceil(length / step)), 1)
+        xy.append(cursor + np.linspace(0.0, length, n, endpoint=False)[:, None] * u)
+        curvature.append(np.zeros(n))
+        edge.append(np.full(n, k))
+        cursor = stop
+        if turn:
+            w = dirs[k + 1]
+            side = 1.0 if np.cross(u, w) > 0 else -1.0  # +1 left turn
+            center = stop + side * radius * _left(u)
+            a0 = np.arctan2(*(stop - center)[::-1])
+            n = max(int(np.ceil(radius * np.pi / 2 / step)), 2)
+            angles = a0 + side * np.linspace(0.0, np.pi / 2, n, endpoint=False)
+            xy.append(center + radius * np.column_stack([np.cos(angles), np.sin(angles)]))
+            curvature.append(np.full(n, side / radius))
+            edge.append(np.full(n, k))
+            cursor = end + radius * w
+    xy.append(cursor[None])
+    curvature.append(np.zeros(1))
+    edge.append(np.full(1, len(dirs) - 1))
+    return np.concatenate(xy), np.concatenate(curvature), np.concatenate(edge)
+
+
+def speed_profile(ds: np.ndarray, curvature: np.ndarray, cruise: np.ndarray, style: DriveStyle) -> np.ndarray:
+    """Speed at each sample: cruise on straights, sqrt(a_lat R) in turns, within the accel/brake limits,
+    starting from standstill."""
+    vmax = np.minimum(cruise, np.sqrt(style.lateral_accel_mps2 / np.maximum(np.abs(curvature), 1e-6)))
+    v = vmax.copy()
+    v[0] = 0.0
+    for k in range(1, len(v)):
+        v[k] = min(v[k], np.sqrt(v[k - 1] ** 2 + 2.0 * style.accel_mps2 * ds[k - 1]))
+    for k in range(len(v) - 2, -1, -1):
+        v[k] = min(v[k], np.sqrt(v[k + 1] ** 2 + 2.0 * style.brake_mps2 * ds[k]))
+    v[0] = 0.0
+    return v
+
+
+class Route:
+    """A trajectory: ``pose_at(times)`` gives (T, 4, 4) sensor poses for times in [0, duration]."""
+
+    duration: float
+
+    def pose_at(self, times: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def xy_samples(self, spacing_m: float = 5.0) -> np.ndarray:
+        """(N, 2) positions along the route (to decide which blocks to build)."""
+        times = np.linspace(0.0, self.duration, max(int(self.duration * 3), 2))
+        return self.pose_at(times)[:, :2, 3]
+
+
+class DrivenRoute(Route):
+    """A planned drive: lane path, speed profile, and the car body's motion on the terrain."""
+
+    def __init__(self, xy, curvature, cruise, terrain: Terrain, style: DriveStyle, rng: np.random.Generator):
+        ds = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        speed = speed_profile(ds, curvature, cruise, style)
+        dt = 2.0 * ds / np.maximum(speed[:-1] + speed[1:], 1e-6)
+        self.t = np.concatenate([[0.0], np.cumsum(dt)])
+        self.s = np.concatenate([[0.0], np.cumsum(ds)])
+        self.xy = xy
+        self.speed = speed
+        tangent = np.gradient(xy, axis=0)
+        self.yaw = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
+        self.terrain = terrain
+        self.duration = float(self.t[-1])
+        # Seeded body motion: lane wander, suspension pitch/roll/heave (frequencies in Hz, amplitudes in deg/m).
+        self._wander = rng.uniform(0.0, 2 * np.pi, 2)
+        self._vib_freq = np.array([1.3, 2.9, 7.1])
+        self._vib_phase = rng.uniform(0.0, 2 * np.pi, (3, 3))
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    def pose_at(self, times: np.ndarray) -> np.ndarray:
+        times = np.clip(np.asarray(times, dtype=np.float64), 0.0, self.duration)
+        s = np.interp(times, self.t, self.s)
+        x = np.interp(s, self.s, self.xy[:, 0])
+        y = np.interp(s, self.s, self.xy[:, 1])
+        yaw = np.interp(s, self.s, self.yaw)
+        speed = np.interp(times, self.t, self.speed)
+        forward = np.column_stack([np.cos(yaw), np.sin(yaw)])
+        left = np.column_stack([-forward[:, 1], forward[:, 0]])
+        wander = 0.2 * np.sin(2 * np.pi * s / 80.0 + self._wander[0]) + 0.08 * np.sin(
+            2 * np.pi * s / 23.0 + self._wander[1]
+        )
+        x, y = x + wander * left[:, 0], y + wander * left[:, 1]
+        grad = self.terrain.gradient(x, y)
+        pitch = -np.arctan(np.einsum("ij,ij->i", grad, forward))
+        roll = np.arctan(np.einsum("ij,ij->i", grad, left))
+        accel = np.gradient(speed, times) if len(times) > 1 and np.ptp(times) > 0 else np.zeros_like(times)
+        shake = np.sin(2 * np.pi * np.outer(times, self._vib_freq)[..., None] + self._vib_phase)  # (T, 3 freq, 3 axes)
+        shake = (shake * np.array([1.0, 0.5, 0.25])[None, :, None]).sum(axis=1) * np.clip(speed / 10.0, 0.0, 1.5)[
+            :, None
+        ]
+        pitch = pitch + np.deg2rad(0.25 * shake[:, 0] + 0.35 * np.clip(accel, -3, 3))  # nose dips when braking
+        roll = roll + np.deg2rad(0.2 * shake[:, 1])
+        z = self.terrain.height(x, y) + MOUNT_HEIGHT_M + 0.01 * shake[:, 2]
+        poses = np.repeat(np.eye(4)[None], len(times), axis=0)
+        poses[:, :3, :3] = Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll])).as_matrix()
+        poses[:, :3, 3] = np.column_stack([x, y, z])
+        return poses
+
+
+def drive_through(layout: TownLayout, length_m: float, rng: np.random.Generator, style: DriveStyle = DriveStyle()):
+    """A route of exactly ``length_m`` over the town's streets (see `plan_walk`)."""
+    if not length_m > 0:
+        raise ConfigError(f"route length must be positive, got {length_m}")
+    walk = plan_walk(layout, length_m + 30.0, rng, style)
+    points = np.array([layout.node(*n) for n in walk])
+    xy, curvature, edge = lane_path(points, layout.style.lane_offset_m, style.corner_radius_m)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    keep = s <= length_m
+    cruise = rng.uniform(*style.cruise_mps, len(walk))[edge]
+    return DrivenRoute(xy[keep], curvature[keep], cruise[keep], layout.terrain, style, rng)
+
+
+class RecordedRoute(Route):
+    """A given trajectory (stamps, poses), interpolated in SE(3) between its samples."""
+
+    def __init__(self, stamps: np.ndarray, poses: np.ndarray):
+        self.stamps = np.asarray(stamps, dtype=np.float64) - float(stamps[0])
+        self.poses = poses
+        self.duration = float(self.stamps[-1])
+
+    def pose_at(self, times: np.ndarray) -> np.ndarray:
+        return interpolate_poses(self.stamps, self.poses, np.asarray(times, dtype=np.float64))

@@ -1,0 +1,565 @@
+"""Procedural world meshes: triangles with a material id each, built only for the blocks near a route.
+
+Geometry stays deliberately low-poly (boxes, prisms, quads) so that a town of a few hundred thousand
+triangles ray-casts fast; the detail LiDAR cares about is there: curbs, paint, window glass, tree crowns
+made of scattered leaf clumps that rays can pass through, poles, signs, fences, hedges and parked cars.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from odometry.sim.layout import BlockKind, Terrain, TownLayout
+from odometry.sim.materials import Material
+
+CURB_HEIGHT_M = 0.15
+PAINT_LIFT_M = 0.01
+GROUND_STEP_M = 4.0
+
+
+@dataclass(frozen=True)
+class WorldVariant:
+    """What changes between sessions in the same place.
+
+    Attributes:
+        foliage: leaf density of the trees, 1 in summer, about 0.1 in winter (branches stay).
+        parking_seed: draws which parking slots hold a car.
+    """
+
+    foliage: float = 1.0
+    parking_seed: int = 0
+
+
+@dataclass
+class World:
+    """A triangle soup: ``triangles`` (F, 3, 3) float32 metres, ``materials`` (F,) uint8 `Material` ids."""
+
+    triangles: np.ndarray
+    materials: np.ndarray
+    terrain: Terrain
+    bounds: tuple[float, float, float, float]
+
+    def __len__(self) -> int:
+        return len(self.triangles)
+
+    def normals(self) -> np.ndarray:
+        tri = self.triangles.astype(np.float64)
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        return normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+
+
+class MeshBuilder:
+    """Collects triangles and materials from the primitive generators below."""
+
+    def __init__(self) -> None:
+        self._tris: list[np.ndarray] = []
+        self._mats: list[np.ndarray] = []
+
+    def add(self, triangles: np.ndarray, material: Material | np.ndarray) -> None:
+        triangles = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
+        if len(triangles) == 0:
+            return
+        mats = np.broadcast_to(np.asarray(material, dtype=np.uint8), (len(triangles),))
+        self._tris.append(triangles)
+        self._mats.append(np.array(mats))
+
+    def build(self, terrain: Terrain, bounds: tuple[float, float, float, float]) -> World:
+        tris = np.concatenate(self._tris).astype(np.float32)
+        return World(tris, np.concatenate(self._mats), terrain, bounds)
+
+
+# ---- primitives (vectorised: every function takes K objects at once) ----
+
+
+def quads(corners: np.ndarray) -> np.ndarray:
+    """(K, 4, 3) corners in order around the quad -> (2K, 3, 3) triangles."""
+    corners = np.asarray(corners).reshape(-1, 4, 3)
+    first = corners[:, [0, 1, 2]]
+    second = corners[:, [0, 2, 3]]
+    return np.stack([first, second], axis=1).reshape(-1, 3, 3)
+
+
+_BOX_FACES = np.array([[0, 1, 2, 3], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7]])
+
+
+def boxes(centers_xy: np.ndarray, z0: np.ndarray, sizes: np.ndarray, yaws: np.ndarray | float = 0.0) -> np.ndarray:
+    """Boxes standing on ``z0``: sizes (K, 3) = length along the yaw direction, width, height."""
+    centers_xy = np.asarray(centers_xy, dtype=np.float64).reshape(-1, 2)
+    count = len(centers_xy)
+    sizes = np.broadcast_to(np.asarray(sizes, dtype=np.float64), (count, 3))
+    z0 = np.broadcast_to(np.asarray(z0, dtype=np.float64), (count,))
+    yaws = np.broadcast_to(np.asarray(yaws, dtype=np.float64), (count,))
+    sx = np.array([-0.5, 0.5, 0.5, -0.5])
+    sy = np.array([-0.5, -0.5, 0.5, 0.5])
+    lx = sx[None] * sizes[:, :1]
+    ly = sy[None] * sizes[:, 1:2]
+    c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
+    x = centers_xy[:, :1] + c * lx - s * ly
+    y = centers_xy[:, 1:] + s * lx + c * ly
+    corners = np.empty((count, 8, 3))
+    corners[:, :4, 0] = corners[:, 4:, 0] = x
+    corners[:, :4, 1] = corners[:, 4:, 1] = y
+    corners[:, :4, 2] = z0[:, None]
+    corners[:, 4:, 2] = (z0 + sizes[:, 2])[:, None]
+    return quads(corners[:, _BOX_FACES])
+
+
+def prisms(centers_xy: np.ndarray, z0: np.ndarray, radius: np.ndarray, height: np.ndarray, sides: int = 6):
+    """Vertical prisms (poles, trunks) without caps."""
+    centers_xy = np.asarray(centers_xy, dtype=np.float64).reshape(-1, 2)
+    count = len(centers_xy)
+    radius = np.broadcast_to(np.asarray(radius, dtype=np.float64), (count,))
+    height = np.broadcast_to(np.asarray(height, dtype=np.float64), (count,))
+    z0 = np.broadcast_to(np.asarray(z0, dtype=np.float64), (count,))
+    angles = np.linspace(0.0, 2.0 * np.pi, sides + 1)
+    ring = np.column_stack([np.cos(angles), np.sin(angles)])
+    corners = np.empty((count, sides, 4, 3))
+    for k, (a, b) in enumerate([(0, 0), (1, 0), (1, 1), (0, 1)]):
+        xy = centers_xy[:, None] + radius[:, None, None] * ring[None, a : a + sides]
+        corners[:, :, k, :2] = xy
+        corners[:, :, k, 2] = (z0 + b * height)[:, None]
+    return quads(corners.reshape(-1, 4, 3))
+
+
+def heightfield(x0: float, y0: float, x1: float, y1: float, terrain: Terrain, lift: float = 0.0, step=GROUND_STEP_M):
+    """Triangulated terrain patch over a rectangle."""
+    nx = max(int(np.ceil((x1 - x0) / step)), 1) + 1
+    ny = max(int(np.ceil((y1 - y0) / step)), 1) + 1
+    gx, gy = np.meshgrid(np.linspace(x0, x1, nx), np.linspace(y0, y1, ny), indexing="ij")
+    gz = terrain.height(gx, gy) + lift
+    verts = np.stack([gx, gy, gz], axis=-1)
+    corners = np.stack([verts[:-1, :-1], verts[1:, :-1], verts[1:, 1:], verts[:-1, 1:]], axis=2)
+    return quads(corners.reshape(-1, 4, 3))
+
+
+def vertical_strip(p0: np.ndarray, p1: np.ndarray, terrain: Terrain, height: float, step=GROUND_STEP_M):
+    """A vertical band from the terrain up to ``height`` above it along the segment p0 -> p1 (curbs)."""
+    count = max(int(np.ceil(np.linalg.norm(p1 - p0) / step)), 1) + 1
+    xy = p0 + np.linspace(0.0, 1.0, count)[:, None] * (p1 - p0)
+    z = terrain.height(xy[:, 0], xy[:, 1])
+    bottom = np.column_stack([xy, z])
+    top = np.column_stack([xy, z + height])
+    return quads(np.stack([bottom[:-1], bottom[1:], top[1:], top[:-1]], axis=1))
+
+
+def flat_rects(rects: np.ndarray, terrain: Terrain, lift: float) -> np.ndarray:
+    """Axis-aligned rectangles (K, 4) = x0, y0, x1, y1 lying ``lift`` above the terrain (paint)."""
+    rects = np.asarray(rects, dtype=np.float64).reshape(-1, 4)
+    xs = rects[:, [0, 2, 2, 0]]
+    ys = rects[:, [1, 1, 3, 3]]
+    corners = np.stack([xs, ys, terrain.height(xs, ys) + lift], axis=-1)
+    return quads(corners)
+
+
+def leaf_clumps(centers: np.ndarray, count: int, radii: np.ndarray, size: float, rng: np.random.Generator):
+    """Scattered leaf triangles filling an ellipsoid: a crown rays partly pass through.
+
+    Points are biased towards the shell (radius fraction u**(1/5)) as real crowns are denser outside.
+    """
+    direction = rng.normal(size=(count, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    fraction = rng.uniform(0.0, 1.0, count) ** 0.2
+    middle = centers + direction * fraction[:, None] * radii
+    return middle[:, None, :] + rng.normal(0.0, size, (count, 3, 3))
+
+
+# ---- town objects ----
+
+
+def _footprints_overlap(rect: np.ndarray, others: list[np.ndarray], clearance: float) -> bool:
+    return any(
+        rect[0] < o[2] + clearance and o[0] < rect[2] + clearance and rect[1] < o[3] + clearance and o[1] < rect[3]
+        for o in others
+    )
+
+
+def building(mesh: MeshBuilder, rect: np.ndarray, terrain: Terrain, rng: np.random.Generator, floors: int, fh: float):
+    """A building on footprint ``rect`` (x0, y0, x1, y1): walls, windows, optional setback and cornice."""
+    x0, y0, x1, y1 = rect
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    corners_z = terrain.height(np.array([x0, x1, x1, x0]), np.array([y0, y0, y1, y1]))
+    base = float(corners_z.min()) - 0.3  # sink into the slope instead of floating over it
+    top = float(corners_z.max()) + CURB_HEIGHT_M + floors * fh
+    facade = Material.BRICK if rng.random() < 0.4 else Material.CONCRETE
+    mesh.add(boxes([[cx, cy]], base, [[x1 - x0, y1 - y0, top - base]]), facade)
+    ground = float(corners_z.mean()) + CURB_HEIGHT_M
+    if rng.random() < 0.6:  # cornice: a ledge around the roof
+        mesh.add(boxes([[cx, cy]], top - 0.6, [[x1 - x0 + 0.6, y1 - y0 + 0.6, 0.6]]), Material.CONCRETE)
+    if floors >= 3 and rng.random() < 0.35:  # setback storeys
+        inset = rng.uniform(1.5, 3.5)
+        extra = int(rng.integers(1, 4))
+        size = [x1 - x0 - 2 * inset, y1 - y0 - 2 * inset, extra * fh]
+        if min(size[:2]) > 4.0:
+            mesh.add(boxes([[cx, cy]], top, [size]), facade)
+    mesh.add(_windows(rect, ground, floors, fh, rng), Material.GLASS)
+
+
+def _windows(rect: np.ndarray, ground: float, floors: int, fh: float, rng: np.random.Generator) -> np.ndarray:
+    """Glass panes 3 cm in front of each facade: one per 3 m bay and floor, a shop front at street level."""
+    x0, y0, x1, y1 = rect
+    width = rng.uniform(1.1, 1.8)
+    height = rng.uniform(1.2, 1.8)
+    shop = rng.random() < 0.5
+    out = []
+    # Each facade: start corner, unit direction along it, outward normal, length.
+    for start, along, normal, length in (
+        ((x0, y0), (1.0, 0.0), (0.0, -1.0), x1 - x0),
+        ((x1, y1), (-1.0, 0.0), (0.0, 1.0), x1 - x0),
+        ((x1, y0), (0.0, 1.0), (1.0, 0.0), y1 - y0),
+        ((x0, y1), (0.0, -1.0), (-1.0, 0.0), y1 - y0),
+    ):
+        bays = int((length - 2.0) // 3.0)
+        if bays < 1:
+            continue
+        offsets = 1.0 + (length - 2.0) * (np.arange(bays) + 0.5) / bays
+        first = 1 if shop else 0
+        levels = np.arange(first, floors)
+        s, z = np.meshgrid(offsets, levels, indexing="ij")
+        s, z = s.ravel(), z.ravel()
+        half = np.full_like(s, width / 2)
+        bottom = ground + z * fh + 0.9
+        top = bottom + height
+        if shop:
+            s = np.concatenate([s, offsets])
+            half = np.concatenate([half, np.full(bays, min(1.4, (length - 2.0) / bays / 2 - 0.1))])
+            bottom = np.concatenate([bottom, np.full(bays, ground + 0.3)])
+            top = np.concatenate([top, np.full(bays, ground + 2.6)])
+        along_v, normal_v = np.array(along), np.array(normal)
+        base = np.array(start) + 0.03 * normal_v
+        left = base + (s - half)[:, None] * along_v
+        right = base + (s + half)[:, None] * along_v
+        corners = np.stack(
+            [
+                np.column_stack([left, bottom]),
+                np.column_stack([right, bottom]),
+                np.column_stack([right, top]),
+                np.column_stack([left, top]),
+            ],
+            axis=1,
+        )
+        out.append(quads(corners))
+    return np.concatenate(out) if out else np.zeros((0, 3, 3))
+
+
+def trees(
+    mesh: MeshBuilder, xy: np.ndarray, z0: np.ndarray, rng: np.random.Generator, foliage: float, leaves: int = 550
+):
+    """Trees: a trunk, a few branches and a crown of leaf clumps whose number scales with ``foliage``."""
+    count = len(xy)
+    if count == 0:
+        return
+    trunk_h = rng.uniform(2.0, 4.0, count)
+    crown_r = rng.uniform(1.8, 3.6, count)
+    mesh.add(prisms(xy, z0, rng.uniform(0.12, 0.3, count), trunk_h + crown_r), Material.BARK)
+    for k in range(count):
+        center = np.array([xy[k, 0], xy[k, 1], z0[k] + trunk_h[k] + crown_r[k] * 0.9])
+        yaw = rng.uniform(0.0, 2 * np.pi, 4)
+        reach = crown_r[k] * 0.8
+        branch_xy = xy[k] + 0.5 * reach * np.column_stack([np.cos(yaw), np.sin(yaw)])
+        sizes = np.column_stack([np.full(4, reach), np.full(4, 0.12), np.full(4, 0.12)])
+        mesh.add(boxes(branch_xy, center[2] - 0.5 + rng.uniform(-0.8, 0.8, 4), sizes, yaw), Material.BARK)
+        n_leaves = int(round(leaves * foliage * (crown_r[k] / 2.7) ** 2))
+        if n_leaves:
+            radii = crown_r[k] * np.array([1.0, 1.0, 0.85])
+            mesh.add(leaf_clumps(center, n_leaves, radii, 0.32, rng), Material.FOLIAGE)
+
+
+def street_lights(mesh: MeshBuilder, xy: np.ndarray, z0: np.ndarray, toward: np.ndarray):
+    """Lamp posts with an arm reaching over the road along ``toward`` (unit 2-D vectors)."""
+    if len(xy) == 0:
+        return
+    mesh.add(prisms(xy, z0, 0.1, 7.0), Material.METAL)
+    yaw = np.arctan2(toward[:, 1], toward[:, 0])
+    mesh.add(boxes(xy + 0.8 * toward, z0 + 6.8, [1.6, 0.12, 0.12], yaw), Material.METAL)
+    mesh.add(boxes(xy + 1.5 * toward, z0 + 6.55, [0.6, 0.3, 0.25], yaw), Material.METAL)
+
+
+def signs(mesh: MeshBuilder, xy: np.ndarray, z0: np.ndarray, facing: np.ndarray, rng: np.random.Generator):
+    """Traffic signs: a thin post and a retro-reflective plate facing the traffic (``facing`` unit 2-D)."""
+    if len(xy) == 0:
+        return
+    mesh.add(prisms(xy, z0, 0.04, 2.9, sides=4), Material.METAL)
+    plate = rng.uniform(0.6, 0.9, len(xy))
+    yaw = np.arctan2(facing[:, 1], facing[:, 0])
+    sizes = np.column_stack([np.full(len(xy), 0.03), plate, plate])
+    mesh.add(boxes(xy + 0.06 * facing, z0 + 2.9 - plate, sizes, yaw), Material.SIGN)
+
+
+def cars(mesh: MeshBuilder, xy: np.ndarray, z0: np.ndarray, yaw: np.ndarray, rng: np.random.Generator):
+    """Parked cars and vans: body, glass cabin and four tyres."""
+    count = len(xy)
+    if count == 0:
+        return
+    van = rng.random(count) < 0.15
+    length = np.where(van, 5.2, rng.uniform(3.9, 4.8, count))
+    width = np.where(van, 2.0, rng.uniform(1.7, 1.9, count))
+    body_h = np.where(van, 1.9, 0.75)
+    mesh.add(boxes(xy, z0 + 0.3, np.column_stack([length, width, body_h]), yaw), Material.CAR_PAINT)
+    cabin = ~van
+    if cabin.any():
+        forward = np.column_stack([np.cos(yaw), np.sin(yaw)])[cabin]
+        shift = (-0.2 * length[cabin])[:, None] * forward
+        sizes = np.column_stack([0.55 * length[cabin], width[cabin] - 0.15, np.full(cabin.sum(), 0.5)])
+        mesh.add(boxes(xy[cabin] + shift, z0[cabin] + 1.05, sizes, yaw[cabin]), Material.GLASS)
+    c, s = np.cos(yaw), np.sin(yaw)
+    for fx, fy in ((0.35, 0.5), (0.35, -0.5), (-0.35, 0.5), (-0.35, -0.5)):
+        dx, dy = fx * length * 0.9, fy * (width - 0.2)
+        wheel = xy + np.column_stack([c * dx - s * dy, s * dx + c * dy])
+        mesh.add(boxes(wheel, z0, [0.65, 0.22, 0.62], yaw), Material.TIRE)
+
+
+def fence(mesh: MeshBuilder, p0: np.ndarray, p1: np.ndarray, terrain: Terrain, lift: float):
+    """Posts every 2.5 m with two rails: a see-through barrier."""
+    length = float(np.linalg.norm(p1 - p0))
+    if length < 3.0:
+        return
+    direction = (p1 - p0) / length
+    yaw = float(np.arctan2(direction[1], direction[0]))
+    posts = p0 + np.linspace(0.0, length, int(length // 2.5) + 1)[:, None] * direction
+    z = terrain.height(posts[:, 0], posts[:, 1]) + lift
+    mesh.add(boxes(posts, z, [0.07, 0.07, 1.3], yaw), Material.METAL)
+    mids = (posts[:-1] + posts[1:]) / 2
+    zm = (z[:-1] + z[1:]) / 2
+    span = length / (len(posts) - 1)
+    for height in (0.45, 1.2):
+        mesh.add(boxes(mids, zm + height, [span, 0.04, 0.06], yaw), Material.METAL)
+
+
+# ---- blocks and streets ----
+
+
+def block(mesh: MeshBuilder, layout: TownLayout, i: int, j: int, variant: WorldVariant) -> None:
+    """Slab with curbs and sidewalk, then the contents of its kind, then the street furniture."""
+    style, terrain = layout.style, layout.terrain
+    x0, y0, x1, y1 = layout.block_rect(i, j)
+    sw = style.sidewalk_m
+    kind = layout.block_kind(i, j)
+    rng = layout.block_rng(i, j, 2)
+    for rect in (
+        (x0, y0, x1, y0 + sw),
+        (x0, y1 - sw, x1, y1),
+        (x0, y0 + sw, x0 + sw, y1 - sw),
+        (x1 - sw, y0 + sw, x1, y1 - sw),
+    ):
+        mesh.add(heightfield(*rect, terrain, CURB_HEIGHT_M), Material.CONCRETE)
+    inner = (x0 + sw, y0 + sw, x1 - sw, y1 - sw)
+    interior = Material.ASPHALT if kind == BlockKind.PARKING else Material.GRASS
+    mesh.add(heightfield(*inner, terrain, CURB_HEIGHT_M), interior)
+    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]])
+    for a, b in zip(corners[:-1], corners[1:], strict=True):
+        mesh.add(vertical_strip(a, b, terrain, CURB_HEIGHT_M), Material.CONCRETE)
+
+    if kind == BlockKind.BUILT:
+        _built_interior(mesh, layout, np.array(inner), rng)
+    elif kind == BlockKind.PARK:
+        _park_interior(mesh, layout, np.array(inner), rng, variant)
+    else:
+        _parking_interior(mesh, layout, np.array(inner), layout.block_rng(i, j, 5), i, j, variant)
+    _street_furniture(mesh, layout, i, j, variant)
+
+
+def _built_interior(mesh: MeshBuilder, layout: TownLayout, inner: np.ndarray, rng: np.random.Generator) -> None:
+    style, terrain = layout.style, layout.terrain
+    x0, y0, x1, y1 = inner
+    placed: list[np.ndarray] = []
+    max_depth = min(x1 - x0, y1 - y0) / 2 - 1.0
+    # (axis along the facade, which end is the street side)
+    for side in ("south", "north", "west", "east"):
+        along0, along1 = (x0, x1) if side in ("south", "north") else (y0, y1)
+        cursor = along0 + rng.uniform(0.0, 4.0)
+        while cursor < along1 - 8.0:
+            width = min(rng.uniform(10.0, 28.0), along1 - cursor)
+            if rng.random() < 0.2:  # an alley or a gap between houses
+                cursor += rng.uniform(3.0, 9.0)
+                continue
+            setback = rng.uniform(0.3, 1.0) if rng.random() < 0.7 else rng.uniform(2.0, 5.0)
+            depth = min(rng.uniform(10.0, 20.0), max_depth - setback)
+            if depth < 6.0:
+                break
+            rect = _side_rect(side, cursor, cursor + width, setback, depth, inner)
+            if not _footprints_overlap(rect, placed, 0.5):
+                placed.append(rect)
+                building(
+                    mesh,
+                    rect,
+                    terrain,
+                    rng,
+                    int(rng.integers(style.floors[0], style.floors[1] + 1)),
+                    style.floor_height_m,
+                )
+            cursor += width + (rng.uniform(0.0, 1.5) if rng.random() < 0.5 else 0.0)
+    # Trees and hedges in the courtyards behind.
+    count = int(rng.integers(2, 7))
+    xy = rng.uniform([x0 + 12, y0 + 12], [max(x1 - 12, x0 + 13), max(y1 - 12, y0 + 13)], (count, 2))
+    keep = [k for k in range(count) if not _footprints_overlap(np.r_[xy[k] - 2, xy[k] + 2], placed, 0.0)]
+    xy = xy[keep]
+    trees(mesh, xy, terrain.height(xy[:, 0], xy[:, 1]) + CURB_HEIGHT_M, rng, 1.0)
+
+
+def _side_rect(side: str, a0: float, a1: float, setback: float, depth: float, inner: np.ndarray) -> np.ndarray:
+    x0, y0, x1, y1 = inner
+    if side == "south":
+        return np.array([a0, y0 + setback, a1, y0 + setback + depth])
+    if side == "north":
+        return np.array([a0, y1 - setback - depth, a1, y1 - setback])
+    if side == "west":
+        return np.array([x0 + setback, a0, x0 + setback + depth, a1])
+    return np.array([x1 - setback - depth, a0, x1 - setback, a1])
+
+
+def _park_interior(mesh: MeshBuilder, layout: TownLayout, inner, rng: np.random.Generator, variant: WorldVariant):
+    terrain = layout.terrain
+    x0, y0, x1, y1 = inner
+    area = (x1 - x0) * (y1 - y0)
+    count = int(area / 180.0)
+    xy = rng.uniform([x0 + 3, y0 + 3], [x1 - 3, y1 - 3], (count, 2))
+    trees(mesh, xy, terrain.height(xy[:, 0], xy[:, 1]) + CURB_HEIGHT_M, rng, variant.foliage)
+    ring = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]) + np.array(
+        [[0.4, 0.4], [-0.4, 0.4], [-0.4, -0.4], [0.4, -0.4], [0.4, 0.4]]
+    )
+    for a, b in zip(ring[:-1], ring[1:], strict=True):
+        # Leave a gate in the middle of each side.
+        mid = (a + b) / 2
+        direction = (b - a) / np.linalg.norm(b - a)
+        fence(mesh, a, mid - 2.0 * direction, terrain, CURB_HEIGHT_M)
+        fence(mesh, mid + 2.0 * direction, b, terrain, CURB_HEIGHT_M)
+    benches = rng.uniform([x0 + 5, y0 + 5], [x1 - 5, y1 - 5], (int(rng.integers(3, 8)), 2))
+    mesh.add(
+        boxes(
+            benches,
+            terrain.height(benches[:, 0], benches[:, 1]) + CURB_HEIGHT_M,
+            [1.8, 0.6, 0.8],
+            rng.uniform(0, np.pi, len(benches)),
+        ),
+        Material.METAL,
+    )
+
+
+def _parking_interior(mesh, layout: TownLayout, inner, rng: np.random.Generator, i: int, j: int, variant: WorldVariant):
+    terrain = layout.terrain
+    x0, y0, x1, y1 = inner
+    rows = np.arange(y0 + 6.0, y1 - 5.0, 15.0)
+    slots = np.arange(x0 + 3.0, x1 - 3.0, 2.7)
+    sx, sy = np.meshgrid(slots, np.concatenate([rows, rows + 5.2]), indexing="ij")
+    sx, sy = sx.ravel(), sy.ravel()
+    lines = np.column_stack([sx - 1.35 - 0.06, sy - 2.5, sx - 1.35 + 0.06, sy + 2.5])
+    mesh.add(flat_rects(lines, terrain, CURB_HEIGHT_M + PAINT_LIFT_M), Material.PAINT)
+    occupied = np.random.default_rng([layout.seed, i, j, 6, variant.parking_seed]).random(len(sx)) < 0.6
+    xy = np.column_stack([sx, sy])[occupied]
+    cars(mesh, xy, terrain.height(xy[:, 0], xy[:, 1]) + CURB_HEIGHT_M, np.full(len(xy), np.pi / 2), rng)
+    lamps = np.column_stack([np.full(len(rows), (x0 + x1) / 2), rows + 10.0])
+    lamps = lamps[lamps[:, 1] < y1 - 2]
+    street_lights(
+        mesh, lamps, terrain.height(lamps[:, 0], lamps[:, 1]) + CURB_HEIGHT_M, np.tile([[1.0, 0.0]], (len(lamps), 1))
+    )
+
+
+def _street_furniture(mesh: MeshBuilder, layout: TownLayout, i: int, j: int, variant: WorldVariant) -> None:
+    """Along each of the block's four curbs: trees, lamp posts, signs at the corners, parked cars."""
+    style, terrain = layout.style, layout.terrain
+    x0, y0, x1, y1 = layout.block_rect(i, j)
+    rng = layout.block_rng(i, j, 3)
+    parking = np.random.default_rng([layout.seed, i, j, 4, variant.parking_seed])
+    center = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+    # Curbs as (start, end) going counter-clockwise, so the road lies to the right of travel.
+    curbs = [((x0, y0), (x1, y0)), ((x1, y0), (x1, y1)), ((x1, y1), (x0, y1)), ((x0, y1), (x0, y0))]
+    for a, b in curbs:
+        a, b = np.array(a), np.array(b)
+        length = float(np.linalg.norm(b - a))
+        along = (b - a) / length
+        outward = np.array([along[1], -along[0]])  # toward the road
+        if np.dot(outward, (a + b) / 2 - center) < 0:
+            outward = -outward
+        # Street trees 0.9 m behind the curb.
+        slots = np.arange(8.0, length - 8.0, style.tree_spacing_m) + rng.uniform(-1.5, 1.5)
+        slots = slots[(rng.random(len(slots)) < style.tree_probability) & (slots > 6) & (slots < length - 6)]
+        xy = a + slots[:, None] * along - 0.9 * outward
+        trees(mesh, xy, terrain.height(xy[:, 0], xy[:, 1]) + CURB_HEIGHT_M, rng, variant.foliage)
+        # Lamp posts 0.4 m behind the curb, every ~27 m, between the trees.
+        lamps = np.arange(rng.uniform(10.0, 20.0), length - 6.0, 27.0)
+        xy = a + lamps[:, None] * along - 0.4 * outward
+        street_lights(mesh, xy, terrain.height(xy[:, 0], xy[:, 1]) + CURB_HEIGHT_M, np.tile(outward, (len(xy), 1)))
+        # A sign near the start corner, facing the traffic that drives toward that corner (right-hand traffic).
+        if rng.random() < 0.8:
+            xy = (a + 3.5 * along - 0.5 * outward)[None]
+            signs(mesh, xy, terrain.height(xy[:, 0], xy[:, 1]) + CURB_HEIGHT_M, along[None], rng)
+        # Bollards and bins.
+        clutter = rng.uniform(6.0, length - 6.0, int(rng.integers(1, 5)))
+        xy = a + clutter[:, None] * along - rng.uniform(1.5, 2.5, len(clutter))[:, None] * outward
+        mesh.add(boxes(xy, terrain.height(xy[:, 0], xy[:, 1]) + CURB_HEIGHT_M, [0.5, 0.5, 0.95]), Material.METAL)
+        # Parked cars in the parking lane, 1.1 m out from the curb, away from the corners.
+        slots = np.arange(12.0, length - 12.0, 6.0)
+        slots = slots[parking.random(len(slots)) < style.car_probability] + parking.uniform(-0.6, 0.6)
+        xy = a + slots[:, None] * along + 1.1 * outward
+        yaw = np.full(len(xy), np.arctan2(along[1], along[0]) + (np.pi if parking.random() < 0.5 else 0.0))
+        cars(mesh, xy, terrain.height(xy[:, 0], xy[:, 1]), yaw, parking)
+
+
+def street_markings(mesh: MeshBuilder, layout: TownLayout, segments: list[tuple[tuple[int, int], tuple[int, int]]]):
+    """Paint on each street segment between two neighbouring junctions: dashed centre line, solid lines
+    between the driving and parking lanes, zebra crossings and stop lines at both ends."""
+    hw = layout.style.road_half_width_m
+    rects = []
+    for (i0, j0), (i1, j1) in segments:
+        p0, p1 = layout.node(i0, j0), layout.node(i1, j1)
+        horizontal = j0 == j1
+        a, b = (p0[0], p1[0]) if horizontal else (p0[1], p1[1])
+        a, b = min(a, b), max(a, b)
+        c = p0[1] if horizontal else p0[0]
+        start, end = a + hw + 4.5, b - hw - 4.5
+        if end - start < 6.0:
+            continue
+        along = []  # rectangles in (along0, across0, along1, across1)
+        dashes = np.arange(start, end - 3.0, 9.0)
+        along += [(d, c - 0.06, d + 3.0, c + 0.06) for d in dashes]
+        along += [(start, c + side * 3.5 - 0.06, end, c + side * 3.5 + 0.06) for side in (-1, 1)]
+        for edge, sign in ((a + hw, 1.0), (b - hw, -1.0)):
+            zebra_lo, zebra_hi = sorted((edge + sign * 0.5, edge + sign * 3.5))
+            across = np.arange(c - 3.25, c + 3.3, 1.0)
+            along += [(zebra_lo, q - 0.25, zebra_hi, q + 0.25) for q in across]
+            stop_lo, stop_hi = sorted((edge + sign * 4.0, edge + sign * 4.4))
+            lane = (c - 3.5, c) if sign > 0 else (c, c + 3.5)  # right-hand traffic arrives on this lane
+            along.append((stop_lo, lane[0], stop_hi, lane[1]))
+        for r in along:
+            rects.append(r if horizontal else (r[1], r[0], r[3], r[2]))
+    if rects:
+        rects = np.asarray(rects, dtype=np.float64)
+        # Long lines follow the terrain in 6 m pieces.
+        pieces = []
+        for x0, y0, x1, y1 in rects:
+            n = max(int(np.ceil(max(x1 - x0, y1 - y0) / 6.0)), 1)
+            if x1 - x0 >= y1 - y0:
+                cuts = np.linspace(x0, x1, n + 1)
+                pieces += [(u, y0, v, y1) for u, v in zip(cuts[:-1], cuts[1:], strict=True)]
+            else:
+                cuts = np.linspace(y0, y1, n + 1)
+                pieces += [(x0, u, x1, v) for u, v in zip(cuts[:-1], cuts[1:], strict=True)]
+        mesh.add(flat_rects(np.asarray(pieces), layout.terrain, PAINT_LIFT_M), Material.PAINT)
+
+
+def build_town(layout: TownLayout, blocks: list[tuple[int, int]], variant: WorldVariant = WorldVariant()) -> World:
+    """The mesh of ``blocks`` of ``layout``: ground, blocks, and the paint of the streets around them."""
+    mesh = MeshBuilder()
+    hw = layout.style.road_half_width_m
+    rects = np.array([layout.block_rect(i, j) for i, j in blocks])
+    margin = hw + 30.0
+    bounds = (
+        rects[:, 0].min() - margin,
+        rects[:, 1].min() - margin,
+        rects[:, 2].max() + margin,
+        rects[:, 3].max() + margin,
+    )
+    mesh.add(heightfield(*bounds, layout.terrain), Material.ASPHALT)
+    segments = set()
+    for i, j in blocks:
+        block(mesh, layout, i, j, variant)
+        segments |= {
+            ((i, j), (i + 1, j)),
+            ((i, j + 1), (i + 1, j + 1)),
+            ((i, j), (i, j + 1)),
+            ((i + 1, j), (i + 1, j + 1)),
+        }
+    street_markings(mesh, layout, sorted(segments))
+    return mesh.build(layout.terrain, bounds)
