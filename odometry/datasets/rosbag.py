@@ -1,0 +1,191 @@
+"""ROS 1 bags, ROS 2 bags (sqlite3 or MCAP storage) through `rosbags` (the optional ``[rosbag]`` extra).
+
+URI: ``rosbag:PATH?topic=/points`` where PATH is a ROS 1 ``.bag`` file or a ROS 2 bag folder (the one with
+``metadata.yaml``; a ``.db3``/``.mcap`` file inside such a folder is taken as the folder). Without
+``topic=`` the only ``sensor_msgs/PointCloud2`` topic is used; several is an error that lists them.
+A bare ``.mcap`` file with no ``metadata.yaml`` beside it is not supported (rosbags needs the metadata).
+
+Each PointCloud2 message is one frame: ``x``, ``y``, ``z`` and the optional intensity, per-point time and
+ring fields named as in `odometry.datasets.common` (``intensity``, ``t``, ``time``, ``ring``...), decoded
+with the message's own offsets, ``point_step``, ``row_step`` and endianness. The frame stamp is the header
+stamp. Options: ``sensor=generic``, ``nonfinite=drop|raise``, ``time_unit=auto|s|ms|us|ns``.
+
+Frames are read by streaming through the bag: in-order access is one pass; going back restarts the pass.
+`stamps` costs one pass the first time it is asked for.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from loopclosure.errors import ConfigError, DataError, FileFormatError
+from loopclosure.sensors import SensorProfile
+from odometry.datasets import SequenceURI
+from odometry.datasets.common import frame_from_fields, nonfinite_option, sensor_option, time_unit_option
+from odometry.frame import Frame, NonFinitePolicy, Sequence
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+#: sensor_msgs/PointField datatype constants -> numpy type codes.
+POINTFIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+
+def _anyreader():
+    try:
+        from rosbags.highlevel import AnyReader
+    except ImportError:
+        raise ConfigError(
+            "reading ROS bags needs the optional 'rosbags' package: pip install 'loopclosure[rosbag]'"
+        ) from None
+    return AnyReader
+
+
+def bag_path(path: Path) -> Path:
+    """The path rosbags opens: a ROS 1 ``.bag`` file or a ROS 2 bag folder."""
+    if not path.exists():
+        raise DataError("bag does not exist", path=path)
+    if path.is_file() and path.suffix in {".db3", ".mcap"}:
+        if not (path.parent / "metadata.yaml").is_file():
+            raise DataError("no metadata.yaml beside this ROS 2 storage file (a bare MCAP is unsupported)", path=path)
+        return path.parent
+    if path.is_dir() and not (path / "metadata.yaml").is_file():
+        raise DataError("folder is not a ROS 2 bag (no metadata.yaml)", path=path)
+    return path
+
+
+def pointcloud2_fields(msg: Any, source: Path, index: int) -> dict[str, np.ndarray]:
+    """Named per-point arrays of a ``sensor_msgs/PointCloud2`` message."""
+    order = ">" if msg.is_bigendian else "<"
+    names, formats, offsets = [], [], []
+    for field in msg.fields:
+        code = POINTFIELD_TYPES.get(field.datatype)
+        if code is None:
+            raise FileFormatError(f"PointField {field.name!r} has unknown datatype {field.datatype}", path=source)
+        names.append(field.name)
+        formats.append((order + code, (field.count,)) if field.count > 1 else order + code)
+        offsets.append(field.offset)
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": msg.point_step})
+    data = np.asarray(msg.data, dtype=np.uint8)
+    count = msg.height * msg.width
+    if len(data) < msg.height * msg.row_step or msg.row_step < msg.width * msg.point_step:
+        raise FileFormatError(
+            f"message {index}: {len(data)} data bytes for {msg.height} rows of {msg.row_step} "
+            f"({msg.width} points of {msg.point_step} bytes)",
+            path=source,
+        )
+    rows = data[: msg.height * msg.row_step].reshape(msg.height, msg.row_step)[:, : msg.width * msg.point_step]
+    points = np.frombuffer(np.ascontiguousarray(rows).tobytes(), dtype=dtype, count=count)
+    out = {}
+    for name in names:
+        column = points[name]
+        column = column[:, 0] if column.ndim > 1 else column
+        out[name] = column.astype(column.dtype.newbyteorder("="))
+    return out
+
+
+def _stamp(msg: Any) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+class RosbagSequence(Sequence):
+    def __init__(
+        self,
+        path: Path,
+        topic: str | None,
+        sensor: SensorProfile,
+        nonfinite: NonFinitePolicy = "drop",
+        time_unit: str = "auto",
+    ):
+        self.path = bag_path(path)
+        self.sensor = sensor
+        self.nonfinite = nonfinite
+        self.time_unit = time_unit
+        self._reader_class = _anyreader()
+        self._reader = None
+        self._cursor: Iterator | None = None
+        self._position = 0
+        self._stamps: np.ndarray | None = None
+        reader = self._open()
+        clouds = sorted({c.topic for c in reader.connections if c.msgtype == POINTCLOUD2})
+        if topic is None:
+            if len(clouds) != 1:
+                found = ", ".join(clouds) or "none"
+                raise ConfigError(f"pick the PointCloud2 topic with ?topic= (found: {found})", path=self.path)
+            topic = clouds[0]
+        elif topic not in clouds:
+            raise DataError(f"no PointCloud2 topic {topic!r} in the bag (found: {', '.join(clouds)})", path=self.path)
+        self.topic = topic
+        self.name = f"{self.path.stem}{topic.replace('/', '_')}"
+        self._connections = [c for c in reader.connections if c.topic == topic]
+        self._count = sum(c.msgcount for c in self._connections)
+
+    def _open(self):
+        if self._reader is None:
+            try:
+                self._reader = self._reader_class([self.path])
+                self._reader.open()
+            except Exception as err:  # rosbags raises its own error types for unreadable bags
+                self._reader = None
+                raise FileFormatError(f"cannot open bag: {err}", path=self.path) from None
+        return self._reader
+
+    def close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+            self._reader, self._cursor = None, None
+
+    def __len__(self) -> int:
+        return self._count
+
+    def _messages(self) -> Iterator[Any]:
+        reader = self._open()
+        for connection, _, raw in reader.messages(connections=self._connections):
+            try:
+                yield reader.deserialize(raw, connection.msgtype)
+            except Exception as err:
+                raise FileFormatError(f"cannot decode a {connection.msgtype} message: {err}", path=self.path) from None
+
+    def _message(self, index: int) -> Any:
+        if self._cursor is None or index < self._position:
+            self._cursor, self._position = self._messages(), 0
+        while self._position < index:
+            next(self._cursor)
+            self._position += 1
+        self._position += 1
+        return next(self._cursor)
+
+    @property
+    def stamps(self) -> np.ndarray:
+        if self._stamps is None:
+            self._stamps = np.asarray([_stamp(msg) for msg in self._messages()], dtype=np.float64)
+        return self._stamps
+
+    def _frame(self, msg: Any, index: int) -> Frame:
+        return frame_from_fields(
+            pointcloud2_fields(msg, self.path, index),
+            source=f"{self.path}{self.topic}",
+            index=index,
+            stamp=_stamp(msg),
+            nonfinite=self.nonfinite,
+            time_unit=self.time_unit,
+        )
+
+    def _load(self, index: int) -> Frame:
+        return self._frame(self._message(index), index)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for index, msg in enumerate(self._messages()):
+            yield self._frame(msg, index)
+
+
+def open_rosbag(uri: SequenceURI) -> RosbagSequence:
+    return RosbagSequence(
+        Path(uri.path).expanduser(),
+        uri.option("topic"),
+        sensor_option(uri, "generic"),
+        nonfinite_option(uri),
+        time_unit_option(uri),
+    )
