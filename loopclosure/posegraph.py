@@ -1,0 +1,371 @@
+"""The keyframe pose graph: GTSAM iSAM2 with odometry between-factors and robust loop factors.
+
+- A prior on the first keyframe fixes the gauge (``prior_sigmas``).
+- Odometry factors ``T_ij = inv(T_odo_i) @ T_odo_j`` get diagonal noise growing with the distance travelled
+  between the keyframes: ``sigma = max(min_sigma, sigma_per_m * distance)``, rotation first (GTSAM order).
+- Loop factors carry the verifier's information matrix under a robust kernel (Cauchy or Huber, width in
+  whitened units). A new loop first enters as a plain Gaussian and iSAM2 iterates ``loop_iterations`` times:
+  the rise of the total graph error (times two) is the loop's innovation chi2, i.e. how badly the loop and
+  the odometry disagree under their noise models. Above ``max_loop_chi2`` the factor is removed again
+  (``removeFactorIndices``) and the loop is reported inconsistent; otherwise it is swapped for its robust
+  version, which keeps later contradicting loops from dragging the graph. (Adding a loop straight under a
+  robust kernel fails the other way: odometry drift makes a true loop's whitened residual huge, and the kernel
+  then ignores it.)
+- ``optimizer="gnc"`` replaces iSAM2 by batch Levenberg-Marquardt under graduated non-convexity (truncated
+  least squares; the prior and odometry are known inliers): a loop whose GNC weight ends below 0.5 is removed.
+
+Poses of non-keyframes (``interpolate``): each keyframe k has a world correction
+``C_k = T_opt_k @ inv(T_odo_k)``; a frame at stamp t between keyframes a and b gets the correction interpolated
+between ``C_a`` and ``C_b`` (slerp rotation, linear translation) and ``T_world_frame = C(t) @ T_odo_frame``. At a
+keyframe this is exactly its optimised pose; before the first or after the last keyframe the nearest correction
+is used, which keeps the frame's odometry offset from that keyframe.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Literal
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial.transform import Rotation
+
+from loopclosure.errors import DataError, PoseMismatchError
+from loopclosure.geometry import atomic_write, interpolate_poses, invert, relative
+
+
+class PoseGraphConfig(BaseModel):
+    """Noise models and optimiser of the pose graph (sigmas rotation first: radians, then metres)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    prior_sigmas: list[float] = Field(
+        [1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3], min_length=6, max_length=6, description="prior on the first keyframe"
+    )
+    odometry_rot_sigma_per_m: float = Field(2e-3, gt=0, description="odometry rotation sigma (rad) per metre")
+    odometry_trans_sigma_per_m: float = Field(0.02, gt=0, description="odometry translation sigma (m) per metre")
+    odometry_min_rot_sigma: float = Field(2e-3, gt=0, description="odometry rotation sigma floor (rad)")
+    odometry_min_trans_sigma: float = Field(0.02, gt=0, description="odometry translation sigma floor (m)")
+    robust_kernel: Literal["cauchy", "huber", "none"] = Field("cauchy", description="M-estimator on loop factors")
+    robust_width: float = Field(
+        5.0, gt=0, description="kernel width in whitened (sigma) units; wide enough for accepted loops to keep weight"
+    )
+    max_loop_chi2: float = Field(
+        30.0, gt=0, description="a loop whose whitened residual stays above this after optimisation is removed"
+    )
+    loop_iterations: int = Field(5, ge=0, description="extra iSAM2 iterations after adding a loop")
+    optimizer: Literal["isam2", "gnc"] = Field("isam2", description="incremental iSAM2 or batch GNC-TLS")
+    gnc_inlier_cost: float = Field(10.0, gt=0, description="GNC inlier cost threshold of a loop factor")
+    relinearize_threshold: float = Field(0.01, gt=0, description="iSAM2 relinearisation threshold")
+    relinearize_skip: int = Field(1, ge=1, description="iSAM2 relinearises every this many updates")
+
+
+@dataclass
+class Factor:
+    """A factor as recorded beside GTSAM (GTSAM's graph is not easy to inspect or rebuild)."""
+
+    kind: str  # "prior", "odometry" or "loop"
+    i: int
+    j: int
+    T: np.ndarray
+    information: np.ndarray
+    slot: int = -1
+    active: bool = True
+    robust: bool = True
+    chi2: float = float("nan")  # a loop's innovation chi2 (rise of the total error when it was added)
+
+
+class PoseGraph:
+    """Keyframe poses ``T_world_sensor`` keyed by keyframe id (non-negative ints)."""
+
+    def __init__(self, config: PoseGraphConfig | None = None):
+        self.config = config or PoseGraphConfig()
+        self.factors: list[Factor] = []
+        self._odometry: dict[int, np.ndarray] = {}
+        self._stamps: dict[int, float] = {}
+        self._initial: dict[int, np.ndarray] = {}
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        self._pending_records: list[Factor] = []
+        self._pending_values = gtsam.Values()
+        self._estimate = gtsam.Values()
+        self._last_id: int | None = None
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        params.relinearizeSkip = self.config.relinearize_skip
+        self._isam = gtsam.ISAM2(params)
+
+    def __contains__(self, id: int) -> bool:
+        return id in self._initial
+
+    def __len__(self) -> int:
+        return len(self._initial)
+
+    # ----------------------------------------------------------------- building
+    def add_keyframe(self, id: int, odometry_pose: np.ndarray, stamp: float = float("nan")) -> None:
+        """Append a keyframe of the current session: a prior if it is the first, else an odometry factor."""
+        odometry_pose = _checked_pose(odometry_pose, id)
+        previous = self._last_id
+        if previous is None:
+            self.add_pose(id, odometry_pose, odometry_pose, stamp)
+            self.add_prior(id, odometry_pose)
+        else:
+            T = relative(self._odometry[previous], odometry_pose)
+            self.add_pose(id, self._current(previous) @ T, odometry_pose, stamp)
+            self.add_odometry(previous, id, T)
+        self.optimize()
+
+    def add_pose(
+        self,
+        id: int,
+        initial: np.ndarray,
+        odometry_pose: np.ndarray | None = None,
+        stamp: float = float("nan"),
+    ) -> None:
+        """A new variable with its initial estimate (and the odometry pose used by ``interpolate``)."""
+        if id < 0:
+            raise DataError(f"keyframe id {id} is negative; the pose graph needs non-negative ids", frame=id)
+        if id in self._initial:
+            raise DataError(f"keyframe {id} is already in the pose graph", frame=id)
+        initial = _checked_pose(initial, id)
+        self._initial[id] = initial
+        self._odometry[id] = initial if odometry_pose is None else _checked_pose(odometry_pose, id)
+        self._stamps[id] = float(stamp)
+        self._pending_values.insert(X(id), gtsam.Pose3(initial))
+        self._last_id = id
+
+    def add_prior(self, id: int, pose: np.ndarray, sigmas: np.ndarray | None = None) -> None:
+        sigmas = np.asarray(self.config.prior_sigmas if sigmas is None else sigmas, dtype=np.float64)
+        self._queue(Factor("prior", id, id, _checked_pose(pose, id), np.diag(1.0 / sigmas**2)))
+
+    def add_odometry(self, i: int, j: int, T_ij: np.ndarray, information: np.ndarray | None = None) -> None:
+        """Odometry between-factor; without ``information`` the distance-proportional default noise is used."""
+        T_ij = _checked_pose(T_ij, j)
+        if information is None:
+            information = self.odometry_information(float(np.linalg.norm(T_ij[:3, 3])))
+        self._queue(Factor("odometry", i, j, T_ij, np.asarray(information, dtype=np.float64)))
+
+    def odometry_information(self, distance: float) -> np.ndarray:
+        cfg = self.config
+        rot = max(cfg.odometry_min_rot_sigma, cfg.odometry_rot_sigma_per_m * distance)
+        trans = max(cfg.odometry_min_trans_sigma, cfg.odometry_trans_sigma_per_m * distance)
+        return np.diag(1.0 / np.array([rot] * 3 + [trans] * 3) ** 2)
+
+    def add_loop(self, i: int, j: int, T_ij: np.ndarray, information: np.ndarray, check: bool = True) -> bool:
+        """Loop factor ``T_ij = T_i^-1 T_j``; True when it is consistent with the graph (else it is removed).
+
+        ``check=False`` queues an already trusted loop (a reloaded map, the anchor of a merge) under the robust
+        kernel without the consistency test; it joins the solution at the next ``optimize``.
+        """
+        for id in (i, j):
+            if id not in self._initial:
+                raise DataError(f"loop refers to keyframe {id}, which is not in the pose graph", frame=id)
+        record = Factor("loop", i, j, _checked_pose(T_ij, i), np.asarray(information, dtype=np.float64))
+        if not check:
+            self._queue(record)
+            return True
+        if self.config.optimizer == "gnc":
+            self.factors.append(record)
+            self._optimize_gnc()
+            return record.active
+        # Trial: the loop enters as a plain Gaussian so that it pulls the graph fully (a robust kernel would see
+        # the drift as a huge residual and ignore a true loop); the rise in the total error it causes is its
+        # innovation chi2, which a wrong loop, fighting the odometry, makes large.
+        before = self._graph_error()
+        record.robust = False
+        self._queue(record)
+        self._flush()
+        self._iterate(self.config.loop_iterations)
+        record.chi2 = 2.0 * (self._graph_error() - before)
+        if record.chi2 > self.config.max_loop_chi2:
+            self._remove(record)
+            return False
+        # Consistent: keep it under the robust kernel, so that later contradicting loops cannot drag it far.
+        record.robust = True
+        result = self._isam.update(self._single(record), gtsam.Values(), [record.slot])
+        record.slot = int(result.getNewFactorsIndices()[0])
+        self._iterate(1)
+        return True
+
+    # ----------------------------------------------------------------- solving
+    def optimize(self, iterations: int = 1) -> None:
+        """Bring new factors into the solution and iterate ``iterations - 1`` more times."""
+        if self.config.optimizer == "gnc":
+            self._flush_records_only()
+            self._optimize_gnc()
+            return
+        self._flush()
+        self._iterate(max(0, iterations - 1))
+
+    def poses(self) -> dict[int, np.ndarray]:
+        """Current estimate of every keyframe pose (the initial guess for poses not optimised yet)."""
+        out = {id: pose.copy() for id, pose in self._initial.items()}
+        for id in out:
+            if self._estimate.exists(X(id)):
+                out[id] = self._estimate.atPose3(X(id)).matrix()
+        return out
+
+    def loop_chi2(self, factor: Factor) -> float:
+        """Whitened squared residual of a between-factor at the current estimate (no robust kernel)."""
+        Ti, Tj = (gtsam.Pose3(self._current(k)) for k in (factor.i, factor.j))
+        error = gtsam.Pose3.Logmap(gtsam.Pose3(factor.T).between(Ti.between(Tj)))
+        return float(error @ factor.information @ error)
+
+    def position_covariance(self, id: int) -> np.ndarray:
+        """(3, 3) marginal covariance of the keyframe's position in the world frame (iSAM2 only)."""
+        cov = self._isam.marginalCovariance(X(id))
+        R = self._current(id)[:3, :3]
+        return R @ cov[3:, 3:] @ R.T
+
+    @property
+    def loops(self) -> list[Factor]:
+        return [f for f in self.factors if f.kind == "loop"]
+
+    # ----------------------------------------------------------------- frames and files
+    def interpolate(self, stamps: np.ndarray, odometry_poses: np.ndarray) -> np.ndarray:
+        """Optimised poses of frames given their stamps and odometry poses (see module docstring)."""
+        stamps = np.asarray(stamps, dtype=np.float64)
+        odometry_poses = np.asarray(odometry_poses, dtype=np.float64)
+        if len(stamps) != len(odometry_poses):
+            raise PoseMismatchError(f"{len(stamps)} frame stamps for {len(odometry_poses)} odometry poses")
+        ids = sorted(self._initial, key=lambda k: self._stamps[k])
+        kf_stamps = np.array([self._stamps[k] for k in ids])
+        if not np.all(np.isfinite(kf_stamps)):
+            raise PoseMismatchError("interpolation needs a stamp on every keyframe")
+        optimised = self.poses()
+        corrections = np.stack([optimised[k] @ invert(self._odometry[k]) for k in ids])
+        return interpolate_poses(kf_stamps, corrections, stamps) @ odometry_poses
+
+    def write_g2o(self, path: str | os.PathLike[str]) -> None:
+        """g2o file of the current estimate and the active factors, the priors included.
+
+        ``VERTEX_SE3:QUAT`` per keyframe, ``EDGE_SE3:QUAT`` per odometry or loop factor (information in g2o's
+        translation-first order) and ``EDGE_SE3_PRIOR`` per prior (a line gtsam.readG2o skips). Written atomically.
+        """
+        poses = self.poses()
+        with atomic_write(path) as handle:
+            for id in sorted(poses):
+                handle.write(f"VERTEX_SE3:QUAT {id} {_g2o_pose(poses[id])}\n")
+            for f in self.factors:
+                if not f.active:
+                    continue
+                info = _g2o_information(f.information)
+                if f.kind == "prior":
+                    handle.write(f"EDGE_SE3_PRIOR {f.i} 0 {_g2o_pose(f.T)} {info}\n")
+                else:
+                    handle.write(f"EDGE_SE3:QUAT {f.i} {f.j} {_g2o_pose(f.T)} {info}\n")
+
+    # ----------------------------------------------------------------- internals
+    def _current(self, id: int) -> np.ndarray:
+        if self._estimate.exists(X(id)):
+            return self._estimate.atPose3(X(id)).matrix()
+        return self._initial[id]
+
+    def _noise(self, factor: Factor):
+        base = gtsam.noiseModel.Gaussian.Information(factor.information)
+        if (
+            factor.kind != "loop"
+            or not factor.robust
+            or self.config.robust_kernel == "none"
+            or self.config.optimizer == "gnc"
+        ):
+            return base
+        estimator = {"cauchy": gtsam.noiseModel.mEstimator.Cauchy, "huber": gtsam.noiseModel.mEstimator.Huber}
+        return gtsam.noiseModel.Robust.Create(
+            estimator[self.config.robust_kernel].Create(self.config.robust_width), base
+        )
+
+    def _gtsam_factor(self, factor: Factor):
+        if factor.kind == "prior":
+            return gtsam.PriorFactorPose3(X(factor.i), gtsam.Pose3(factor.T), self._noise(factor))
+        return gtsam.BetweenFactorPose3(X(factor.i), X(factor.j), gtsam.Pose3(factor.T), self._noise(factor))
+
+    def _queue(self, factor: Factor) -> None:
+        for id in (factor.i, factor.j):
+            if id not in self._initial:
+                raise DataError(f"factor refers to keyframe {id}, which is not in the pose graph", frame=id)
+        self._pending_factors.add(self._gtsam_factor(factor))
+        self._pending_records.append(factor)
+
+    def _flush(self) -> None:
+        if self._pending_factors.size() == 0 and self._pending_values.size() == 0:
+            return
+        result = self._isam.update(self._pending_factors, self._pending_values)
+        for record, slot in zip(self._pending_records, result.getNewFactorsIndices(), strict=True):
+            record.slot = int(slot)
+        self.factors.extend(self._pending_records)
+        self._pending_factors, self._pending_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        self._pending_records = []
+
+    def _flush_records_only(self) -> None:
+        self.factors.extend(self._pending_records)
+        self._pending_factors, self._pending_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        self._pending_records = []
+
+    def _remove(self, record: Factor) -> None:
+        record.active = False
+        self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [record.slot])
+        self._iterate(max(1, self.config.loop_iterations))
+
+    def _iterate(self, iterations: int) -> None:
+        for _ in range(iterations):
+            self._isam.update()
+        self._estimate = self._isam.calculateEstimate()
+
+    def _graph_error(self) -> float:
+        """Total error (half the chi2, robust losses for robust factors) of the active factors at the estimate."""
+        graph = gtsam.NonlinearFactorGraph()
+        for f in self.factors:
+            if f.active:
+                graph.add(self._gtsam_factor(f))
+        values = gtsam.Values()
+        for id in self._initial:
+            values.insert(X(id), gtsam.Pose3(self._current(id)))
+        return float(graph.error(values))
+
+    def _single(self, factor: Factor) -> gtsam.NonlinearFactorGraph:
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(self._gtsam_factor(factor))
+        return graph
+
+    def _optimize_gnc(self) -> None:
+        active = [f for f in self.factors if f.active]
+        if not any(f.kind == "loop" for f in active):
+            return  # a chain of odometry factors is solved by its initial estimate
+        graph = gtsam.NonlinearFactorGraph()
+        for f in active:
+            graph.add(self._gtsam_factor(f))
+        initial = gtsam.Values()
+        for id in self._initial:
+            initial.insert(X(id), gtsam.Pose3(self._current(id)))
+        params = gtsam.GncLMParams()
+        params.setLossType(gtsam.GncLossType.TLS)
+        params.setKnownInliers([k for k, f in enumerate(active) if f.kind != "loop"])
+        optimizer = gtsam.GncLMOptimizer(graph, initial, params)
+        optimizer.setInlierCostThresholds(self.config.gnc_inlier_cost)
+        self._estimate = optimizer.optimize()
+        weights = np.asarray(optimizer.getWeights())
+        for f, weight in zip(active, weights, strict=True):
+            if f.kind == "loop" and weight < 0.5:
+                f.active = False
+
+
+def _checked_pose(pose: np.ndarray, id: int) -> np.ndarray:
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        raise DataError(f"pose must be a finite 4x4 matrix, got shape {pose.shape}", frame=id)
+    return pose
+
+
+def _g2o_pose(T: np.ndarray) -> str:
+    qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
+    values = [*T[:3, 3], qx, qy, qz, qw]
+    return " ".join(f"{v:.17g}" for v in values)
+
+
+def _g2o_information(information: np.ndarray) -> str:
+    order = [3, 4, 5, 0, 1, 2]  # GTSAM's rotation-first -> g2o's translation-first
+    info = information[np.ix_(order, order)]
+    return " ".join(f"{info[r, c]:.17g}" for r in range(6) for c in range(r, 6))

@@ -1,0 +1,292 @@
+"""Geometric verification of loop candidates: small_gicp GICP between the query and the candidate scan.
+
+Revisits often happen in the opposite direction and with drift, so registration starts from several
+initial guesses: the descriptor's yaw estimate (Scan Context gives the yaw of ``T_match_query``), the
+odometry's guess when the caller has one, and a fixed set of yaws (0, 90, 180, 270 degrees by default). A
+coarse GICP pass (sparser cloud, wide correspondence distance) runs from each in that order, stopping early
+once one fits clearly; the guess whose result puts the most query points close to the match cloud wins and
+gets a fine pass on the full downsampled cloud with a tight correspondence distance. The
+candidate is accepted when that fine pass converged, enough query points lie within ``inlier_distance_m`` of
+the match cloud (``inlier_ratio``), and the RMSE of those inliers' point-to-plane distances is small.
+
+The information matrix is small_gicp's Gauss-Newton Hessian ``H`` of the fine pass. small_gicp linearises
+``T_target_source * Exp(xi)`` with ``xi = [rotation, translation]`` (checked against finite differences of
+the GICP residuals on the real registration pair), which is GTSAM's Pose3 tangent order and perturbation side,
+so ``H`` needs no reordering. It is scaled by ``information_scale``: GICP treats every point residual as
+independent with plane-normalised covariances, which on a few thousand points claims millimetre accuracy; the
+default scale brings a typical keyframe to a few centimetres and about half a degree.
+
+Each keyframe cloud is preprocessed once (voxel downsampling, covariances, normals, KdTree, and the same for
+the coarse copy) and cached by id.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import small_gicp
+from pydantic import BaseModel, ConfigDict, Field
+
+from loopclosure.geometry import transform_points, yaw_pose
+from loopclosure.types import LoopConstraint
+
+
+class VerifierConfig(BaseModel):
+    """ICP verification of loop candidates."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    voxel_size: float = Field(0.5, gt=0, description="voxel size (m) of the downsampled cloud used for ICP")
+    num_neighbors: int = Field(10, ge=5, description="neighbours for the per-point GICP covariances")
+    min_points: int = Field(100, ge=10, description="downsampled points a cloud needs to be registered at all")
+    coarse_voxel_size: float = Field(1.0, gt=0, description="voxel size (m) of the sparser cloud of the coarse passes")
+    coarse_max_correspondence_m: float = Field(2.0, gt=0, description="correspondence distance of coarse passes")
+    coarse_inlier_distance_m: float = Field(1.0, gt=0, description="inlier distance ranking the coarse results")
+    early_stop_inlier_ratio: float = Field(
+        0.7, ge=0, le=1, description="a coarse result with this coarse inlier ratio ends the search over guesses"
+    )
+    fine_max_correspondence_m: float = Field(0.5, gt=0, description="correspondence distance of the fine pass")
+    max_iterations: int = Field(20, ge=1, description="GICP iterations per pass")
+    yaw_hypotheses_deg: list[float] = Field(
+        [0.0, 90.0, 180.0, 270.0], description="fixed initial yaws (degrees) tried besides the descriptor's"
+    )
+    use_descriptor_yaw: bool = Field(True, description="try the descriptor's yaw estimate first when it has one")
+    duplicate_yaw_deg: float = Field(
+        20.0, ge=0, description="a fixed yaw this close to an already tried guess is skipped"
+    )
+    inlier_distance_m: float = Field(0.5, gt=0, description="query points this close to the match are inliers")
+    min_inlier_ratio: float = Field(0.5, ge=0, le=1, description="accepted only with this share of inliers")
+    min_inliers: int = Field(100, ge=1, description="accepted only with at least this many inliers")
+    max_rmse_m: float = Field(
+        0.15, gt=0, description="accepted only when the RMSE of the inliers' point-to-plane distances is below this"
+    )
+    information_scale: float = Field(
+        3e-3, gt=0, description="information = scale * GICP Hessian (see module docstring)"
+    )
+    min_information: float = Field(
+        1e-6, gt=0, description="eigenvalue floor keeping the information positive definite in degenerate scenes"
+    )
+    num_threads: int = Field(1, ge=1, description="threads small_gicp may use")
+
+
+@dataclass
+class PreparedCloud:
+    """A downsampled cloud ready for GICP (None members when it has too few points)."""
+
+    points: np.ndarray
+    cloud: small_gicp.PointCloud | None
+    tree: small_gicp.KdTree | None
+    normals: np.ndarray | None = None
+    coarse: PreparedCloud | None = None  # a sparser copy for the coarse passes over many initial guesses
+
+    @property
+    def usable(self) -> bool:
+        return self.cloud is not None
+
+    def coarse_or_self(self) -> PreparedCloud:
+        return self.coarse if self.coarse is not None and self.coarse.usable else self
+
+
+@dataclass
+class Registration:
+    """Outcome of registering a query cloud to a match cloud."""
+
+    T_match_query: np.ndarray
+    information: np.ndarray
+    converged: bool
+    num_inliers: int
+    inlier_ratio: float
+    rmse: float
+    yaw_init: float
+
+
+class Verifier:
+    """Registers candidate pairs and decides whether they are loops; caches prepared clouds by keyframe id."""
+
+    def __init__(self, config: VerifierConfig | None = None):
+        self.config = config or VerifierConfig()
+        self._cache: dict[int, PreparedCloud] = {}
+
+    def downsample(self, points: np.ndarray) -> PreparedCloud:
+        """Voxel-downsample a raw scan and prepare it (covariances, normals, KdTree, coarse copy)."""
+        points = _finite_xyz(points)
+        if len(points) < self.config.min_points:
+            return PreparedCloud(points, None, None)
+        cloud = small_gicp.voxelgrid_sampling(points, self.config.voxel_size, self.config.num_threads)
+        return self.prepare(np.asarray(cloud.points())[:, :3])
+
+    def prepare(self, cloud_ds: np.ndarray) -> PreparedCloud:
+        """Prepare an already downsampled cloud (a keyframe's ``cloud_ds``, e.g. from a saved map)."""
+        fine = self._prepared(_finite_xyz(cloud_ds))
+        if fine.usable:
+            coarse = small_gicp.voxelgrid_sampling(fine.points, self.config.coarse_voxel_size, self.config.num_threads)
+            fine.coarse = self._prepared(np.asarray(coarse.points())[:, :3])
+        return fine
+
+    def _prepared(self, points: np.ndarray) -> PreparedCloud:
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        if len(points) < self.config.min_points:
+            return PreparedCloud(points, None, None)
+        cloud = small_gicp.PointCloud(points)
+        tree = small_gicp.KdTree(cloud, self.config.num_threads)
+        small_gicp.estimate_normals_covariances(cloud, tree, self.config.num_neighbors, self.config.num_threads)
+        return PreparedCloud(points, cloud, tree, np.asarray(cloud.normals())[:, :3].copy())
+
+    def add(self, id: int, prepared: PreparedCloud) -> None:
+        self._cache[id] = prepared
+
+    def remove(self, id: int) -> None:
+        self._cache.pop(id, None)
+
+    def __contains__(self, id: int) -> bool:
+        return id in self._cache
+
+    def get(self, id: int) -> PreparedCloud:
+        return self._cache[id]
+
+    def initial_guesses(
+        self, yaw: float | None = None, guess: np.ndarray | None = None
+    ) -> list[tuple[float, np.ndarray]]:
+        """(yaw, T_match_query) starting points: descriptor yaw, the caller's guess, then the fixed yaws."""
+        guesses: list[tuple[float, np.ndarray]] = []
+        if yaw is not None and self.config.use_descriptor_yaw:
+            guesses.append((float(yaw), yaw_pose(yaw)))
+        if guess is not None:
+            guesses.append((float(np.arctan2(guess[1, 0], guess[0, 0])), np.asarray(guess, dtype=np.float64)))
+        tried = [g[0] for g in guesses]
+        for deg in self.config.yaw_hypotheses_deg:
+            fixed = float(np.radians(deg))
+            if all(_angle_gap(fixed, t) >= np.radians(self.config.duplicate_yaw_deg) for t in tried):
+                guesses.append((fixed, yaw_pose(fixed)))
+                tried.append(fixed)
+        return guesses
+
+    def register(
+        self, query: PreparedCloud, match: PreparedCloud, guesses: list[tuple[float, np.ndarray]]
+    ) -> Registration | None:
+        """Coarse GICP from every guess, a fine pass from the best; None when a cloud is unusable."""
+        if not (query.usable and match.usable) or not guesses:
+            return None
+        cfg = self.config
+        q_coarse, m_coarse = query.coarse_or_self(), match.coarse_or_self()
+        best_T, best_yaw, best_ratio = None, 0.0, -1.0
+        for yaw, T_init in guesses:
+            coarse = self._align(q_coarse, m_coarse, T_init, cfg.coarse_max_correspondence_m)
+            count, _ = self._inliers(q_coarse, m_coarse, coarse.T_target_source, cfg.coarse_inlier_distance_m)
+            ratio = count / len(q_coarse.points)
+            if ratio > best_ratio:
+                best_T, best_yaw, best_ratio = coarse.T_target_source, yaw, ratio
+            if ratio >= cfg.early_stop_inlier_ratio:
+                break  # guesses are ordered best-informed first; a clear fit needs no further starts
+        fine = self._align(query, match, best_T, cfg.fine_max_correspondence_m)
+        T = np.asarray(fine.T_target_source)
+        count, plane_dist = self._inliers(query, match, T, cfg.inlier_distance_m)
+        rmse = float(np.sqrt(np.mean(plane_dist**2))) if count else float("nan")
+        return Registration(
+            T_match_query=T,
+            information=self._information(np.asarray(fine.H)),
+            converged=bool(fine.converged),
+            num_inliers=count,
+            inlier_ratio=count / len(query.points),
+            rmse=rmse,
+            yaw_init=best_yaw,
+        )
+
+    def verify(
+        self,
+        query_id: int,
+        match_id: int,
+        descriptor_distance: float = float("nan"),
+        yaw: float | None = None,
+        guess: np.ndarray | None = None,
+    ) -> LoopConstraint:
+        """Register cached keyframe ``query_id`` to ``match_id`` and judge the result."""
+        reg = self.register(self._cache[query_id], self._cache[match_id], self.initial_guesses(yaw, guess))
+        if reg is None:
+            return _rejected(query_id, match_id, descriptor_distance, "too few points")
+        reason = self.judge(reg)
+        return LoopConstraint(
+            query_id=query_id,
+            match_id=match_id,
+            relative_pose=reg.T_match_query,
+            information=reg.information,
+            descriptor_distance=float(descriptor_distance),
+            fitness=reg.rmse,
+            inlier_ratio=reg.inlier_ratio,
+            yaw_init=reg.yaw_init,
+            accepted=reason == "accepted",
+            reason=reason,
+            num_inliers=reg.num_inliers,
+        )
+
+    def judge(self, reg: Registration) -> str:
+        """``"accepted"`` or why the registration does not prove a loop."""
+        cfg = self.config
+        if not reg.converged:
+            return "not converged"
+        if reg.inlier_ratio < cfg.min_inlier_ratio or reg.num_inliers < cfg.min_inliers:
+            return f"low overlap (inlier ratio {reg.inlier_ratio:.2f}, {reg.num_inliers} inliers)"
+        if not reg.rmse <= cfg.max_rmse_m:
+            return f"high rmse ({reg.rmse:.3f} m > {cfg.max_rmse_m:g} m)"
+        return "accepted"
+
+    def _align(self, query: PreparedCloud, match: PreparedCloud, T_init: np.ndarray, max_corr: float):
+        return small_gicp.align(
+            match.cloud,
+            query.cloud,
+            match.tree,
+            T_init,
+            registration_type="GICP",
+            max_correspondence_distance=max_corr,
+            num_threads=self.config.num_threads,
+            max_iterations=self.config.max_iterations,
+        )
+
+    def _inliers(
+        self, query: PreparedCloud, match: PreparedCloud, T: np.ndarray, distance: float
+    ) -> tuple[int, np.ndarray]:
+        """Query points within the inlier distance of their nearest match point: count, point-to-plane distances.
+
+        Point-to-plane, not point-to-point: two voxel grids of the same surface sample it at different places, so
+        nearest-point distances stay around half a voxel even for a perfect fit, while the distance along the
+        match surface's normal goes to the sensor noise.
+        """
+        moved = transform_points(np.asarray(T), query.points)
+        nearest, sq = match.tree.batch_nearest_neighbor_search(moved, self.config.num_threads)
+        nearest = np.asarray(nearest, dtype=np.int64).reshape(-1)
+        inside = (np.asarray(sq, dtype=np.float64).reshape(-1) <= distance**2) & (nearest >= 0)
+        offsets = moved[inside] - match.points[nearest[inside]]
+        return int(inside.sum()), np.abs(np.einsum("ij,ij->i", offsets, match.normals[nearest[inside]]))
+
+    def _information(self, H: np.ndarray) -> np.ndarray:
+        sym = 0.5 * (H + H.T) * self.config.information_scale
+        values, vectors = np.linalg.eigh(sym)
+        return (vectors * np.maximum(values, self.config.min_information)) @ vectors.T
+
+
+def _rejected(query_id: int, match_id: int, descriptor_distance: float, reason: str) -> LoopConstraint:
+    return LoopConstraint(
+        query_id=query_id,
+        match_id=match_id,
+        relative_pose=np.eye(4),
+        information=np.zeros((6, 6)),
+        descriptor_distance=float(descriptor_distance),
+        fitness=float("nan"),
+        inlier_ratio=0.0,
+        yaw_init=0.0,
+        accepted=False,
+        reason=reason,
+    )
+
+
+def _finite_xyz(points: np.ndarray) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if points.size == 0:
+        return np.zeros((0, 3))
+    points = points.reshape(len(points), -1)[:, :3]
+    return np.ascontiguousarray(points[np.all(np.isfinite(points), axis=1)])
+
+
+def _angle_gap(a: float, b: float) -> float:
+    return abs((a - b + np.pi) % (2 * np.pi) - np.pi)

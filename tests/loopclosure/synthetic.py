@@ -1,0 +1,86 @@
+"""A tiny synthetic world for loop-closure tests: a ground plane and box buildings beside a square route.
+
+Scans are the world points within ``radius`` of the sensor (no occlusion), in the sensor frame, with range
+noise. Small and deterministic (seeded) so that tests stay fast and need no simulator.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from loopclosure.geometry import invert, transform_points, yaw_pose
+
+
+def box_surface(rng: np.random.Generator, centre, size, spacing: float = 0.35) -> np.ndarray:
+    """Points on the four walls and the roof of an axis-aligned box standing on z = 0."""
+    (cx, cy), (sx, sy, sz) = centre, size
+    faces = []
+    for x in (cx - sx / 2, cx + sx / 2):
+        y, z = np.meshgrid(np.arange(cy - sy / 2, cy + sy / 2, spacing), np.arange(0, sz, spacing))
+        faces.append(np.column_stack([np.full(y.size, x), y.ravel(), z.ravel()]))
+    for y in (cy - sy / 2, cy + sy / 2):
+        x, z = np.meshgrid(np.arange(cx - sx / 2, cx + sx / 2, spacing), np.arange(0, sz, spacing))
+        faces.append(np.column_stack([x.ravel(), np.full(x.size, y), z.ravel()]))
+    x, y = np.meshgrid(np.arange(cx - sx / 2, cx + sx / 2, spacing), np.arange(cy - sy / 2, cy + sy / 2, spacing))
+    faces.append(np.column_stack([x.ravel(), y.ravel(), np.full(x.size, sz)]))
+    return np.concatenate(faces)
+
+
+def world(seed: int = 0, side: float = 40.0, boxes: int = 40) -> np.ndarray:
+    """(N, 3) world points around a square route with corners (0, 0) and (side, side)."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    placed = 0
+    while placed < boxes:
+        centre = rng.uniform(-25, side + 25, size=2)
+        size = (rng.uniform(2, 8), rng.uniform(2, 8), rng.uniform(2, 12))
+        # keep a 6 m corridor free along the route (the square's edges)
+        near_x = min(abs(centre[0]), abs(centre[0] - side)) < 6 + size[0] / 2
+        near_y = min(abs(centre[1]), abs(centre[1] - side)) < 6 + size[1] / 2
+        inside_x = -6 < centre[0] < side + 6
+        inside_y = -6 < centre[1] < side + 6
+        if (near_x and inside_y) or (near_y and inside_x):
+            continue
+        parts.append(box_surface(rng, centre, size))
+        placed += 1
+    gx, gy = np.meshgrid(np.arange(-40, side + 40, 0.7), np.arange(-40, side + 40, 0.7))
+    ground = np.column_stack([gx.ravel(), gy.ravel(), rng.normal(0, 0.02, gx.size) - 1.8])
+    parts.append(ground)
+    return np.concatenate(parts)
+
+
+def square_route(side: float = 40.0, step: float = 4.0, laps: float = 1.25) -> np.ndarray:
+    """(M, 4, 4) sensor poses driving counter-clockwise around the square, 1.8 m above z = 0 ground."""
+    poses = []
+    per_side = int(round(side / step))
+    total = int(round(4 * per_side * laps))
+    pose = np.eye(4)
+    for k in range(total + 1):
+        poses.append(pose.copy())
+        pose = pose @ yaw_pose(0.0, [step, 0.0, 0.0])
+        if (k + 1) % per_side == 0:
+            pose = pose @ yaw_pose(np.pi / 2)
+    return np.array(poses)
+
+
+def scan(world_points: np.ndarray, pose: np.ndarray, rng: np.random.Generator, radius: float = 35.0) -> np.ndarray:
+    """World points within ``radius`` of the sensor, in the sensor frame, with 2 cm noise."""
+    local = transform_points(invert(pose), world_points)
+    near = local[np.linalg.norm(local[:, :2], axis=1) < radius]
+    return near + rng.normal(0, 0.02, near.shape)
+
+
+def drifting_odometry(gt: np.ndarray, yaw_bias: float = 0.004, scale: float = 1.01, seed: int = 0) -> np.ndarray:
+    """Odometry that integrates the true steps with a yaw bias (rad/step), a scale error and noise."""
+    rng = np.random.default_rng(seed)
+    odo = [gt[0].copy()]
+    for a, b in zip(gt[:-1], gt[1:], strict=True):
+        step = invert(a) @ b
+        step[:3, 3] *= scale
+        odo.append(odo[-1] @ step @ yaw_pose(yaw_bias + rng.normal(0, 0.001)))
+    return np.array(odo)
+
+
+def ate(gt: np.ndarray, est: np.ndarray) -> float:
+    """Translation RMSE without alignment (both trajectories start at the same pose)."""
+    return float(np.sqrt(np.mean(np.sum((gt[:, :3, 3] - est[:, :3, 3]) ** 2, axis=1))))
