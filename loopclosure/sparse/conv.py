@@ -55,18 +55,26 @@ class SparseConvolutionFunction(torch.autograd.Function):
         features, kernel = ctx.saved_tensors
         m: KernelMap = ctx.kernel_map
         grad_out = grad_out.contiguous()
-        grad_features = grad_kernel = None
-        if ctx.needs_input_grad[0]:
-            grad_features = gather_mm_scatter(
-                grad_out, kernel.transpose(1, 2), m.out_maps, m.in_maps, m.n_in, m.identity
-            )
-        if ctx.needs_input_grad[1]:
-            grad_kernel = torch.zeros_like(kernel)
-            for k in range(kernel.shape[0]):
+        want_features, want_kernel = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_features = features.new_zeros(features.shape) if want_features else None
+        grad_kernel = torch.zeros_like(kernel) if want_kernel else None
+        for k in range(kernel.shape[0]):
+            if k == m.identity:
+                rows_in, rows_out = features, grad_out
+            elif m.in_maps[k].numel():
+                rows_in, rows_out = None, grad_out.index_select(0, m.out_maps[k])  # gathered once for both grads
+            else:
+                continue
+            if want_features:
+                product = mm(rows_out, kernel[k].t())
                 if k == m.identity:
-                    grad_kernel[k] = outer_sum(features, grad_out)
-                elif m.in_maps[k].numel():
-                    grad_kernel[k] = outer_sum(features[m.in_maps[k]], grad_out[m.out_maps[k]])
+                    grad_features += product
+                else:
+                    grad_features.index_add_(0, m.in_maps[k], product)
+            if want_kernel:
+                if rows_in is None:
+                    rows_in = features.index_select(0, m.in_maps[k])
+                grad_kernel[k] = outer_sum(rows_in, rows_out)
         return grad_features, grad_kernel, None
 
 

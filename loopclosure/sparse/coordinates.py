@@ -11,11 +11,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from loopclosure.errors import ConfigError, DataError
 
 _INT64_KEY_LIMIT = 2**62  # headroom below 2**63 so that key + offset delta never overflows
+# Margin (in units of the tensor stride) around a set's box in its sorted index: kernels up to 2*8+1 wide and
+# the parents of strided convolutions fit without rebuilding the index.
+_DEFAULT_PAD = 8
 
 
 @dataclass(frozen=True)
@@ -149,37 +153,118 @@ class KernelMap:
         return KernelMap(self.out_maps, self.in_maps, self.n_out, self.n_in, self.identity)
 
 
+@dataclass(frozen=True)
+class SortedIndex:
+    """A coordinate set's rows as sorted int64 keys: ``keys[j]`` is the key of row ``order[j]``."""
+
+    linearizer: Linearizer
+    keys: torch.Tensor
+    order: torch.Tensor
+    pad: tuple[int, ...]
+
+    @staticmethod
+    def build(coordinates: torch.Tensor, pad: tuple[int, ...]) -> SortedIndex:
+        linearizer = Linearizer.covering([coordinates], pad=torch.tensor(pad))
+        keys, order = torch.sort(linearizer.keys(coordinates))
+        return SortedIndex(linearizer, keys, order, pad)
+
+    def contains_box(self, coordinates: torch.Tensor, reach: torch.Tensor) -> bool:
+        """Whether every row of ``coordinates`` moved by up to ``reach`` per spatial axis stays inside the box."""
+        if coordinates.shape[0] == 0:
+            return True
+        rows = coordinates.to(torch.int64)
+        low = self.linearizer.low.clone()
+        high = low + self.linearizer.span - 1
+        low[1:] += reach
+        high[1:] -= reach
+        return bool((rows.min(0).values >= low).all()) and bool((rows.max(0).values <= high).all())
+
+
+def _offset_columns(offsets: torch.Tensor) -> dict[tuple[int, ...], list[int]]:
+    """Offset indices grouped by all but the last spatial component, each group sorted by the last one."""
+    columns: dict[tuple[int, ...], list[int]] = {}
+    for k, row in enumerate(offsets.tolist()):
+        columns.setdefault(tuple(row[:-1]), []).append(k)
+    last = offsets[:, -1].tolist()
+    for ks in columns.values():
+        ks.sort(key=lambda k: last[k])
+    return columns
+
+
 def build_kernel_map(
-    in_coordinates: torch.Tensor, out_coordinates: torch.Tensor, offsets: torch.Tensor, same_set: bool = False
+    index: SortedIndex,
+    out_coordinates: torch.Tensor | None,
+    offsets: torch.Tensor,
+    last_axis_step: int,
 ) -> KernelMap:
-    """Pairs (i, o) with ``in[i] == out[o] + offsets[k]`` for each offset k (batch columns equal)."""
-    n_in, n_out = in_coordinates.shape[0], out_coordinates.shape[0]
-    device = in_coordinates.device
+    """Pairs (i, o) with ``in[i] == out[o] + offsets[k]`` (same batch) for every offset k.
+
+    ``out_coordinates=None`` means the output set is the indexed set itself (submanifold): the zero offset is
+    the identity, and for a point-symmetric kernel the pairs of ``-offset`` are those of ``offset`` swapped.
+    Offsets sharing all but the last component form a column: one ``searchsorted`` finds the first of them,
+    and because no key of the set lies strictly between two offsets ``last_axis_step`` apart on the last axis,
+    the position of the next is the current one plus whether it was hit.
+    """
+    same_set = out_coordinates is None
+    keys, order = index.keys, index.order
+    n_in = keys.shape[0]
+    device = keys.device
     offsets = offsets.to(device)
+    volume = offsets.shape[0]
     empty = torch.zeros(0, dtype=torch.int64, device=device)
     identity = None
     if same_set:
         zero = (offsets == 0).all(1).nonzero().flatten()
         identity = int(zero[0]) if zero.numel() else None
+        out_keys, out_rows, n_out = keys, order, n_in
+    else:
+        out_keys = index.linearizer.keys(out_coordinates)
+        n_out = out_coordinates.shape[0]
+        out_rows = torch.arange(n_out, device=device)
+    in_maps: list[torch.Tensor | None] = [None] * volume
+    out_maps: list[torch.Tensor | None] = [None] * volume
+    if identity is not None:
+        in_maps[identity] = out_maps[identity] = empty
     if n_in == 0 or n_out == 0:
-        return KernelMap([empty] * len(offsets), [empty] * len(offsets), n_in, n_out, identity)
-    linearizer = Linearizer.covering([in_coordinates, out_coordinates], pad=offsets.abs().max(0).values)
-    in_keys = linearizer.keys(in_coordinates)
-    sorted_keys, order = torch.sort(in_keys)
-    out_keys = linearizer.keys(out_coordinates)
-    deltas = linearizer.delta(offsets)
-    in_maps, out_maps = [], []
-    for k in range(len(offsets)):
-        if k == identity:
-            in_maps.append(empty)
-            out_maps.append(empty)
-            continue
-        query = out_keys + deltas[k]
-        position = torch.searchsorted(sorted_keys, query).clamp_(max=n_in - 1)
-        hit = sorted_keys[position] == query
-        in_maps.append(order[position[hit]])
-        out_maps.append(hit.nonzero().flatten())
+        return KernelMap([empty] * volume, [empty] * volume, n_in, n_out, identity)
+    mirror = _mirror(offsets) if same_set else None
+    deltas = index.linearizer.delta(offsets)
+    last_components = offsets[:, -1].tolist()
+    for ks in _offset_columns(offsets).values():
+        if all(in_maps[k] is not None for k in ks):
+            continue  # filled as the mirror of an earlier column
+        position, previous = None, 0
+        for k in ks:
+            last = last_components[k]
+            query = out_keys + deltas[k]
+            if position is None or last - previous != last_axis_step:
+                position = _searchsorted(keys, query)
+            previous = last
+            if k == identity:
+                position = position + 1  # a row always finds itself
+                continue
+            clamped = position.clamp(max=n_in - 1)
+            hit = keys[clamped] == query
+            found = hit.nonzero().flatten()
+            in_maps[k], out_maps[k] = order[clamped[found]], out_rows[found]
+            position = position + hit
+            if mirror is not None and in_maps[mirror[k]] is None:
+                in_maps[mirror[k]], out_maps[mirror[k]] = out_maps[k], in_maps[k]
     return KernelMap(in_maps, out_maps, n_in, n_out, identity)
+
+
+def _searchsorted(keys: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+    """``torch.searchsorted`` (left); on CPU numpy's, which is several times faster for sorted queries."""
+    if keys.device.type == "cpu":
+        return torch.from_numpy(np.searchsorted(keys.numpy(), query.numpy()))
+    return torch.searchsorted(keys, query)
+
+
+def _mirror(offsets: torch.Tensor) -> list[int] | None:
+    """For each offset the index of its negation, when the offset set is point-symmetric."""
+    lookup = {tuple(row): k for k, row in enumerate(offsets.tolist())}
+    mirror = [lookup.get(tuple(-v for v in row)) for row in offsets.tolist()]
+    return None if any(m is None for m in mirror) else mirror
 
 
 def unique_rows(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -207,11 +292,13 @@ class CoordinateManager:
     _sets: dict[CoordinateKey, torch.Tensor] = field(default_factory=dict, repr=False)
     _strided: dict[tuple[CoordinateKey, tuple[int, ...]], CoordinateKey] = field(default_factory=dict, repr=False)
     _kernel_maps: dict[tuple, KernelMap] = field(default_factory=dict, repr=False)
+    _indices: dict[CoordinateKey, SortedIndex] = field(default_factory=dict, repr=False)
 
     def insert(self, coordinates: torch.Tensor, tensor_stride: tuple[int, ...]) -> CoordinateKey:
         """Register a validated, duplicate-free coordinate set; the first set of a stride gets the tag ``""``."""
         validate_coordinates(coordinates, tensor_stride)
-        if coordinates.shape[0] and unique_rows(coordinates)[0].shape[0] != coordinates.shape[0]:
+        index = SortedIndex.build(coordinates, tuple(_DEFAULT_PAD * s for s in tensor_stride))
+        if bool((index.keys[1:] == index.keys[:-1]).any()):
             raise DataError("coordinates hold duplicate rows; merge them with sparse_quantize first")
         for key, existing in self._sets.items():
             if key.tensor_stride == tensor_stride and existing is coordinates:
@@ -221,6 +308,7 @@ class CoordinateManager:
             tag, count = str(count), count + 1
         key = CoordinateKey(tensor_stride, tag)
         self._sets[key] = coordinates
+        self._indices[key] = index
         return key
 
     def coordinates(self, key: CoordinateKey) -> torch.Tensor:
@@ -269,6 +357,20 @@ class CoordinateManager:
             self._sets[key] = rows
         return key
 
+    def _index(self, key: CoordinateKey, reach: torch.Tensor, out_coordinates: torch.Tensor | None) -> SortedIndex:
+        """The set's sorted index, rebuilt with a wider box if rows moved by ``reach`` could leave it."""
+        index = self._indices.get(key)
+        coordinates = self.coordinates(key)
+        if index is None or not index.contains_box(coordinates, reach):
+            pad = tuple(max(int(r), p) for r, p in zip(reach, index.pad if index else reach.tolist(), strict=True))
+            index = self._indices[key] = SortedIndex.build(coordinates, pad)
+        if out_coordinates is not None and not index.contains_box(out_coordinates, reach):
+            # an unrelated output set: a one-off box covering both
+            linearizer = Linearizer.covering([coordinates, out_coordinates], pad=reach)
+            keys, order = torch.sort(linearizer.keys(coordinates))
+            return SortedIndex(linearizer, keys, order, tuple(reach.tolist()))
+        return index
+
     def _device(self) -> torch.device:
         return next(iter(self._sets.values())).device if self._sets else torch.device("cpu")
 
@@ -294,8 +396,10 @@ class CoordinateManager:
         else:
             step = tuple(s * d for s, d in zip(in_key.tensor_stride, dilation, strict=True))
             offsets = kernel_offsets(kernel_size, step)
-            kernel_map = build_kernel_map(
-                self.coordinates(in_key), self.coordinates(out_key), offsets, same_set=in_key == out_key
-            )
+            same_set = in_key == out_key
+            out_coordinates = None if same_set else self.coordinates(out_key)
+            reach = offsets.abs().max(0).values + torch.tensor(out_key.tensor_stride)
+            index = self._index(in_key, reach, out_coordinates)
+            kernel_map = build_kernel_map(index, out_coordinates, offsets, in_key.tensor_stride[-1])
         self._kernel_maps[cache_key] = kernel_map
         return kernel_map

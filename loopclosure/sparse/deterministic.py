@@ -9,8 +9,6 @@ reductions across threads. So does torch's ``sum`` over rows of a narrow matrix,
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 # Input-channel blocks of a product stay at most this wide (the tests check 1 vs 2 threads up to it); wider
@@ -38,16 +36,18 @@ def row_sum(x: torch.Tensor) -> torch.Tensor:
 
 
 def outer_sum(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``a.T @ b`` summed over rows in fixed blocks, independent of the thread count."""
+    """``a.T @ b`` summed over rows in fixed blocks of ``ROW_BLOCK`` rows, independent of the thread count."""
     n = a.shape[0]
     if n <= ROW_BLOCK:
         return a.t() @ b
-    blocks = math.ceil(n / ROW_BLOCK)
-    pad = blocks * ROW_BLOCK - n
-    a = torch.nn.functional.pad(a, (0, 0, 0, pad)).view(blocks, ROW_BLOCK, -1)
-    b = torch.nn.functional.pad(b, (0, 0, 0, pad)).view(blocks, ROW_BLOCK, -1)
-    partial = torch.bmm(a.transpose(1, 2), b)
-    return row_sum(partial.flatten(1)).view(partial.shape[1:])
+    blocks = n // ROW_BLOCK
+    full = blocks * ROW_BLOCK
+    partial = torch.bmm(
+        a[:full].view(blocks, ROW_BLOCK, -1).transpose(1, 2), b[:full].view(blocks, ROW_BLOCK, -1)
+    ).flatten(1)
+    if full < n:
+        partial = torch.cat([partial, (a[full:].t() @ b[full:]).view(1, -1)])
+    return row_sum(partial).view(a.shape[1], b.shape[1])
 
 
 class LinearFunction(torch.autograd.Function):
