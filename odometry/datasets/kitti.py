@@ -1,8 +1,8 @@
 """KITTI odometry layout: ``sequences/XX/velodyne/*.bin``, ``calib.txt``, ``times.txt``, ``poses/XX.txt``.
 
 URI: ``kitti:ROOT?seq=00`` where ROOT holds ``sequences/`` (and optionally ``poses/``), or
-``kitti:ROOT/sequences/00`` directly. Ground truth is given in the cam0 frame; it is converted to the
-LiDAR frame as ``inv(Tr) @ P @ Tr``.
+``kitti:ROOT/sequences/00`` directly. Options: ``poses=FILE``, ``sensor=hdl64``, ``nonfinite=drop|raise``.
+Ground truth is given in the cam0 frame; it is converted to the LiDAR frame as ``inv(Tr) @ P @ Tr``.
 """
 
 from __future__ import annotations
@@ -13,10 +13,11 @@ import numpy as np
 
 from loopclosure.errors import DataError, FileFormatError, PoseMismatchError
 from loopclosure.geometry import invert, read_kitti_poses
-from loopclosure.sensors import SensorProfile, get_sensor
+from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.binary import read_float_records
-from odometry.frame import Frame, Sequence, make_frame
+from odometry.datasets.common import nonfinite_option, sensor_option
+from odometry.frame import Frame, NonFinitePolicy, Sequence, make_frame
 
 
 def read_calib_tr(path: Path) -> np.ndarray:
@@ -45,8 +46,16 @@ def lidar_to_cam0_poses(lidar_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
 
 
 class KittiSequence(Sequence):
-    def __init__(self, seq_dir: Path, poses_file: Path | None, sensor: SensorProfile, name: str):
+    def __init__(
+        self,
+        seq_dir: Path,
+        poses_file: Path | None,
+        sensor: SensorProfile,
+        name: str,
+        nonfinite: NonFinitePolicy = "drop",
+    ):
         self.seq_dir = seq_dir
+        self.nonfinite = nonfinite
         self.name = name
         self.sensor = sensor
         velodyne = seq_dir / "velodyne"
@@ -93,6 +102,7 @@ class KittiSequence(Sequence):
             gt_pose=None if self._gt is None else self._gt[index],
             index=index,
             source=path,
+            nonfinite=self.nonfinite,
         )
 
 
@@ -122,5 +132,5 @@ def open_kitti(uri: SequenceURI) -> KittiSequence:
     found = next((p for p in candidates if p.is_file()), None)
     if poses_file and found is None:
         raise FileFormatError("poses file does not exist", path=poses_file)
-    sensor = get_sensor(uri.option("sensor", "hdl64"))
-    return KittiSequence(seq_dir, found, sensor, name=f"kitti-{seq}")
+    sensor = sensor_option(uri, "hdl64")
+    return KittiSequence(seq_dir, found, sensor, name=f"kitti-{seq}", nonfinite=nonfinite_option(uri))

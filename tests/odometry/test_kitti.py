@@ -1,0 +1,64 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from loopclosure.geometry import invert, read_kitti_poses
+from odometry.datasets import open_sequence
+from odometry.datasets.kitti import read_calib_tr
+
+
+@pytest.mark.parametrize("seq", ["00", "05"])
+def test_real_clips_load(test_data: Path, seq: str):
+    sequence = open_sequence(f"kitti:{test_data / 'kitti'}?seq={seq}")
+    assert len(sequence) == 10 and sequence.gt_poses.shape == (10, 4, 4)
+    times = np.loadtxt(test_data / "kitti" / "sequences" / seq / "times.txt")
+    np.testing.assert_array_equal(sequence.stamps, times)
+    for frame in (sequence[0], sequence[9]):
+        assert 100_000 < len(frame) < 140_000
+        assert frame.intensity.min() >= 0.0 and frame.intensity.max() <= 1.0
+        assert frame.intensity.max() > 0.5  # reflectance, not all zeros
+        raw = np.fromfile(sequence.scan_files[frame.index], dtype=np.float32).reshape(-1, 4)
+        np.testing.assert_array_equal(frame.points, raw[:, :3])
+
+
+# The seq 00 clip in the shared data does not match its ground truth: GICP sees 0.69 -> 0.81 m steps (the
+# car speeding up) and 2.3 deg of turn over frames 0..9, the GT says a constant 0.86 m step and 1.25 deg;
+# registering scan 9 onto scan 0 from the GT pose moves 1 m away from it, and halves the residual in doing so
+# (median nearest-neighbour distance 0.25 m at the GT pose, 0.11 m at the registered one). Seq 05, read
+# by the same code, agrees within 6 cm. Strict xfail: should the data be fixed, this starts failing.
+SEQ00_MISMATCH = pytest.mark.xfail(strict=True, reason="shared seq 00 scans do not match seq 00 GT frames 0..9")
+
+
+@pytest.mark.parametrize("seq", [pytest.param("00", marks=SEQ00_MISMATCH), "05"])
+def test_lidar_ground_truth_matches_scan_to_scan_icp(test_data: Path, seq: str):
+    """KITTI GT (cam0 frame) turned into the LiDAR frame agrees with GICP odometry of the scans themselves."""
+    import small_gicp
+
+    sequence = open_sequence(f"kitti:{test_data / 'kitti'}?seq={seq}")
+    gt = sequence.gt_poses
+    # The conversion itself, by the KITTI devkit's definition: inv(Tr) @ P @ Tr.
+    tr = read_calib_tr(test_data / "kitti" / "sequences" / seq / "calib.txt")
+    cam = read_kitti_poses(test_data / "kitti" / "poses" / f"{seq}.txt")
+    np.testing.assert_allclose(gt, invert(tr) @ cam @ tr, atol=1e-12)
+
+    # Each scan is a target once and a source once: preprocess (downsample, covariances, kd-tree) once.
+    clouds = [
+        small_gicp.preprocess_points(frame.points, downsampling_resolution=0.25, num_threads=2) for frame in sequence
+    ]
+    chained, estimate = np.eye(4), [np.eye(4)]
+    for (target, tree), (source, _) in zip(clouds[:-1], clouds[1:], strict=True):
+        # Start from identity, not from the GT motion, so that the check cannot pass by construction.
+        result = small_gicp.align(
+            target, source, tree, np.eye(4), registration_type="GICP", max_correspondence_distance=1.0, num_threads=2
+        )
+        assert result.converged
+        chained = chained @ result.T_target_source
+        estimate.append(chained)
+    relative_gt = invert(gt[0]) @ gt
+    errors = np.linalg.norm(np.stack(estimate)[:, :3, 3] - relative_gt[:, :3, 3], axis=1)
+    assert errors.max() < 0.1, errors
+    assert np.linalg.norm(relative_gt[-1, :3, 3]) > 4.0  # the car moved: the comparison is not trivial
+    # A wrong frame convention (the cam0 poses taken as LiDAR poses) fails the same check.
+    cam_relative = invert(cam[0]) @ cam
+    assert np.linalg.norm(np.stack(estimate)[:, :3, 3] - cam_relative[:, :3, 3], axis=1).max() > 1.0
