@@ -54,7 +54,7 @@ class PoseGraphConfig(BaseModel):
         5.0, gt=0, description="kernel width in whitened (sigma) units; wide enough for accepted loops to keep weight"
     )
     max_loop_chi2: float = Field(
-        30.0, gt=0, description="a loop whose whitened residual stays above this after optimisation is removed"
+        300.0, gt=0, description="a loop whose innovation chi2 exceeds this is removed as inconsistent"
     )
     loop_iterations: int = Field(5, ge=0, description="extra iSAM2 iterations after adding a loop")
     optimizer: Literal["isam2", "gnc"] = Field("isam2", description="incremental iSAM2 or batch GNC-TLS")

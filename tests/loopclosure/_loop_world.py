@@ -11,7 +11,7 @@ import numpy as np
 from loopclosure.geometry import invert, transform_points, yaw_pose
 
 
-def box_surface(rng: np.random.Generator, centre, size, spacing: float = 0.35) -> np.ndarray:
+def box_surface(centre, size, spacing: float = 0.5) -> np.ndarray:
     """Points on the four walls and the roof of an axis-aligned box standing on z = 0."""
     (cx, cy), (sx, sy, sz) = centre, size
     faces = []
@@ -26,13 +26,13 @@ def box_surface(rng: np.random.Generator, centre, size, spacing: float = 0.35) -
     return np.concatenate(faces)
 
 
-def world(seed: int = 0, side: float = 40.0, boxes: int = 40) -> np.ndarray:
+def world(seed: int = 0, side: float = 32.0, boxes: int = 30) -> np.ndarray:
     """(N, 3) world points around a square route with corners (0, 0) and (side, side)."""
     rng = np.random.default_rng(seed)
     parts = []
     placed = 0
     while placed < boxes:
-        centre = rng.uniform(-25, side + 25, size=2)
+        centre = rng.uniform(-20, side + 20, size=2)
         size = (rng.uniform(2, 8), rng.uniform(2, 8), rng.uniform(2, 12))
         # keep a 6 m corridor free along the route (the square's edges)
         near_x = min(abs(centre[0]), abs(centre[0] - side)) < 6 + size[0] / 2
@@ -41,15 +41,15 @@ def world(seed: int = 0, side: float = 40.0, boxes: int = 40) -> np.ndarray:
         inside_y = -6 < centre[1] < side + 6
         if (near_x and inside_y) or (near_y and inside_x):
             continue
-        parts.append(box_surface(rng, centre, size))
+        parts.append(box_surface(centre, size))
         placed += 1
-    gx, gy = np.meshgrid(np.arange(-40, side + 40, 0.7), np.arange(-40, side + 40, 0.7))
+    gx, gy = np.meshgrid(np.arange(-30, side + 30, 1.0), np.arange(-30, side + 30, 1.0))
     ground = np.column_stack([gx.ravel(), gy.ravel(), rng.normal(0, 0.02, gx.size) - 1.8])
     parts.append(ground)
     return np.concatenate(parts)
 
 
-def square_route(side: float = 40.0, step: float = 4.0, laps: float = 1.25) -> np.ndarray:
+def square_route(side: float = 32.0, step: float = 4.0, laps: float = 1.25) -> np.ndarray:
     """(M, 4, 4) sensor poses driving counter-clockwise around the square, 1.8 m above z = 0 ground."""
     poses = []
     per_side = int(round(side / step))
@@ -63,7 +63,7 @@ def square_route(side: float = 40.0, step: float = 4.0, laps: float = 1.25) -> n
     return np.array(poses)
 
 
-def scan(world_points: np.ndarray, pose: np.ndarray, rng: np.random.Generator, radius: float = 35.0) -> np.ndarray:
+def scan(world_points: np.ndarray, pose: np.ndarray, rng: np.random.Generator, radius: float = 25.0) -> np.ndarray:
     """World points within ``radius`` of the sensor, in the sensor frame, with 2 cm noise."""
     local = transform_points(invert(pose), world_points)
     near = local[np.linalg.norm(local[:, :2], axis=1) < radius]
