@@ -124,3 +124,63 @@ def random_cloud(count: int, seed: int = 0) -> dict[str, np.ndarray]:
         "t": np.sort(rng.uniform(0.0, 0.1, count)),
         "ring": (np.arange(count) // 16 % 32).astype(np.uint16),
     }
+
+
+def velodyne_cloud(seed: int, count: int = 120) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {
+        "x": rng.normal(size=count).astype(np.float32) * 10,
+        "y": rng.normal(size=count).astype(np.float32) * 10,
+        "z": rng.normal(size=count).astype(np.float32),
+        "intensity": rng.uniform(0, 255, count).astype(np.float32),
+        "ring": rng.integers(0, 32, count).astype(np.uint16),
+        "time": np.sort(rng.uniform(0, 0.1, count)).astype(np.float32),
+    }
+
+
+def velodyne_pointcloud2(
+    typestore, cloud: dict[str, np.ndarray], stamp_ns: int, bigendian: bool = False, pad_rows: int = 0
+):
+    """A Velodyne-driver-like PointCloud2: x y z intensity (float32), ring (uint16), time (float32), with
+    2 padding bytes after ring, and optionally rows of 2 x (width / 2) points with padded row_step."""
+    types = typestore.types
+    names = ["x", "y", "z", "intensity", "ring", "time"]
+    offsets = [0, 4, 8, 12, 16, 20]
+    codes = [7, 7, 7, 7, 4, 7]
+    step = 24
+    order = ">" if bigendian else "<"
+    dtype = np.dtype(
+        {
+            "names": names,
+            "formats": [order + c for c in ("f4", "f4", "f4", "f4", "u2", "f4")],
+            "offsets": offsets,
+            "itemsize": step,
+        }
+    )
+    count = len(cloud["x"])
+    records = np.zeros(count, dtype=dtype)
+    for name in names:
+        records[name] = cloud[name]
+    height = 2 if pad_rows else 1
+    width = count // height
+    row = records.tobytes()
+    row_step = width * step + pad_rows
+    data = b"".join(row[r * width * step : (r + 1) * width * step] + bytes(pad_rows) for r in range(height))
+    fields = [
+        types["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=c, count=1)
+        for n, o, c in zip(names, offsets, codes, strict=True)
+    ]
+    stamp = types["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
+    ros1 = "seq" in types["std_msgs/msg/Header"].__dataclass_fields__
+    header = types["std_msgs/msg/Header"](**({"seq": 7} if ros1 else {}), stamp=stamp, frame_id="velodyne")
+    return types["sensor_msgs/msg/PointCloud2"](
+        header=header,
+        height=height,
+        width=width,
+        fields=fields,
+        is_bigendian=bigendian,
+        point_step=step,
+        row_step=row_step,
+        data=np.frombuffer(data, dtype=np.uint8),
+        is_dense=True,
+    )

@@ -168,9 +168,11 @@ def test_frontend_marks_keyframes_with_scan_and_downsampled_cloud(drive):
     for key in keyframes:
         assert len(key.points) == len(key.intensity)
         assert 0 < len(key.cloud_ds) < len(key.points)
-        # One point per 1 m voxel at most.
-        voxels = np.floor(key.cloud_ds / 1.0).astype(int)
-        assert len(np.unique(voxels, axis=0)) == len(voxels)
+        # The downsampled cloud is the first point of each 1 m voxel, intensity carried along.
+        voxels = np.floor(key.points / 1.0).astype(int)
+        _, first = np.unique(voxels, axis=0, return_index=True)
+        np.testing.assert_array_equal(key.cloud_ds, key.points[np.sort(first)])
+        np.testing.assert_array_equal(key.cloud_ds_intensity, key.intensity[np.sort(first)])
 
 
 def test_empty_or_far_scan_is_skipped_and_the_run_goes_on(drive):

@@ -8,70 +8,13 @@ from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
 from rosbags.rosbag2 import StoragePlugin  # noqa: E402
 from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
+from scan_writers import velodyne_cloud, velodyne_pointcloud2  # noqa: E402
 
 from loopclosure.errors import ConfigError  # noqa: E402
 from odometry.datasets import open_sequence  # noqa: E402
 
 PCL2 = "sensor_msgs/msg/PointCloud2"
 T0 = 1_700_000_000
-
-
-def _cloud(seed: int, count: int = 120) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    return {
-        "x": rng.normal(size=count).astype(np.float32) * 10,
-        "y": rng.normal(size=count).astype(np.float32) * 10,
-        "z": rng.normal(size=count).astype(np.float32),
-        "intensity": rng.uniform(0, 255, count).astype(np.float32),
-        "ring": rng.integers(0, 32, count).astype(np.uint16),
-        "time": np.sort(rng.uniform(0, 0.1, count)).astype(np.float32),
-    }
-
-
-def _message(typestore, cloud: dict[str, np.ndarray], stamp_ns: int, bigendian: bool = False, pad_rows: int = 0):
-    """A Velodyne-driver-like PointCloud2: x y z intensity (float32), ring (uint16), time (float32), with
-    2 padding bytes after ring, and optionally rows of 2 x (width / 2) points with padded row_step."""
-    types = typestore.types
-    names = ["x", "y", "z", "intensity", "ring", "time"]
-    offsets = [0, 4, 8, 12, 16, 20]
-    codes = [7, 7, 7, 7, 4, 7]
-    step = 24
-    order = ">" if bigendian else "<"
-    dtype = np.dtype(
-        {
-            "names": names,
-            "formats": [order + c for c in ("f4", "f4", "f4", "f4", "u2", "f4")],
-            "offsets": offsets,
-            "itemsize": step,
-        }
-    )
-    count = len(cloud["x"])
-    records = np.zeros(count, dtype=dtype)
-    for name in names:
-        records[name] = cloud[name]
-    height = 2 if pad_rows else 1
-    width = count // height
-    row = records.tobytes()
-    row_step = width * step + pad_rows
-    data = b"".join(row[r * width * step : (r + 1) * width * step] + bytes(pad_rows) for r in range(height))
-    fields = [
-        types["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=c, count=1)
-        for n, o, c in zip(names, offsets, codes, strict=True)
-    ]
-    stamp = types["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
-    ros1 = "seq" in types["std_msgs/msg/Header"].__dataclass_fields__
-    header = types["std_msgs/msg/Header"](**({"seq": 7} if ros1 else {}), stamp=stamp, frame_id="velodyne")
-    return types[PCL2](
-        header=header,
-        height=height,
-        width=width,
-        fields=fields,
-        is_bigendian=bigendian,
-        point_step=step,
-        row_step=row_step,
-        data=np.frombuffer(data, dtype=np.uint8),
-        is_dense=True,
-    )
 
 
 def _check(sequence, clouds, stamps_ns) -> None:
@@ -92,14 +35,14 @@ def _check(sequence, clouds, stamps_ns) -> None:
 @pytest.mark.parametrize("storage", [StoragePlugin.SQLITE3, StoragePlugin.MCAP])
 def test_ros2_bag(tmp_path: Path, storage):
     typestore = get_typestore(Stores.ROS2_HUMBLE)
-    clouds = [_cloud(k) for k in range(3)]
+    clouds = [velodyne_cloud(k) for k in range(3)]
     stamps = [T0 * 10**9 + k * 100_000_000 + 17 for k in range(3)]
     bag = tmp_path / "bag2"
     with Writer2(bag, version=9, storage_plugin=storage) as writer:
         points = writer.add_connection("/velodyne_points", PCL2, typestore=typestore)
         other = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=typestore)
         for k, (cloud, stamp) in enumerate(zip(clouds, stamps, strict=True)):
-            msg = _message(typestore, cloud, stamp, bigendian=k == 1, pad_rows=8 if k == 2 else 0)
+            msg = velodyne_pointcloud2(typestore, cloud, stamp, bigendian=k == 1, pad_rows=8 if k == 2 else 0)
             writer.write(points, stamp + 5, typestore.serialize_cdr(msg, PCL2))
             text = typestore.types["std_msgs/msg/String"](data="hello")
             writer.write(other, stamp + 6, typestore.serialize_cdr(text, "std_msgs/msg/String"))
@@ -109,15 +52,15 @@ def test_ros2_bag(tmp_path: Path, storage):
 
 def test_ros1_bag_and_topic_choice(tmp_path: Path):
     typestore = get_typestore(Stores.ROS1_NOETIC)
-    clouds = [_cloud(10 + k) for k in range(3)]
+    clouds = [velodyne_cloud(10 + k) for k in range(3)]
     stamps = [T0 * 10**9 + k * 100_000_000 for k in range(3)]
     bag = tmp_path / "run.bag"
     with Writer1(bag) as writer:
         front = writer.add_connection("/front/points", PCL2, typestore=typestore)
         rear = writer.add_connection("/rear/points", PCL2, typestore=typestore)
         for cloud, stamp in zip(clouds, stamps, strict=True):
-            writer.write(front, stamp, typestore.serialize_ros1(_message(typestore, cloud, stamp), PCL2))
-            rear_msg = _message(typestore, _cloud(99, 10), stamp)
+            writer.write(front, stamp, typestore.serialize_ros1(velodyne_pointcloud2(typestore, cloud, stamp), PCL2))
+            rear_msg = velodyne_pointcloud2(typestore, velodyne_cloud(99, 10), stamp)
             writer.write(rear, stamp, typestore.serialize_ros1(rear_msg, PCL2))
     with pytest.raises(ConfigError, match="/front/points, /rear/points"):
         open_sequence(f"rosbag:{bag}")
