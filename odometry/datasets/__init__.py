@@ -55,13 +55,19 @@ def parse_uri(uri: str) -> SequenceURI:
 
 
 def detect_scheme(path: Path) -> str:
-    """Guess the reader of a bare path from what is on disk."""
+    """Guess the reader of a bare path from what is on disk (the folder reader when nothing else fits)."""
     if path.suffix in {".bag", ".mcap", ".db3"} or (path / "metadata.yaml").is_file():
         return "rosbag"
     if (path / "sequences").is_dir() or (path / "velodyne").is_dir():
         return "kitti"
     if (path / "velodyne_sync").is_dir():
         return "nclt"
+    if (path / "robot0" / "lidar").is_dir():
+        return "arvc"
+    if (path / "pointclouds_with_locations_5m").is_dir():
+        return "usyd"
+    if any(path.glob("pointcloud_locations_*.csv")):
+        return "pnv"
     return "folder"
 
 
