@@ -6,13 +6,17 @@ noise. Small and deterministic (seeded) so that tests stay fast and need no simu
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from loopclosure.geometry import invert, transform_points, yaw_pose
 
+GROUND_Z_OFFSET = 1.8  # the sensor rides this high above the ground plane
+
 
 def box_surface(centre, size, spacing: float = 0.5) -> np.ndarray:
-    """Points on the four walls and the roof of an axis-aligned box standing on z = 0."""
+    """Points on the four walls and the roof of an axis-aligned box from z = 0 up to its height."""
     (cx, cy), (sx, sy, sz) = centre, size
     faces = []
     for x in (cx - sx / 2, cx + sx / 2):
@@ -41,16 +45,16 @@ def world(seed: int = 0, side: float = 32.0, boxes: int = 30) -> np.ndarray:
         inside_y = -6 < centre[1] < side + 6
         if (near_x and inside_y) or (near_y and inside_x):
             continue
-        parts.append(box_surface(centre, size))
+        parts.append(box_surface(centre, size) - [0.0, 0.0, GROUND_Z_OFFSET])
         placed += 1
     gx, gy = np.meshgrid(np.arange(-30, side + 30, 1.0), np.arange(-30, side + 30, 1.0))
-    ground = np.column_stack([gx.ravel(), gy.ravel(), rng.normal(0, 0.02, gx.size) - 1.8])
+    ground = np.column_stack([gx.ravel(), gy.ravel(), rng.normal(0, 0.02, gx.size) - GROUND_Z_OFFSET])
     parts.append(ground)
     return np.concatenate(parts)
 
 
 def square_route(side: float = 32.0, step: float = 4.0, laps: float = 1.25) -> np.ndarray:
-    """(M, 4, 4) sensor poses driving counter-clockwise around the square, 1.8 m above z = 0 ground."""
+    """(M, 4, 4) sensor poses at z = 0 (1.8 m above the ground) driving counter-clockwise around the square."""
     poses = []
     per_side = int(round(side / step))
     total = int(round(4 * per_side * laps))
@@ -63,10 +67,22 @@ def square_route(side: float = 32.0, step: float = 4.0, laps: float = 1.25) -> n
     return np.array(poses)
 
 
-def scan(world_points: np.ndarray, pose: np.ndarray, rng: np.random.Generator, radius: float = 25.0) -> np.ndarray:
-    """World points within ``radius`` of the sensor, in the sensor frame, with 2 cm noise."""
+def scan(
+    world_points: np.ndarray,
+    pose: np.ndarray,
+    rng: np.random.Generator,
+    radius: float = 25.0,
+    ground_radius: float = 12.0,
+) -> np.ndarray:
+    """World points within ``radius`` of the sensor, in the sensor frame, with 2 cm noise.
+
+    Ground returns stop at ``ground_radius`` (grazing beams), as with a real spinning LiDAR; without that the
+    ground would fill every Scan Context bin and make its ring key uninformative.
+    """
     local = transform_points(invert(pose), world_points)
-    near = local[np.linalg.norm(local[:, :2], axis=1) < radius]
+    reach = np.linalg.norm(local[:, :2], axis=1)
+    ground = world_points[:, 2] < 0.1 - GROUND_Z_OFFSET
+    near = local[(reach < radius) & (~ground | (reach < ground_radius))]
     return near + rng.normal(0, 0.02, near.shape)
 
 
@@ -84,3 +100,26 @@ def drifting_odometry(gt: np.ndarray, yaw_bias: float = 0.004, scale: float = 1.
 def ate(gt: np.ndarray, est: np.ndarray) -> float:
     """Translation RMSE without alignment (both trajectories start at the same pose)."""
     return float(np.sqrt(np.mean(np.sum((gt[:, :3, 3] - est[:, :3, 3]) ** 2, axis=1))))
+
+
+@lru_cache(maxsize=4)
+def drive(seed: int = 0, laps: float = 1.25) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
+    """(ground truth, drifting odometry, scans) of laps around the synthetic square; cached across tests."""
+    points, gt = world(seed), square_route(laps=laps)
+    rng = np.random.default_rng(seed + 100)
+    scans = tuple(scan(points, pose, rng) for pose in gt)
+    return gt, drifting_odometry(gt, seed=seed), scans
+
+
+@lru_cache(maxsize=2)
+def closed_drive(seed: int = 0):
+    """A LoopCloser (Scan Context, defaults) fed the drifting drive, its inputs and what each call returned."""
+    from loopclosure.closer import LoopCloser
+
+    gt, odo, scans = drive(seed)
+    closer = LoopCloser("scancontext")
+    returned = [
+        closer.add_keyframe(i, points, None, pose, stamp=float(i))
+        for i, (points, pose) in enumerate(zip(scans, odo, strict=True))
+    ]
+    return closer, gt, odo, scans, returned
