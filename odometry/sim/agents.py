@@ -41,10 +41,25 @@ class AgentBoxes:
     size: np.ndarray
     material: np.ndarray
     wrap: np.ndarray
-    terrain: Terrain
+    terrain: Terrain | None
 
     def __len__(self) -> int:
         return len(self.start)
+
+    @classmethod
+    def empty(cls) -> AgentBoxes:
+        flat = np.zeros((0, 2))
+        return cls(
+            flat,
+            flat,
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros((0, 3)),
+            np.zeros(0, int),
+            np.zeros(0, bool),
+            None,
+        )
 
     def subset(self, keep: np.ndarray) -> AgentBoxes:
         fields = ("start", "end", "lift", "speed", "phase", "size", "material", "wrap")

@@ -65,6 +65,7 @@ def render_sweep(
     deskewed: bool = False,
     agents: AgentBoxes | None = None,
     sweep_start: float = 0.0,
+    dropouts: bool = True,
 ) -> Sweep:
     """Simulate one sweep.
 
@@ -75,6 +76,7 @@ def render_sweep(
             point is in the sensor frame of its own firing time, as a real driver reports it.
         agents: moving boxes (pedestrians, cars) at the sweep's times.
         sweep_start: world time of column 0 (to place the agents).
+        dropouts: lose weak returns and a random `RANDOM_LOSS` share (off only to test beam layouts).
     """
     profile = sensor.profile
     beams, columns = sensor.beams, sensor.columns
@@ -107,9 +109,10 @@ def render_sweep(
     )
     keep = hit & np.isfinite(distance)
     keep &= (measured >= profile.min_range) & (measured <= profile.max_range)
-    safe_dist = np.where(keep, distance, 1.0)
-    keep &= rng.random(len(keep)) < detection_probability(materials, cos_inc, safe_dist)
-    keep &= rng.random(len(keep)) >= RANDOM_LOSS
+    if dropouts:
+        safe_dist = np.where(keep, distance, 1.0)
+        keep &= rng.random(len(keep)) < detection_probability(materials, cos_inc, safe_dist)
+        keep &= rng.random(len(keep)) >= RANDOM_LOSS
 
     index = np.flatnonzero(keep)
     mats, cos_k, rng_k = materials[index], cos_inc[index], measured[index]

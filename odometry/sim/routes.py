@@ -113,7 +113,7 @@ def lane_path(points: np.ndarray, lane_offset: float, radius: float, step: float
         cursor = stop
         if turn:
             w = dirs[k + 1]
-            side = 1.0 if np.cross(u, w) > 0 else -1.0  # +1 left turn
+            side = 1.0 if u[0] * w[1] - u[1] * w[0] > 0 else -1.0  # +1 left turn
             center = stop + side * radius * _left(u)
             a0 = np.arctan2(*(stop - center)[::-1])
             n = max(int(np.ceil(radius * np.pi / 2 / step)), 2)

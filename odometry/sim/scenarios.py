@@ -13,7 +13,9 @@ calibration errors), ``agents`` (0|1: pedestrians and moving cars).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -22,7 +24,7 @@ from odometry.sim.agents import AgentBoxes, town_agents
 from odometry.sim.layout import CAMPUS, TOWN, TownLayout, TownStyle
 from odometry.sim.routes import Route, drive_through
 from odometry.sim.sensors import SimSensor, make_sim_sensor
-from odometry.sim.world import WorldVariant
+from odometry.sim.world import World, WorldVariant, build_town
 
 SCENARIOS = ("town", "campus", "trajectory")
 
@@ -137,22 +139,23 @@ def build_sensor(opts: SimOptions) -> SimSensor:
 class Plan:
     """A scenario made concrete: one session's route, world recipe and agents.
 
-    ``world_key`` identifies the static mesh (the world cache is keyed by it); ``build_world`` makes it.
+    ``world_key`` identifies the static mesh (the per-process scene cache is keyed by it);
+    ``build_world()`` makes it.
     """
 
     name: str
     route: Route
-    layout: TownLayout
-    blocks: list[tuple[int, int]]
-    variant: WorldVariant
+    world_key: tuple
+    build_world: Callable[[], World]
     agents: AgentBoxes
     seed: int
     session: int = 0
     gps_noise_m: float = 0.0
 
-    @property
-    def world_key(self) -> tuple:
-        return (self.layout.seed, self.layout.style, tuple(self.blocks), self.variant)
+
+def town_plan(name, route, layout: TownLayout, blocks, variant: WorldVariant, agents, seed, **kw) -> Plan:
+    key = ("town", layout.seed, layout.style, tuple(blocks), variant)
+    return Plan(name, route, key, partial(build_town, layout, blocks, variant), agents, seed, **kw)
 
 
 def _agents(opts: SimOptions, layout: TownLayout, blocks, session: int, per_block: float, vehicles: int) -> AgentBoxes:
@@ -167,7 +170,7 @@ def plan_town(opts: SimOptions, style: TownStyle = TOWN) -> Plan:
     route = drive_through(layout, length, np.random.default_rng([opts.seed, 11]))
     blocks = layout.blocks_near(route.xy_samples(), BUILD_RADIUS_M)
     agents = _agents(opts, layout, blocks, 0, per_block=1.5, vehicles=max(2, len(blocks) // 3))
-    return Plan(f"sim-town-{opts.seed}", route, layout, blocks, WorldVariant(), agents, opts.seed)
+    return town_plan(f"sim-town-{opts.seed}", route, layout, blocks, WorldVariant(), agents, opts.seed)
 
 
 def plan_campus(opts: SimOptions) -> Plan:
@@ -182,7 +185,7 @@ def plan_campus(opts: SimOptions) -> Plan:
     variant = WorldVariant(foliage=SEASON_FOLIAGE[k % len(SEASON_FOLIAGE)], parking_seed=k)
     agents = _agents(opts, layout, blocks, k, per_block=3.0, vehicles=max(2, len(blocks) // 2))
     name = f"sim-campus-{opts.seed}-s{k}of{opts.sessions}"
-    return Plan(name, routes[k], layout, blocks, variant, agents, opts.seed, session=k, gps_noise_m=1.5)
+    return town_plan(name, routes[k], layout, blocks, variant, agents, opts.seed, session=k, gps_noise_m=1.5)
 
 
 def gps_positions(positions: np.ndarray, stamps: np.ndarray, sigma_m: float, rng: np.random.Generator) -> np.ndarray:

@@ -23,7 +23,6 @@ from odometry.frame import Frame, Sequence, make_frame
 from odometry.sim.raycast import WorldScene, render_sweep
 from odometry.sim.scenarios import Plan, SimOptions, build_sensor, gps_positions, parse_options, plan_campus, plan_town
 from odometry.sim.sensors import SimSensor
-from odometry.sim.world import build_town
 
 _SCENES: OrderedDict[tuple, WorldScene] = OrderedDict()
 _MAX_SCENES = 3
@@ -34,7 +33,7 @@ def scene_for(plan: Plan) -> WorldScene:
     key = plan.world_key
     scene = _SCENES.get(key)
     if scene is None:
-        scene = WorldScene(build_town(plan.layout, plan.blocks, plan.variant))
+        scene = WorldScene(plan.build_world())
         _SCENES[key] = scene
         while len(_SCENES) > _MAX_SCENES:
             _SCENES.popitem(last=False)

@@ -65,6 +65,13 @@ class MeshBuilder:
         self._tris.append(triangles)
         self._mats.append(np.array(mats))
 
+    def add_placed(self, other: MeshBuilder, yaw: float, offset: np.ndarray) -> None:
+        """Add ``other``'s triangles rotated by ``yaw`` about z and shifted by ``offset`` (x, y)."""
+        c, s = np.cos(yaw), np.sin(yaw)
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        for tris, mats in zip(other._tris, other._mats, strict=True):
+            self.add(tris @ rot.T + np.array([offset[0], offset[1], 0.0]), mats)
+
     def build(self, terrain: Terrain, bounds: tuple[float, float, float, float]) -> World:
         tris = np.concatenate(self._tris).astype(np.float32)
         return World(tris, np.concatenate(self._mats), terrain, bounds)
@@ -175,16 +182,18 @@ def _footprints_overlap(rect: np.ndarray, others: list[np.ndarray], clearance: f
     )
 
 
-def building(mesh: MeshBuilder, rect: np.ndarray, terrain: Terrain, rng: np.random.Generator, floors: int, fh: float):
-    """A building on footprint ``rect`` (x0, y0, x1, y1): walls, windows, optional setback and cornice."""
+def building(
+    mesh: MeshBuilder, rect: np.ndarray, corner_z: np.ndarray, rng: np.random.Generator, floors: int, fh: float
+) -> None:
+    """A building on footprint ``rect`` (x0, y0, x1, y1) whose corners stand on the ground heights
+    ``corner_z`` (4,): walls, windows, optional setback storeys and cornice."""
     x0, y0, x1, y1 = rect
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    corners_z = terrain.height(np.array([x0, x1, x1, x0]), np.array([y0, y0, y1, y1]))
-    base = float(corners_z.min()) - 0.3  # sink into the slope instead of floating over it
-    top = float(corners_z.max()) + CURB_HEIGHT_M + floors * fh
+    base = float(corner_z.min()) - 0.3  # sink into the slope instead of floating over it
+    top = float(corner_z.max()) + CURB_HEIGHT_M + floors * fh
     facade = Material.BRICK if rng.random() < 0.4 else Material.CONCRETE
     mesh.add(boxes([[cx, cy]], base, [[x1 - x0, y1 - y0, top - base]]), facade)
-    ground = float(corners_z.mean()) + CURB_HEIGHT_M
+    ground = float(corner_z.mean()) + CURB_HEIGHT_M
     if rng.random() < 0.6:  # cornice: a ledge around the roof
         mesh.add(boxes([[cx, cy]], top - 0.6, [[x1 - x0 + 0.6, y1 - y0 + 0.6, 0.6]]), Material.CONCRETE)
     if floors >= 3 and rng.random() < 0.35:  # setback storeys
@@ -194,6 +203,11 @@ def building(mesh: MeshBuilder, rect: np.ndarray, terrain: Terrain, rng: np.rand
         if min(size[:2]) > 4.0:
             mesh.add(boxes([[cx, cy]], top, [size]), facade)
     mesh.add(_windows(rect, ground, floors, fh, rng), Material.GLASS)
+
+
+def rect_corner_heights(rect: np.ndarray, terrain: Terrain) -> np.ndarray:
+    x0, y0, x1, y1 = rect
+    return terrain.height(np.array([x0, x1, x1, x0]), np.array([y0, y0, y1, y1]))
 
 
 def _windows(rect: np.ndarray, ground: float, floors: int, fh: float, rng: np.random.Generator) -> np.ndarray:
@@ -371,24 +385,18 @@ def _built_interior(mesh: MeshBuilder, layout: TownLayout, inner: np.ndarray, rn
         cursor = along0 + rng.uniform(0.0, 4.0)
         while cursor < along1 - 8.0:
             width = min(rng.uniform(10.0, 28.0), along1 - cursor)
-            if rng.random() < 0.2:  # an alley or a gap between houses
+            if rng.random() < 0.12:  # an alley or a gap between houses
                 cursor += rng.uniform(3.0, 9.0)
                 continue
             setback = rng.uniform(0.3, 1.0) if rng.random() < 0.7 else rng.uniform(2.0, 5.0)
-            depth = min(rng.uniform(10.0, 20.0), max_depth - setback)
+            depth = min(rng.uniform(12.0, 24.0), max_depth - setback)
             if depth < 6.0:
                 break
             rect = _side_rect(side, cursor, cursor + width, setback, depth, inner)
             if not _footprints_overlap(rect, placed, 0.5):
                 placed.append(rect)
-                building(
-                    mesh,
-                    rect,
-                    terrain,
-                    rng,
-                    int(rng.integers(style.floors[0], style.floors[1] + 1)),
-                    style.floor_height_m,
-                )
+                floors = int(rng.integers(style.floors[0], style.floors[1] + 1))
+                building(mesh, rect, rect_corner_heights(rect, terrain), rng, floors, style.floor_height_m)
             cursor += width + (rng.uniform(0.0, 1.5) if rng.random() < 0.5 else 0.0)
     # Trees and hedges in the courtyards behind.
     count = int(rng.integers(2, 7))
