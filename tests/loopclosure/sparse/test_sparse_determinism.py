@@ -1,0 +1,86 @@
+"""Bit identity run to run and across thread counts; CPU vs CUDA when a GPU is present."""
+
+import pytest
+import torch
+from _sparse_helpers import random_sites
+
+from loopclosure import sparse as ME
+from loopclosure.sparse.deterministic import mm, outer_sum, row_sum
+
+
+class _Net(torch.nn.Module):
+    """Every kind of layer once: stem k5, BN, strided k2, submanifold k3, LN, GELU, 1x1, transposed k2, cat."""
+
+    def __init__(self):
+        super().__init__()
+        self.stem = ME.MinkowskiConvolution(1, 8, kernel_size=5)
+        self.bn = ME.MinkowskiBatchNorm(8)
+        self.down = ME.MinkowskiConvolution(8, 16, kernel_size=2, stride=2)
+        self.block = ME.MinkowskiConvolution(16, 64, kernel_size=3)
+        self.norm = ME.MinkowskiLayerNorm(64)
+        self.point = ME.MinkowskiConvolution(64, 16, kernel_size=1, bias=True)
+        self.up = ME.MinkowskiConvolutionTranspose(16, 8, kernel_size=2, stride=2)
+        self.final = ME.MinkowskiConvolution(16, 32, kernel_size=1, bias=True)
+        self.relu, self.gelu = ME.MinkowskiReLU(), ME.MinkowskiGELU()
+
+    def forward(self, x):
+        stem = self.relu(self.bn(self.stem(x)))
+        y = self.point(self.gelu(self.norm(self.block(self.down(stem)))))
+        y = self.final(ME.cat(self.up(y), stem))
+        return ME.global_pool(y, "gem")
+
+
+def _run(threads: int, device: str = "cpu"):
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        torch.manual_seed(0)
+        net = _Net().to(device)
+        coordinates = random_sites(14, 2, 0.15, seed=1).to(device)
+        features = torch.rand(len(coordinates), 1, generator=torch.Generator().manual_seed(2)).to(device)
+        features.requires_grad_()
+        out = net(ME.SparseTensor(features, coordinates))
+        out.square().sum().backward()
+        return [out.detach(), features.grad] + [p.grad for p in net.parameters()] + [net.bn.bn.running_var]
+    finally:
+        torch.set_num_threads(previous)
+
+
+def test_network_bit_identical_across_runs_and_thread_counts():
+    one = _run(1)
+    again = _run(1)
+    two = _run(2)
+    assert all(t is not None for t in one)
+    for a, b, c in zip(one, again, two, strict=True):
+        assert torch.equal(a, b)
+        assert torch.equal(a, c)
+
+
+@pytest.mark.parametrize(
+    ("rows", "c_in", "c_out"), [(5000, 1, 32), (3000, 1024, 256), (2000, 320, 192), (900, 2048, 8)]
+)
+def test_products_and_row_sums_do_not_depend_on_threads(rows, c_in, c_out):
+    g = torch.Generator().manual_seed(rows)
+    a, b = torch.randn(rows, c_in, generator=g), torch.randn(rows, c_out, generator=g)
+    w = torch.randn(c_in, c_out, generator=g)
+    results = []
+    for threads in (1, 2):
+        previous = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            results.append((mm(a, w), outer_sum(a, b), row_sum(b)))
+        finally:
+            torch.set_num_threads(previous)
+    for x, y in zip(*results, strict=True):
+        assert torch.equal(x, y)
+    assert torch.allclose(results[0][1].double(), a.t().double() @ b.double(), rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+def test_cuda_matches_cpu_and_is_bit_identical_run_to_run():
+    cpu = _run(1)
+    gpu = _run(1, "cuda")
+    gpu_again = _run(1, "cuda")
+    for a, b, c in zip(cpu, gpu, gpu_again, strict=True):
+        assert torch.equal(b, c)
+        assert torch.allclose(a, b.cpu(), rtol=1e-4, atol=1e-5)
