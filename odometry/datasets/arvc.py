@@ -37,11 +37,14 @@ from odometry.datasets import SequenceURI
 from odometry.datasets.common import (
     column_index,
     frame_from_fields,
+    is_number,
     list_option,
     nonfinite_option,
     numeric_columns,
+    parse_stamp,
     read_csv_table,
     sensor_option,
+    sort_by_name,
     stamp_from_name,
     time_unit_option,
 )
@@ -79,7 +82,7 @@ def read_gps(path: Path, columns: tuple[str, ...] = ()) -> tuple[np.ndarray, np.
         if None in index:
             raise FileFormatError(f"cannot find time and position columns in {header}; use gps_columns=", path=path)
         index += [] if height is None else [height]
-    stamps = np.asarray([_stamp(row[index[0]]) for row in rows])
+    stamps = np.asarray([parse_stamp(row[index[0]]) for row in rows])
     values = numeric_columns([[row[k] for k in index[1:]] for row in rows], path)
     if values.shape[1] == 2:
         values = np.column_stack([values, np.zeros(len(values))])
@@ -88,11 +91,6 @@ def read_gps(path: Path, columns: tuple[str, ...] = ()) -> tuple[np.ndarray, np.
     keep = np.isfinite(stamps) & np.isfinite(values).all(axis=1)
     order = np.argsort(stamps[keep], kind="stable")
     return stamps[keep][order], values[keep][order]
-
-
-def _stamp(text: str) -> float:
-    stamp = stamp_from_name(text)
-    return float(text) if stamp is None else stamp
 
 
 def latlon_to_local(lat_lon_alt: np.ndarray) -> np.ndarray:
@@ -113,7 +111,7 @@ def read_scan_csv(path: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
         raise EmptyScanError("scan file is empty", path=path)
     delimiter = "," if "," in first else None
     parts = [v.strip() for v in first.split(delimiter)]
-    header = None if all(_is_number(v) for v in parts) else [v.lower() for v in parts]
+    header = None if all(is_number(v) for v in parts) else [v.lower() for v in parts]
     names = fields or tuple(header or ("x", "y", "z", "intensity"))
     try:
         with warnings.catch_warnings():  # a header-only file is an empty scan, reported below
@@ -126,14 +124,6 @@ def read_scan_csv(path: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
     if table.shape[1] != len(names):
         raise FileFormatError(f"{table.shape[1]} columns, fields are {','.join(names)}", path=path)
     return {name: table[:, k] for k, name in enumerate(names) if name != "_"}
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 class ArvcSequence(Sequence):
@@ -192,7 +182,7 @@ def open_arvc(uri: SequenceURI) -> ArvcSequence:
     scan_dir = _resolve(root, uri.option("scans", "robot0/lidar/data"))
     if not scan_dir.is_dir():
         raise DataError("scan folder does not exist", path=scan_dir)
-    files = sorted(scan_dir.glob("*.csv"), key=lambda p: (_stamp_or_inf(p.stem), p.name))
+    files = sort_by_name(list(scan_dir.glob("*.csv")))
     if not files:
         raise DataError("no <timestamp>.csv scan in the folder", path=scan_dir)
     sensor = sensor_option(uri, "os1_128")
@@ -230,10 +220,3 @@ def open_arvc(uri: SequenceURI) -> ArvcSequence:
         nonfinite=nonfinite_option(uri),
         time_unit=time_unit_option(uri),
     )
-
-
-def _stamp_or_inf(stem: str) -> float:
-    try:
-        return float(stem)
-    except ValueError:
-        return float("inf")

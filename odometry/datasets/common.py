@@ -98,6 +98,20 @@ def stamp_from_name(stem: str) -> float | None:
     return None
 
 
+def parse_stamp(text: str) -> float:
+    """Seconds of a stamp column or file name: an epoch stamp in any unit (see `stamp_from_name`), else
+    the number as it is (already seconds, e.g. since the start of the run)."""
+    stamp = stamp_from_name(text)
+    return float(text) if stamp is None else stamp
+
+
+def sort_by_name(files: list[Path]) -> list[Path]:
+    """By number when every stem is a number (so ``9`` sorts before ``10``), otherwise by name."""
+    if all(is_number(p.stem) for p in files):
+        return sorted(files, key=lambda p: (float(p.stem), p.name))
+    return sorted(files)
+
+
 def _pick(fields: dict[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray | None:
     # CloudCompare writes PLY scalar fields as "scalar_<name>".
     lowered = {key.lower().removeprefix("scalar_"): key for key in fields}
@@ -168,7 +182,7 @@ def read_csv_table(path: Path) -> tuple[list[str] | None, list[list[str]]]:
     split = (lambda line: [v.strip() for v in line.split(",")]) if "," in lines[0] else str.split
     rows = [split(line) for line in lines]
     header = None
-    if not all(_is_number(v) for v in rows[0]):
+    if not all(is_number(v) for v in rows[0]):
         header, rows = [name.lower() for name in rows[0]], rows[1:]
     width = len(header) if header else len(rows[0]) if rows else 0
     for number, row in enumerate(rows, start=2 if header else 1):
@@ -177,7 +191,7 @@ def read_csv_table(path: Path) -> tuple[list[str] | None, list[list[str]]]:
     return header, rows
 
 
-def _is_number(text: str) -> bool:
+def is_number(text: str) -> bool:
     try:
         float(text)
     except ValueError:

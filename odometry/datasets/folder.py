@@ -35,6 +35,7 @@ from odometry.datasets.common import (
     list_option,
     nonfinite_option,
     sensor_option,
+    sort_by_name,
     stamp_from_name,
     structured_to_fields,
     time_unit_option,
@@ -127,14 +128,6 @@ def list_scans(folder: Path, ext: str | None) -> list[Path]:
     if len(suffixes) > 1:
         raise ConfigError(f"folder mixes {', '.join(suffixes)} files: pick one with ext=", path=folder)
     return sort_by_name(files)
-
-
-def sort_by_name(files: list[Path]) -> list[Path]:
-    """By number when every stem is a number (so ``9`` sorts before ``10``), otherwise by name."""
-    try:
-        return sorted(files, key=lambda p: (float(p.stem), p.name))
-    except ValueError:
-        return sorted(files)
 
 
 def scan_stamps(files: list[Path], folder: Path, rate_hz: float) -> np.ndarray:

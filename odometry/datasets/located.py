@@ -16,7 +16,7 @@ import numpy as np
 from loopclosure.errors import DataError, FileFormatError
 from loopclosure.sensors import SensorProfile
 from odometry.datasets.binary import read_float_records
-from odometry.datasets.common import column_index, numeric_columns, read_csv_table, stamp_from_name
+from odometry.datasets.common import column_index, is_number, numeric_columns, parse_stamp, read_csv_table
 from odometry.frame import Frame, NonFinitePolicy, Sequence, make_frame
 
 
@@ -28,28 +28,19 @@ def read_locations(csv_path: Path, scan_dir: Path) -> tuple[list[Path], np.ndarr
     names = ("timestamp", "northing", "easting")
     columns = [column_index(header, name, csv_path) for name in names] if header else [0, 1, 2]
     values = numeric_columns([[row[c] for c in columns[1:]] for row in rows], csv_path)
-    by_value = {float(p.stem): p for p in scan_dir.glob("*.bin") if _is_float(p.stem)}
+    by_value = {float(p.stem): p for p in scan_dir.glob("*.bin") if is_number(p.stem)}
     files, stamps = [], []
     for row in rows:
         text = row[columns[0]]
         path = scan_dir / f"{text}.bin"
         if not path.is_file():
-            path = by_value.get(float(text)) if _is_float(text) else None
+            path = by_value.get(float(text)) if is_number(text) else None
         if path is None:
             raise DataError(f"the scan of CSV timestamp {text} is missing from {scan_dir}", path=csv_path)
         files.append(path)
-        stamp = stamp_from_name(text)
-        stamps.append(float(text) if stamp is None else stamp)
+        stamps.append(parse_stamp(text))
     positions = np.column_stack([values, np.zeros(len(values))])
     return files, np.asarray(stamps, dtype=np.float64), positions
-
-
-def _is_float(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 class LocatedScanSequence(Sequence):
