@@ -12,5 +12,37 @@ def main() -> None:
     """Keeps typer in command-group mode whatever the number of commands."""
 
 
+sim_app = typer.Typer(add_completion=False, no_args_is_help=True, help="The LiDAR simulator: export and preview.")
+app.add_typer(sim_app, name="sim")
+
+
+@sim_app.command("export")
+def sim_export(
+    uri: str = typer.Argument(..., help="a sequence URI, e.g. sim:town?seed=1&sensor=hdl64"),
+    out: str = typer.Argument(..., help="output folder (KITTI odometry layout)"),
+    seq: str = typer.Option("00", help="KITTI sequence id to write"),
+) -> None:
+    """Write a (simulated) sequence in KITTI odometry layout: velodyne/*.bin, calib.txt, times.txt, poses."""
+    from odometry.datasets import open_sequence
+    from odometry.sim import export_kitti
+
+    folder = export_kitti(open_sequence(uri), out, seq=seq)
+    typer.echo(f"wrote {folder}")
+
+
+@sim_app.command("preview")
+def sim_preview(
+    uri: str = typer.Argument("sim:town", help="a sim: URI"),
+    out_dir: str = typer.Argument(..., help="folder for world.png and scan_XXXXXX.png"),
+    frame: int = typer.Option(None, help="frame to show as range/intensity images (default: a third in)"),
+) -> None:
+    """Bird's-eye picture of the world with the route and revisits, and one scan as range/intensity images."""
+    from odometry.datasets import open_sequence
+    from odometry.sim.plots import preview
+
+    for path in preview(open_sequence(uri), out_dir, frame):
+        typer.echo(f"wrote {path}")
+
+
 if __name__ == "__main__":
     app()
