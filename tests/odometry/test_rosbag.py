@@ -76,3 +76,18 @@ def test_missing_rosbags_is_a_clear_error(tmp_path: Path, monkeypatch):
     monkeypatch.setitem(sys.modules, "rosbags.highlevel", None)  # what an install without the extra sees
     with pytest.raises(ConfigError, match=r"loopclosure\[rosbag\]"):
         open_sequence(f"rosbag:{bag}")
+
+
+def test_unknown_pointfield_datatype(tmp_path: Path):
+    from loopclosure.errors import FileFormatError
+
+    typestore = get_typestore(Stores.ROS2_HUMBLE)
+    msg = velodyne_pointcloud2(typestore, velodyne_cloud(0), T0 * 10**9)
+    msg.fields[3].datatype = 42
+    bag = tmp_path / "bag"
+    with Writer2(bag, version=9) as writer:
+        connection = writer.add_connection("/points", PCL2, typestore=typestore)
+        writer.write(connection, T0 * 10**9, typestore.serialize_cdr(msg, PCL2))
+    with pytest.raises(FileFormatError, match="PointField 'intensity' has unknown datatype 42") as info:
+        open_sequence(f"rosbag:{bag}")[0]
+    assert info.value.path == str(bag)
