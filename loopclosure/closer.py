@@ -407,8 +407,8 @@ class LoopCloser:
             if con.accepted:
                 self.graph.add_loop(con.match_id, con.query_id, con.relative_pose, con.information, check=False)
             self.constraints.append(con)
-        if self.keyframes:
-            self.graph.optimize()
+        # No solve here: the saved optimum stays the estimate (bit for bit) until the next keyframe or merge
+        # brings the restored factors into iSAM2.
 
 
 def _checked_scan(

@@ -173,6 +173,7 @@ class PoseGraph:
         # Trial: the loop enters as a plain Gaussian so that it pulls the graph fully (a robust kernel would see
         # the drift as a huge residual and ignore a true loop); the rise in the total error it causes is its
         # innovation chi2, which a wrong loop, fighting the odometry, makes large.
+        self._flush()  # the error before the loop must count every factor already queued
         before = self._graph_error()
         record.robust = False
         self._queue(record)
@@ -221,7 +222,8 @@ class PoseGraph:
 
     @property
     def loops(self) -> list[Factor]:
-        return [f for f in self.factors if f.kind == "loop"]
+        """Every loop factor ever added (``active`` False once removed as inconsistent), queued ones included."""
+        return [f for f in self.factors + self._pending_records if f.kind == "loop"]
 
     # ----------------------------------------------------------------- frames and files
     def interpolate(self, stamps: np.ndarray, odometry_poses: np.ndarray) -> np.ndarray:
@@ -248,7 +250,7 @@ class PoseGraph:
         with atomic_write(path) as handle:
             for id in sorted(poses):
                 handle.write(f"VERTEX_SE3:QUAT {id} {_g2o_pose(poses[id])}\n")
-            for f in self.factors:
+            for f in self.factors + self._pending_records:
                 if not f.active:
                     continue
                 info = _g2o_information(f.information)
