@@ -25,10 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import DataError
+from loopclosure.errors import ConfigError, DataError, FileFormatError
 from odometry.datasets import SequenceURI
 from odometry.datasets.common import int_option, nonfinite_option, sensor_option
 from odometry.datasets.located import LocatedScanSequence, read_locations
+
+#: Points per submap in the PointNetVLAD benchmark and IntensityOxford.
+SUBMAP_POINTS = 4096
 
 
 def find_run(root: Path, run: str | None) -> Path:
@@ -68,6 +71,16 @@ def find_location_csv(run_dir: Path, submaps: Path) -> Path:
     return found
 
 
+def check_columns(path: Path, columns: int) -> None:
+    """Both layouts are float64, so a N x 3 file often also divides into N x 4 records: use the benchmark's
+    fixed submap size (4,096 points) to catch the wrong ``columns=`` instead of returning mixed-up values."""
+    size, other = path.stat().st_size, 7 - columns
+    if size != SUBMAP_POINTS * 8 * columns and size == SUBMAP_POINTS * 8 * other:
+        raise FileFormatError(
+            f"holds {SUBMAP_POINTS} points of {other} float64 values, not {columns}: use columns={other}", path=path
+        )
+
+
 def open_pnv(uri: SequenceURI) -> LocatedScanSequence:
     root = Path(uri.path).expanduser()
     run_dir = find_run(root, uri.option("run"))
@@ -77,6 +90,9 @@ def open_pnv(uri: SequenceURI) -> LocatedScanSequence:
     csv_path = Path(uri.option("csv")).expanduser() if uri.option("csv") else find_location_csv(run_dir, submaps)
     files, stamps, positions = read_locations(csv_path, submaps)
     columns = int_option(uri, "columns", 4 if "intensityoxford" in str(run_dir).lower() else 3)
+    if columns not in (3, 4):
+        raise ConfigError(f"columns={columns} in {uri.text!r}: expected 3 or 4")
+    check_columns(files[0], columns)
     return LocatedScanSequence(
         files,
         stamps,

@@ -67,3 +67,13 @@ def test_usyd_week(tmp_path: Path):
         np.testing.assert_array_equal(frame.points, cloud[:, :3].astype(np.float64))
         np.testing.assert_array_equal(frame.intensity, cloud[:, 3])
     np.testing.assert_allclose(sequence.positions[1], [5735020.5, 619997.25, 0.0])
+
+
+def test_wrong_column_count_is_caught(tmp_path: Path):
+    from loopclosure.errors import FileFormatError
+
+    run = tmp_path / "run"
+    _write_run(run, "pointcloud_20m", "pointcloud_locations_20m.csv", STAMPS[:1], np.float64, 3)
+    # 4096 x 3 float64 values also divide into 3072 records of 4: the fixed submap size tells them apart.
+    with pytest.raises(FileFormatError, match="holds 4096 points of 3 float64 values, not 4: use columns=3"):
+        open_sequence(f"pnv:{run}?columns=4")
