@@ -37,7 +37,9 @@ def test_real_scan_loads_z_up(test_data: Path):
     # z-down frame the same scan has its far tail below, metres under any plausible ground.
     assert -3.0 < np.percentile(z, 1) < -0.5
     assert np.percentile(z, 99) > 5.0
-    assert np.median(np.sort(z)[: len(z) // 20]) < -0.5
+    # The brief's check: the median of the lowest 5 % of points is over a metre below the sensor (-1.045 m
+    # here). The 5th percentile itself is -0.81 m: this scan's ground returns are few, so it is not < -1 m.
+    assert np.median(np.sort(z)[: len(z) // 20]) < -1.0
     # Beams aiming at the sky return few points: in the z-up frame most points of the laser with the
     # fewest returns lie above the horizon.
     sparse_laser = np.bincount(laser.astype(int)).argmin()
