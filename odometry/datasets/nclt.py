@@ -2,7 +2,8 @@
 
 URI: ``nclt:ROOT/2012-01-15`` (the date folder holding ``velodyne_sync/``) or ``nclt:ROOT?date=2012-01-15``.
 Options: ``gt=FILE`` (default: ``groundtruth_<date>.csv`` in the date folder, its parent, or
-``<parent>/ground_truth/``), ``outside=keep|drop``, ``sensor=hdl32``, ``nonfinite=drop|raise``.
+``<parent>/ground_truth/``), ``outside=keep|drop``, ``calib=x,y,z,roll,pitch,yaw`` (metres, degrees; the
+body -> Velodyne calibration, default below), ``sensor=hdl32``, ``nonfinite=drop|raise``.
 
 Scans (``velodyne_sync/<utime>.bin``, utime in microseconds): 8-byte little-endian records, x, y, z
 ``uint16`` (metres = raw * 0.005 - 100), intensity ``uint8``, laser id ``uint8`` (kept as ``Frame.ring``:
@@ -23,7 +24,9 @@ every frame has a pose) or kept with ``gt_pose=None`` (``outside=keep``; `gt_pos
 every scan is covered, and ``gt_valid`` says which are).
 
 Calibration: ``T_body_velodyne`` from the NCLT paper and devkit (``x_body_vel``): translation
-(0.002, -0.004, -0.957) m, roll/pitch/yaw (0.807, 0.166, -90.703) degrees, same Euler convention.
+(0.002, -0.004, -0.957) m, roll/pitch/yaw (0.807, 0.166, -90.703) degrees, same Euler convention, as the
+devkit's ``project_vel_to_cam.py`` applies it to ``velodyne_sync`` points. Some third-party tools hold that
+``velodyne_sync`` already carries the -90.703 degree yaw and use yaw 0 instead: ``calib=`` switches.
 """
 
 from __future__ import annotations
@@ -57,9 +60,9 @@ def ssc_to_pose(xyz: np.ndarray, rpy: np.ndarray) -> np.ndarray:
     return poses
 
 
-def body_to_velodyne() -> np.ndarray:
+def body_to_velodyne(xyz_rpy_deg: tuple[float, ...] = BODY_VELODYNE_XYZ_RPY_DEG) -> np.ndarray:
     """``T_body_velodyne`` in NCLT's z-down frames."""
-    values = np.asarray(BODY_VELODYNE_XYZ_RPY_DEG)
+    values = np.asarray(xyz_rpy_deg, dtype=np.float64)
     return ssc_to_pose(values[:3], np.radians(values[3:]))[0]
 
 
@@ -97,10 +100,25 @@ def read_nclt_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return table[:, 0] * 1e-6, ssc_to_pose(table[:, 1:4], table[:, 4:7])
 
 
-def lidar_groundtruth(gt_stamps: np.ndarray, body_poses: np.ndarray, scan_stamps: np.ndarray) -> np.ndarray:
+def lidar_groundtruth(
+    gt_stamps: np.ndarray, body_poses: np.ndarray, scan_stamps: np.ndarray, t_body_velodyne: np.ndarray
+) -> np.ndarray:
     """z-up ``T_world_lidar`` at the scan stamps, by SE(3) interpolation of the body poses."""
     body = interpolate_poses(gt_stamps, body_poses, scan_stamps)
-    return FLIP @ body @ body_to_velodyne() @ FLIP
+    return FLIP @ body @ t_body_velodyne @ FLIP
+
+
+def calib_option(uri: SequenceURI) -> np.ndarray:
+    text = uri.option("calib")
+    if not text:
+        return body_to_velodyne()
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 6:
+        raise ConfigError(f"calib={text!r} in {uri.text!r}: expected x,y,z,roll,pitch,yaw (m, deg)")
+    return body_to_velodyne(values)
 
 
 class NcltSequence(Sequence):
@@ -183,5 +201,5 @@ def open_nclt(uri: SequenceURI) -> NcltSequence:
         if not scan_files:
             raise DataError("no scan inside the ground-truth time span", path=gt_file)
         scan_stamps, valid = scan_stamps[valid], valid[valid]
-    gt = lidar_groundtruth(gt_stamps, body_poses, scan_stamps)
+    gt = lidar_groundtruth(gt_stamps, body_poses, scan_stamps, calib_option(uri))
     return NcltSequence(scan_files, sensor, name, gt, valid, policy)

@@ -4,6 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from loopclosure.errors import ConfigError
 from odometry.datasets import open_sequence
 from odometry.datasets.nclt import body_to_velodyne
 
@@ -128,6 +129,13 @@ def test_groundtruth_is_interpolated_in_se3(tmp_path: Path):
     assert kept[0].gt_pose is None and kept[3].gt_pose is None
     np.testing.assert_allclose(kept[1].gt_pose, expected[0], atol=1e-9)
     np.testing.assert_array_equal(kept.gt_valid, [False, True, True, False])
+
+    # The calibration can be overridden (e.g. yaw 0 for tools that hold velodyne_sync is pre-rotated).
+    no_yaw = open_sequence(f"nclt:{date}?calib=0.002,-0.004,-0.957,0.807,0.166,0")
+    t_bv0 = _ssc(0.002, -0.004, -0.957, *np.radians([0.807, 0.166, 0.0]))
+    np.testing.assert_allclose(no_yaw.gt_poses[0], flip @ mid1 @ t_bv0 @ flip, atol=1e-9)
+    with pytest.raises(ConfigError, match="calib="):
+        open_sequence(f"nclt:{date}?calib=1,2,3")
 
 
 def test_synthetic_scan_bytes_read_back(tmp_path: Path):
