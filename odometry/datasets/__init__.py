@@ -2,8 +2,16 @@
 
 ``open_sequence("kitti:/data/kitti?seq=00")`` picks the reader registered for ``kitti``. A URI is
 ``scheme:path?key=value&key=value``; a bare path with no scheme is opened by `detect_scheme`.
-Readers are imported only when their scheme is used, so optional dependencies (rosbags, trimesh) are
-needed only by those who use them.
+Readers are imported only when their scheme is used, so optional dependencies (rosbags) are needed only
+by those who use them. Each reader module documents its layout and options:
+
+- ``kitti:`` `odometry.datasets.kitti`, ``folder:`` `odometry.datasets.folder` (PCD, PLY, bin, npy/npz),
+  ``nclt:`` `odometry.datasets.nclt`, ``arvc:`` `odometry.datasets.arvc`, ``pnv:``/``oxford:``
+  `odometry.datasets.oxford`, ``usyd:`` `odometry.datasets.usyd`, ``rosbag:`` `odometry.datasets.rosbag`,
+  ``sim:`` the simulator (`odometry.sim`).
+
+Options every reader takes: ``nonfinite=drop|raise`` (NaN/inf points dropped with a
+`odometry.frame.NonFinitePointsWarning` that counts them, or a `NonFiniteError`) and ``sensor=NAME``.
 """
 
 from __future__ import annotations
