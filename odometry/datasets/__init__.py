@@ -10,7 +10,7 @@ by those who use them. Each reader module documents its layout and options:
   `odometry.datasets.oxford`, ``usyd:`` `odometry.datasets.usyd`, ``rosbag:`` `odometry.datasets.rosbag`,
   ``sim:`` the simulator (`odometry.sim`).
 
-Options every reader takes: ``nonfinite=drop|raise`` (NaN/inf points dropped with a
+Options every file reader takes: ``nonfinite=drop|raise`` (NaN/inf points dropped with a
 `odometry.frame.NonFinitePointsWarning` that counts them, or a `NonFiniteError`) and ``sensor=NAME``.
 """
 
