@@ -1,9 +1,9 @@
 """ROS 1 bags, ROS 2 bags (sqlite3 or MCAP storage) through `rosbags` (the optional ``[rosbag]`` extra).
 
 URI: ``rosbag:PATH?topic=/points`` where PATH is a ROS 1 ``.bag`` file or a ROS 2 bag folder (the one with
-``metadata.yaml``; a ``.db3``/``.mcap`` file inside such a folder is taken as the folder). Without
+``metadata.yaml``; a ``.db3``/``.mcap`` file inside such a folder is taken as the folder), or a bare
+``.mcap`` file (read with rosbags' MCAP storage reader and the schemas the file carries). Without
 ``topic=`` the only ``sensor_msgs/PointCloud2`` topic is used; several is an error that lists them.
-A bare ``.mcap`` file with no ``metadata.yaml`` beside it is not supported (rosbags needs the metadata).
 
 Each PointCloud2 message is one frame: ``x``, ``y``, ``z`` and the optional intensity, per-point time and
 ring fields named as in `odometry.datasets.common` (``intensity``, ``t``, ``time``, ``ring``...), decoded
@@ -43,13 +43,55 @@ def _anyreader():
     return AnyReader
 
 
+class McapFileReader:
+    """A bare MCAP file (no ``metadata.yaml``) through rosbags' MCAP storage reader, offering the calls of
+    ``AnyReader`` that `RosbagSequence` makes."""
+
+    def __init__(self, paths: list[Path]):
+        from rosbags.rosbag2.storage_mcap import McapReader
+
+        self._storage = McapReader(paths[0])
+        self.connections: list = []
+        self.typestore = None
+
+    def open(self) -> None:
+        from rosbags.interfaces import MessageDefinitionFormat
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+        self._storage.open()
+        self.connections = list(self._storage.connections)
+        # Standard messages come from the ROS 2 store; definitions the file carries add custom types.
+        typestore = get_typestore(Stores.ROS2_HUMBLE)
+        carried = {}
+        for connection in self.connections:
+            if connection.msgdef.format == MessageDefinitionFormat.MSG:
+                carried.update(get_types_from_msg(connection.msgdef.data, connection.msgtype))
+        typestore.register({name: value for name, value in carried.items() if name not in typestore.fielddefs})
+        self.typestore = typestore
+
+    def messages(self, connections: list) -> Iterator[tuple[Any, int, bytes]]:
+        yield from self._storage.messages(connections)
+
+    def deserialize(self, raw: bytes, msgtype: str) -> Any:
+        return self.typestore.deserialize_cdr(raw, msgtype)
+
+    def close(self) -> None:
+        self._storage.close()
+
+
+def is_bare_mcap(path: Path) -> bool:
+    return path.is_file() and path.suffix == ".mcap" and not (path.parent / "metadata.yaml").is_file()
+
+
 def bag_path(path: Path) -> Path:
-    """The path rosbags opens: a ROS 1 ``.bag`` file or a ROS 2 bag folder."""
+    """The path rosbags opens: a ROS 1 ``.bag`` file, a ROS 2 bag folder or a bare ``.mcap`` file."""
     if not path.exists():
         raise DataError("bag does not exist", path=path)
+    if is_bare_mcap(path):
+        return path
     if path.is_file() and path.suffix in {".db3", ".mcap"}:
         if not (path.parent / "metadata.yaml").is_file():
-            raise DataError("no metadata.yaml beside this ROS 2 storage file (a bare MCAP is unsupported)", path=path)
+            raise DataError("no metadata.yaml beside this ROS 2 storage file", path=path)
         return path.parent
     if path.is_dir() and not (path / "metadata.yaml").is_file():
         raise DataError("folder is not a ROS 2 bag (no metadata.yaml)", path=path)
@@ -103,7 +145,8 @@ class RosbagSequence(Sequence):
         self.sensor = sensor
         self.nonfinite = nonfinite
         self.time_unit = time_unit
-        self._reader_class = _anyreader()
+        any_reader = _anyreader()  # also tells a user without the extra what to install
+        self._reader_class = McapFileReader if is_bare_mcap(self.path) else any_reader
         self._reader = None
         self._cursor: Iterator | None = None
         self._position = 0

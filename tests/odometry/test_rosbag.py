@@ -48,6 +48,11 @@ def test_ros2_bag(tmp_path: Path, storage):
             writer.write(other, stamp + 6, typestore.serialize_cdr(text, "std_msgs/msg/String"))
     _check(open_sequence(f"rosbag:{bag}"), clouds, stamps)
     _check(open_sequence(f"{bag}?topic=/velodyne_points"), clouds, stamps)  # bare path: detected as a bag
+    if storage == StoragePlugin.MCAP:
+        # The same MCAP file on its own, without the metadata.yaml of its bag folder.
+        bare = tmp_path / "alone.mcap"
+        bare.write_bytes(next(bag.glob("*.mcap")).read_bytes())
+        _check(open_sequence(f"{bare}"), clouds, stamps)
 
 
 def test_ros1_bag_and_topic_choice(tmp_path: Path):
