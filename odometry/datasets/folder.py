@@ -13,8 +13,9 @@ URI: ``folder:PATH?key=value...`` (a bare path with no scheme lands here too). O
 
 Files are sorted by number when every name is a number, otherwise by name. Frame stamps come from the TUM
 poses, else from names that are epoch stamps (``1326652795280148.pcd``), else from ``times.txt`` in the
-folder, else from the index and the sensor rate. ``.npz`` files hold either ``points`` (N, 3|4) plus
-optional per-point arrays (``intensity``, ``time``, ``ring``...), or one array per named field.
+folder or KITTI raw's ``timestamps.txt`` (dates) in it or its parent, else from the index and sensor rate.
+``.npz`` files hold either ``points`` (N, 3|4) plus optional per-point arrays (``intensity``, ``time``,
+``ring``...), or one array per named field.
 """
 
 from __future__ import annotations
@@ -134,13 +135,30 @@ def scan_stamps(files: list[Path], folder: Path, rate_hz: float) -> np.ndarray:
     from_names = [stamp_from_name(p.stem) for p in files]
     if all(stamp is not None for stamp in from_names):
         return np.asarray(from_names, dtype=np.float64)
-    times_file = folder / "times.txt"
-    if times_file.is_file():
-        stamps = np.loadtxt(times_file, dtype=np.float64, ndmin=1)
+    # times.txt (KITTI odometry) beside the scans; timestamps.txt (KITTI raw) there or one folder up.
+    candidates = [folder / "times.txt", folder / "timestamps.txt", folder.parent / "timestamps.txt"]
+    stamp_file = next((p for p in candidates if p.is_file()), None)
+    if stamp_file is not None:
+        stamps = read_stamp_file(stamp_file)
         if len(stamps) != len(files):
-            raise PoseMismatchError(f"{len(stamps)} stamps for {len(files)} scans", path=times_file)
+            raise PoseMismatchError(f"{len(stamps)} stamps for {len(files)} scans", path=stamp_file)
         return stamps
     return np.arange(len(files), dtype=np.float64) / rate_hz
+
+
+def read_stamp_file(path: Path) -> np.ndarray:
+    """One stamp a line: seconds, or KITTI raw's ``2011-09-26 13:02:25.964389445`` (UTC, nanoseconds)."""
+    lines = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+    try:
+        return np.asarray([float(line) for line in lines], dtype=np.float64)
+    except ValueError:
+        pass
+    try:
+        nanoseconds = np.asarray([np.datetime64(line.replace(" ", "T"), "ns") for line in lines]).astype(np.int64)
+    except ValueError as err:
+        raise FileFormatError(f"stamps are neither seconds nor dates: {err}", path=path) from None
+    # Whole seconds and the fraction apart, so that the float64 result keeps its microseconds.
+    return (nanoseconds // 10**9).astype(np.float64) + (nanoseconds % 10**9) * 1e-9
 
 
 class FolderSequence(Sequence):

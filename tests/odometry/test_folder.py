@@ -162,3 +162,16 @@ def test_read_pcd_names_fields(tmp_path: Path):
     cloud = random_cloud(5)
     write_pcd(tmp_path / "a.pcd", cloud, "ascii")
     assert set(read_pcd(tmp_path / "a.pcd")) == set(cloud)
+
+
+def test_kitti_raw_layout_stamps(tmp_path: Path):
+    """KITTI raw: velodyne_points/data/*.bin with dates in velodyne_points/timestamps.txt."""
+    data = tmp_path / "velodyne_points" / "data"
+    data.mkdir(parents=True)
+    for k in range(3):
+        np.zeros((4, 4), np.float32).tofile(data / f"{k:010d}.bin")
+    dates = ["2011-09-26 13:02:25.964389445", "2011-09-26 13:02:26.068528959", "2011-09-26 13:02:26.172630405"]
+    (tmp_path / "velodyne_points" / "timestamps.txt").write_text("\n".join(dates) + "\n")
+    sequence = open_sequence(f"folder:{data}")
+    epoch = 1317042145.0  # 2011-09-26 13:02:25 UTC
+    np.testing.assert_allclose(sequence.stamps - epoch, [0.964389445, 1.068528959, 1.172630405], rtol=0, atol=1e-6)
