@@ -120,6 +120,8 @@ class Sequence(ABC):
     name: str = "sequence"
     sensor: SensorProfile
     uri: str = ""
+    #: The reader's URI scheme (``kitti``, ``folder``...), set by `open_sequence` (also for bare paths).
+    scheme: str = ""
 
     @abstractmethod
     def __len__(self) -> int: ...

@@ -73,7 +73,7 @@ def summarize(sequence: Sequence, max_frames: int | None = None, progress=None) 
     stamps = sequence.stamps
     return SequenceSummary(
         name=sequence.name,
-        scheme=sequence.uri.partition(":")[0] if sequence.uri else "",
+        scheme=sequence.scheme,
         sensor=sequence.sensor.name,
         frames=count,
         points_min=int(min(sizes)),

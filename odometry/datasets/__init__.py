@@ -90,6 +90,7 @@ def open_sequence(uri: str) -> Sequence:
     module = importlib.import_module(module_name)
     sequence = getattr(module, factory)(parsed)
     sequence.uri = parsed.text
+    sequence.scheme = parsed.scheme
     return sequence
 
 

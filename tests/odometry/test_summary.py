@@ -50,6 +50,8 @@ def test_info_on_a_folder(tmp_path: Path):
     assert rows["per-point time"] == "yes"
     assert rows["ground truth"] == "poses"
     assert rows["path length"] == "10.0 m"
+    assert rows["reader"] == "folder"
+    assert _info(uri.removeprefix("folder:"))["reader"] == "folder"  # a bare path names its reader too
 
 
 def test_summary_figures(tmp_path: Path):
