@@ -137,7 +137,9 @@ def plot_scan(sequence, index: int, path: str | Path) -> Path:
         )
     ):
         ax = fig.add_subplot(grid[row, :])
-        shown = ax.imshow(image, aspect=aspect, cmap=cmap, interpolation="nearest")
+        colours = matplotlib.colormaps[cmap].copy()
+        colours.set_bad("black")  # no return
+        shown = ax.imshow(image, aspect=aspect, cmap=colours, interpolation="nearest")
         ax.set_title(title, fontsize=9)
         ax.set_yticks([])
         fig.colorbar(shown, ax=ax, fraction=0.015, pad=0.01)

@@ -41,42 +41,88 @@ class DriveStyle:
 Node = tuple[int, int]
 
 
-def plan_walk(layout: TownLayout, length_m: float, rng: np.random.Generator, style: DriveStyle) -> list[Node]:
-    """A walk over the inner junctions of the grid (never a U-turn) covering at least ``length_m``.
+def _neighbours(layout: TownLayout, node: Node) -> list[Node]:
+    """Inner junctions next to ``node`` (the outer streets have buildings on one side only)."""
+    nx, ny = layout.shape
+    out = []
+    for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        i, j = node[0] + di, node[1] + dj
+        if 1 <= i <= nx - 2 and 1 <= j <= ny - 2:
+            out.append((i, j))
+    return out
 
-    The walk first prefers new streets, then, past ``revisit_after``, streets already driven (in either
-    direction), so a long route comes back to known places, sometimes the other way round.
+
+def _edge_length(layout: TownLayout, a: Node, b: Node) -> float:
+    return float(np.linalg.norm(layout.node(*b) - layout.node(*a)))
+
+
+def _random_walk(layout, walk: list[Node], until_m: float, travelled: float, rng, prefer_seen: bool, seen: set):
+    """Extend ``walk`` (never a U-turn) until ``travelled`` reaches ``until_m``; returns the new length."""
+    while travelled < until_m:
+        here, previous = walk[-1], (walk[-2] if len(walk) > 1 else None)
+        options = [n for n in _neighbours(layout, here) if n != previous]
+        weights = []
+        for option in options:
+            known = frozenset((here, option)) in seen
+            weight = (4.0 if known else 1.0) if prefer_seen else (0.3 if known else 3.0)
+            if previous is not None and np.all(np.subtract(option, here) == np.subtract(here, previous)):
+                weight *= 1.5  # going straight on is the most common choice
+            weights.append(weight)
+        nxt = options[int(rng.choice(len(options), p=np.asarray(weights) / np.sum(weights)))]
+        seen.add(frozenset((here, nxt)))
+        travelled += _edge_length(layout, here, nxt)
+        walk.append(nxt)
+    return travelled
+
+
+def _path_without_uturn(layout, start: Node, previous: Node, goal: Node, not_from: Node) -> list[Node] | None:
+    """Fewest-edges path from ``start`` (arrived from ``previous``) to ``goal``, not arriving from ``not_from``."""
+    from collections import deque
+
+    queue = deque([(start, previous)])
+    parent: dict[tuple[Node, Node], tuple[Node, Node] | None] = {(start, previous): None}
+    while queue:
+        state = queue.popleft()
+        node, prev = state
+        if node == goal and prev != not_from and state != (start, previous):
+            path = []
+            while state is not None:
+                path.append(state[0])
+                state = parent[state]
+            return path[::-1]
+        for nxt in _neighbours(layout, node):
+            if nxt != prev and (nxt, node) not in parent:
+                parent[(nxt, node)] = state
+                queue.append((nxt, node))
+    return None
+
+
+def plan_walk(layout: TownLayout, length_m: float, rng: np.random.Generator, style: DriveStyle) -> list[Node]:
+    """Junctions of a drive of at least ``length_m`` over the inner streets of the grid (never a U-turn).
+
+    Explore new streets for ``revisit_after`` of the length, drive back to a junction seen early on, then
+    retrace the first part of the drive backwards (revisits in the opposite direction), and go on
+    preferring known streets (revisits in the same direction).
     """
     nx, ny = layout.shape
     if nx < 4 or ny < 4:
         raise ConfigError("the street grid needs at least 4 x 4 streets")
     inner = [(i, j) for i in range(1, nx - 1) for j in range(1, ny - 1)]
-    start = inner[len(inner) // 2]
-    walk = [start]
-    visited: set[frozenset[Node]] = set()
-    travelled = 0.0
-    previous: Node | None = None
-    while travelled < length_m:
-        here = walk[-1]
-        options = [
-            (here[0] + di, here[1] + dj)
-            for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))
-            if 1 <= here[0] + di <= nx - 2 and 1 <= here[1] + dj <= ny - 2 and (here[0] + di, here[1] + dj) != previous
-        ]
-        revisiting = travelled > style.revisit_after * length_m
-        weights = []
-        for option in options:
-            seen = frozenset((here, option)) in visited
-            weight = (4.0 if seen else 1.0) if revisiting else (0.3 if seen else 3.0)
-            if previous is not None and np.all(np.subtract(option, here) == np.subtract(here, previous)):
-                weight *= 1.5  # going straight on is the most common choice
-            weights.append(weight)
-        weights = np.asarray(weights) / np.sum(weights)
-        nxt = options[int(rng.choice(len(options), p=weights))]
-        visited.add(frozenset((here, nxt)))
-        travelled += float(np.linalg.norm(layout.node(*nxt) - layout.node(*here)))
-        previous = here
-        walk.append(nxt)
+    walk = [inner[len(inner) // 2]]
+    seen: set[frozenset[Node]] = set()
+    travelled = _random_walk(layout, walk, style.revisit_after * length_m, 0.0, rng, False, seen)
+    if travelled < length_m and len(walk) >= 4:
+        target = max(len(walk) // 3, 1)
+        back = _path_without_uturn(layout, walk[-1], walk[-2], walk[target], walk[target - 1])
+        if back is not None:
+            retrace = back[1:] + walk[target - 1 :: -1]
+            for node in retrace:
+                if travelled >= length_m:
+                    break
+                travelled += _edge_length(layout, walk[-1], node)
+                seen.add(frozenset((walk[-1], node)))
+                walk.append(node)
+    _random_walk(layout, walk, length_m, travelled, rng, True, seen)
     return walk
 
 

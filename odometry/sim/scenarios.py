@@ -131,6 +131,7 @@ def build_sensor(opts: SimOptions) -> SimSensor:
         calibration_seed=opts.seed,
         elevation_error_deg=0.04 if opts.calib else 0.0,
         range_offset_m=0.01 if opts.calib else 0.0,
+        elevation_bias_deg=None if opts.calib else 0.0,
         range_noise_m=opts.noise,
     )
 

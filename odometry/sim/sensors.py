@@ -9,6 +9,7 @@ seconds after the sweep start.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -29,6 +30,11 @@ COLUMN_OPTIONS: dict[str, tuple[int, ...]] = {
 #: One-sigma range noise of each sensor (metres), from the data sheets (+-2 cm HDL-64E, +-3 cm others).
 RANGE_NOISE_M: dict[str, float] = {"vlp16": 0.03, "hdl32": 0.02, "hdl64": 0.02, "os1_128": 0.03}
 
+#: Systematic elevation error of a unit (degrees, all beams alike). KITTI's HDL-64E scans are known to be
+#: bent by an intrinsic calibration error of about 0.22 deg (corrected in IMLS-SLAM and CT-ICP); the others
+#: get a smaller default.
+ELEVATION_BIAS_DEG: dict[str, float] = {"vlp16": 0.1, "hdl32": 0.1, "hdl64": 0.22, "os1_128": 0.1}
+
 #: Mounting height of the sensor above the road (KITTI's HDL-64E sits 1.73 m up).
 MOUNT_HEIGHT_M = 1.73
 
@@ -45,7 +51,7 @@ def beam_elevations_deg(profile: SensorProfile) -> np.ndarray:
     return profile.vertical_angles_deg()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SimSensor:
     """A simulated sensor: its profile plus the beam layout as built (with its calibration errors).
 
@@ -87,13 +93,27 @@ class SimSensor:
         return np.arange(self.columns) * (self.sweep_s / self.columns)
 
     def directions(self, true_beams: bool = True) -> np.ndarray:
-        """(B, C, 3) unit ray directions in the sensor frame (x forward, y left, z up).
+        """(B, C, 3) unit ray directions in the sensor frame (x forward, y left, z up), read-only.
 
         ``true_beams`` adds the calibration errors (where the light really goes); without it the
         nominal directions the driver assumes come back.
         """
-        elevation = self.elevations_deg + (self.elevation_errors_deg if true_beams else 0.0)
-        return spherical_directions(np.deg2rad(elevation), self.azimuths())
+        return self._true_directions if true_beams else self._nominal_directions
+
+    @cached_property
+    def _true_directions(self) -> np.ndarray:
+        return _frozen(
+            spherical_directions(np.deg2rad(self.elevations_deg + self.elevation_errors_deg), self.azimuths())
+        )
+
+    @cached_property
+    def _nominal_directions(self) -> np.ndarray:
+        return _frozen(spherical_directions(np.deg2rad(self.elevations_deg), self.azimuths()))
+
+
+def _frozen(array: np.ndarray) -> np.ndarray:
+    array.flags.writeable = False
+    return array
 
 
 def spherical_directions(elevations: np.ndarray, azimuths: np.ndarray) -> np.ndarray:
@@ -112,6 +132,7 @@ def make_sim_sensor(
     calibration_seed: int = 0,
     elevation_error_deg: float = 0.04,
     range_offset_m: float = 0.01,
+    elevation_bias_deg: float | None = None,
     range_noise_m: float | None = None,
 ) -> SimSensor:
     """Build a simulated sensor by name.
@@ -122,6 +143,8 @@ def make_sim_sensor(
         calibration_seed: the unit's "serial number": draws its beam errors.
         elevation_error_deg: one-sigma per-beam elevation error (0 for an ideal sensor).
         range_offset_m: one-sigma per-beam range bias.
+        elevation_bias_deg: error shared by all beams (the real beams point lower than the nominal ones);
+            None takes `ELEVATION_BIAS_DEG` of the sensor, 0 for an ideal sensor.
         range_noise_m: one-sigma range noise; None takes the data-sheet value.
     """
     profile = get_sensor(name)
@@ -134,13 +157,14 @@ def make_sim_sensor(
     elevations = beam_elevations_deg(profile)
     rng = np.random.default_rng([calibration_seed, len(elevations)])
     noise = RANGE_NOISE_M[profile.name] if range_noise_m is None else float(range_noise_m)
+    bias = ELEVATION_BIAS_DEG[profile.name] if elevation_bias_deg is None else float(elevation_bias_deg)
     if noise < 0:
         raise ConfigError(f"range noise must be >= 0, got {noise}")
     return SimSensor(
         profile=profile.with_overrides(columns=columns),
         columns=columns,
         elevations_deg=elevations,
-        elevation_errors_deg=rng.normal(0.0, elevation_error_deg, len(elevations)),
+        elevation_errors_deg=rng.normal(0.0, elevation_error_deg, len(elevations)) - bias,
         range_offsets_m=rng.normal(0.0, range_offset_m, len(elevations)),
         range_noise_m=noise,
     )

@@ -25,7 +25,7 @@ from odometry.sim.scenarios import Plan, SimOptions, build_sensor, gps_positions
 from odometry.sim.sensors import SimSensor
 
 _SCENES: OrderedDict[tuple, WorldScene] = OrderedDict()
-_MAX_SCENES = 3
+_MAX_SCENES = 4  # one per campus session by default
 
 
 def scene_for(plan: Plan) -> WorldScene:

@@ -277,7 +277,8 @@ def trees(
         n_leaves = int(round(leaves * foliage * (crown_r[k] / 2.7) ** 2))
         if n_leaves:
             radii = crown_r[k] * np.array([1.0, 1.0, 0.85])
-            mesh.add(leaf_clumps(center, n_leaves, radii, 0.32, rng), Material.FOLIAGE)
+            # Sparse crowns (autumn, winter) keep smaller, curled leaves.
+            mesh.add(leaf_clumps(center, n_leaves, radii, 0.32 * (0.5 + 0.5 * foliage), rng), Material.FOLIAGE)
 
 
 def street_lights(mesh: MeshBuilder, xy: np.ndarray, z0: np.ndarray, toward: np.ndarray):

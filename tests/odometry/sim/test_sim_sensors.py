@@ -71,8 +71,12 @@ def test_points_per_sweep_and_angles_in_a_closed_room(name):
 
 
 def test_calibration_error_bends_the_scan_but_not_the_reported_angles():
-    ideal = make_sim_sensor("vlp16", elevation_error_deg=0.0, range_offset_m=0.0, range_noise_m=0.0)
-    real = make_sim_sensor("vlp16", elevation_error_deg=0.2, range_offset_m=0.0, range_noise_m=0.0)
+    ideal = make_sim_sensor(
+        "vlp16", elevation_error_deg=0.0, range_offset_m=0.0, range_noise_m=0.0, elevation_bias_deg=0.0
+    )
+    real = make_sim_sensor(
+        "vlp16", elevation_error_deg=0.2, range_offset_m=0.0, range_noise_m=0.0, elevation_bias_deg=0.0
+    )
     poses = np.repeat(np.eye(4)[None], ideal.columns, axis=0)
     a = render_sweep(_room_scene(), ideal, poses, np.eye(4), np.random.default_rng(0), dropouts=False)
     b = render_sweep(_room_scene(), real, poses, np.eye(4), np.random.default_rng(0), dropouts=False)
