@@ -281,27 +281,22 @@ class LoopCloser:
         return accepted
 
     def _localize(self, query: PreparedCloud, descriptor: np.ndarray) -> LocalizationResult | None:
-        poses = self.optimized_poses()
-        best = None
+        # candidates come best descriptor distance first; the first that verifies is the answer
         for cand in self.detector.rank(descriptor)[: self.config.localization_candidates]:
             reg = self.verifier.register(
                 query, self.verifier.get(cand.match_id), self.verifier.initial_guesses(cand.yaw)
             )
             if reg is None or self.verifier.judge(reg) != "accepted":
                 continue
-            if best is None or reg.inlier_ratio > best[1].inlier_ratio:
-                best = (cand, reg)
-        if best is None:
-            return None
-        cand, reg = best
-        return LocalizationResult(
-            pose=poses[cand.match_id] @ reg.T_match_query,
-            match_id=cand.match_id,
-            relative_pose=reg.T_match_query,
-            fitness=reg.rmse,
-            inlier_ratio=reg.inlier_ratio,
-            descriptor_distance=cand.descriptor_distance,
-        )
+            return LocalizationResult(
+                pose=self.optimized_poses()[cand.match_id] @ reg.T_match_query,
+                match_id=cand.match_id,
+                relative_pose=reg.T_match_query,
+                fitness=reg.rmse,
+                inlier_ratio=reg.inlier_ratio,
+                descriptor_distance=cand.descriptor_distance,
+            )
+        return None
 
     def _inter_session_loops(self, other: LoopCloser, offset: int) -> list[LoopConstraint]:
         links = []

@@ -44,7 +44,7 @@ class VerifierConfig(BaseModel):
     coarse_max_correspondence_m: float = Field(2.0, gt=0, description="correspondence distance of coarse passes")
     coarse_inlier_distance_m: float = Field(1.0, gt=0, description="inlier distance ranking the coarse results")
     early_stop_inlier_ratio: float = Field(
-        0.7, ge=0, le=1, description="a coarse result with this coarse inlier ratio ends the search over guesses"
+        0.55, ge=0, le=1, description="a coarse result with this coarse inlier ratio ends the search over guesses"
     )
     fine_max_correspondence_m: float = Field(0.5, gt=0, description="correspondence distance of the fine pass")
     max_iterations: int = Field(20, ge=1, description="GICP iterations per pass")
@@ -56,10 +56,10 @@ class VerifierConfig(BaseModel):
         20.0, ge=0, description="a fixed yaw this close to an already tried guess is skipped"
     )
     inlier_distance_m: float = Field(0.5, gt=0, description="query points this close to the match are inliers")
-    min_inlier_ratio: float = Field(0.5, ge=0, le=1, description="accepted only with this share of inliers")
+    min_inlier_ratio: float = Field(0.35, ge=0, le=1, description="accepted only with this share of inliers")
     min_inliers: int = Field(100, ge=1, description="accepted only with at least this many inliers")
     max_rmse_m: float = Field(
-        0.15, gt=0, description="accepted only when the RMSE of the inliers' point-to-plane distances is below this"
+        0.2, gt=0, description="accepted only when the RMSE of the inliers' point-to-plane distances is below this"
     )
     information_scale: float = Field(
         3e-3, gt=0, description="information = scale * GICP Hessian (see module docstring)"

@@ -107,3 +107,33 @@ def test_config_yaml_round_trip_and_errors(tmp_path):
     for section in (config.detector, config.verifier, config.posegraph):
         for name, field in type(section).model_fields.items():
             assert field.description, name
+
+
+@pytest.fixture(scope="module")
+def sim_town():
+    """Keyframes of the first 560 frames of sim:town (VLP-16, deskewed as a front end would): the start is
+    revisited from frame ~490 on, crossing it at 90 degrees."""
+    datasets = pytest.importorskip("odometry.datasets")
+    pytest.importorskip("odometry.sim")
+    seq = datasets.open_sequence("sim:town?seed=1&sensor=vlp16&frames=560&deskewed=1")
+    # dense keyframes where the drive starts and ends (the revisit), sparse in between to keep the test short
+    return seq, np.r_[0:100:10, 100:440:20, 440:560:10]
+
+
+def test_sim_town_loops_are_true_revisits_and_lower_the_ate(sim_town):
+    from _loop_world import drifting_odometry
+
+    seq, frames = sim_town
+    gt = seq.gt_poses[frames]
+    odo = drifting_odometry(gt, yaw_bias=0.002, scale=1.01, seed=1)  # about 1% drift
+    closer = LoopCloser("scancontext", sensor=seq.sensor)
+    for k, i in enumerate(frames):
+        frame = seq[int(i)]
+        closer.add_keyframe(k, frame.points, frame.intensity, odo[k], stamp=frame.stamp, frame_index=int(i))
+    accepted = [c for c in closer.constraints if c.accepted]
+    assert accepted
+    for con in accepted:  # no false positive: each accepted loop's relative pose is the true one
+        t_err, r_err = relative_error(con, gt)
+        assert t_err < 0.5 and r_err < 2.0, (con.query_id, con.match_id, t_err, r_err)
+    poses = closer.optimized_poses()
+    assert ate(gt, np.array([poses[k] for k in range(len(frames))])) < 0.5 * ate(gt, odo)

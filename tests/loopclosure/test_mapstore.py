@@ -116,3 +116,36 @@ def test_merge_a_second_session_into_the_map(saved):
         assert np.linalg.norm(E[:3, 3]) < 0.5 and np.degrees(rotation_angle(E)) < 2.0
     with pytest.raises(DataError, match="collide"):
         merged.merge(session, id_offset=0)
+
+
+@pytest.fixture(scope="module")
+def campus(tmp_path_factory):
+    """A map of session 0 of a small two-session sim:campus (ground-truth poses), saved to disk."""
+    sim = pytest.importorskip("odometry.sim")
+    sessions = sim.open_sessions("sim:campus?sessions=2&sensor=vlp16&length_m=300&deskewed=1")
+    first = sessions[0]
+    closer = LoopCloser("scancontext", sensor=first.sensor)
+    for i in range(0, len(first), 8):
+        frame = first[i]
+        closer.add_keyframe(i, frame.points, frame.intensity, first.gt_poses[i], stamp=frame.stamp)
+    path = tmp_path_factory.mktemp("campus") / "campus0.lcmap"
+    closer.save(path)
+    return path, closer, sessions[1]
+
+
+def test_relocalise_a_second_campus_session_against_the_saved_map(campus):
+    path, closer, second = campus
+    loaded = LoopCloser.load(path, sensor=second.sensor)
+    keyframe_xyz = np.array([kf.pose[:3, 3] for kf in closer.keyframes.values()])
+    gap = np.linalg.norm(second.gt_poses[:, None, :3, 3] - keyframe_xyz[None], axis=2).min(axis=1)
+    near, far = np.where(gap < 2.0)[0], np.where(gap > 40.0)[0]
+    assert len(near) >= 3 and len(far) >= 2
+    for i in near[np.linspace(0, len(near) - 1, 3).astype(int)]:
+        frame = second[int(i)]
+        result = loaded.localize(frame.points, frame.intensity)
+        assert result is not None, i
+        E = invert(second.gt_poses[i]) @ result.pose
+        assert np.linalg.norm(E[:3, 3]) < 0.5 and np.degrees(rotation_angle(E)) < 2.0, i
+    for i in far[np.linspace(0, len(far) - 1, 2).astype(int)]:  # nowhere near the map: no pose
+        frame = second[int(i)]
+        assert loaded.localize(frame.points, frame.intensity) is None, i
