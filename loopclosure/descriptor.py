@@ -51,7 +51,7 @@ class Descriptor(ABC):
 
     def describe_many(self, scans: Sequence[Scan], sensor: str | SensorProfile | None = None) -> np.ndarray:
         """A list of (points, intensity) -> (B, dim) float32."""
-        return np.stack([_in_batch(i, self.describe, p, it, sensor) for i, (p, it) in enumerate(scans)])
+        return np.stack([_in_batch(i, len(scans), self.describe, p, it, sensor) for i, (p, it) in enumerate(scans)])
 
     @abstractmethod
     def retrieval_key(self, desc: np.ndarray) -> np.ndarray:
@@ -62,11 +62,13 @@ class Descriptor(ABC):
         """(distance to threshold, yaw of T_candidate_query in radians or None)."""
 
 
-def _in_batch(index: int, function: Callable, *args):
-    """Name the scan's position in a batch when its input is rejected."""
+def _in_batch(index: int, size: int, function: Callable, *args):
+    """Name the scan's position in a batch of several when its input is rejected."""
     try:
         return function(*args)
     except LoopClosureError as exc:
+        if size == 1:
+            raise
         raise type(exc)(f"scan {index} of the batch: {exc.reason}", path=exc.path, frame=exc.frame) from exc
 
 
@@ -109,7 +111,10 @@ class MinkUNeXtDescriptor(Descriptor):
 
     def voxelize(self, scans: Sequence[Scan], sensor: str | SensorProfile | None = None) -> list[Voxels]:
         profile = self.resolve_sensor(sensor)
-        return [_in_batch(i, preprocess_scan, p, it, profile, self.preprocess) for i, (p, it) in enumerate(scans)]
+        return [
+            _in_batch(i, len(scans), preprocess_scan, p, it, profile, self.preprocess)
+            for i, (p, it) in enumerate(scans)
+        ]
 
     def embed(self, voxels: list[Voxels]) -> np.ndarray:
         """One forward pass over the voxels of several scans -> (B, dim) float32."""

@@ -96,8 +96,9 @@ def test_describe_many_is_one_batch_matching_single_scans(compact, monkeypatch):
 
 def test_bad_input_raises_clear_errors(compact):
     points, intensity = small_scan()
-    with pytest.raises(EmptyScanError, match="no points"):
+    with pytest.raises(EmptyScanError, match="no points") as single:
         compact.describe(np.zeros((0, 3)), np.zeros(0))
+    assert "batch" not in str(single.value)
     with pytest.raises(EmptyScanError, match="range limits"):
         compact.describe(points * 100.0, intensity)
     bad = points.copy()
