@@ -170,3 +170,18 @@ def test_bad_scans_raise_clear_errors():
         preprocess(random_scan(50)[0], np.ones(49), "vlp16")
     with pytest.raises(DataError, match="shape"):
         preprocess(np.ones((10, 2)), np.ones(10), "vlp16")
+
+
+def test_quantisation_agrees_with_the_sparse_engines_sparse_quantize():
+    from loopclosure import sparse as ME
+
+    points, intensity = random_scan(4000, seed=5)
+    prepared = prepare_points(points, intensity, "vlp16", PreprocessConfig(range_filter=False))
+    sizes = PreprocessConfig().quantization_for(get_sensor("vlp16"))
+    for mode in ("first", "mean"):
+        ours = quantize(prepared, sizes, mode)
+        coords, feats = ME.sparse_quantize(
+            prepared.coordinates, prepared.features.reshape(-1, 1), quantization_size=sizes, mode=mode
+        )
+        np.testing.assert_array_equal(ours.coordinates, coords.numpy())
+        np.testing.assert_allclose(ours.features, feats.numpy(), rtol=1e-6)
