@@ -1,10 +1,15 @@
 """Sparse convolution: gather, GEMM, scatter per kernel offset, with ME's weight layout and sparsity rules.
 
-Determinism: per kernel offset an output row receives at most one term, so the per-offset ``index_add_`` has
-no colliding writes (no atomics race on CUDA), and offsets are accumulated in a fixed order. The products are
-per-offset ``mm`` calls whose reduction runs over the input channels only, and the one reduction over rows,
-the kernel gradient ``X_k^T G_k``, is summed in fixed row blocks (see ``deterministic``), so nothing depends on
-the thread count.
+Per kernel offset: gather the source rows of its pairs, multiply by the offset's kernel slice, ``index_add_``
+the products onto the target rows. The identity offset of a submanifold map starts the sum as a plain matmul.
+Measured alternatives (eval/bench/sparse.py, notes in the module docstring there): one im2col GEMM is 3-4x
+slower (it multiplies the missing neighbours too), and batching the offsets' pairs into big buffers with one
+CSR scatter loses the cache locality of a single offset's products.
+
+Determinism: within an offset every target row appears at most once, so ``index_add_`` has no colliding writes
+(no atomics race on CUDA) and offsets are added in a fixed order; the products reduce over input channels only
+(BLAS keeps that order for any thread count) and the kernel gradient's reduction over rows is summed in fixed
+row blocks (see ``deterministic``). Results are bit-identical run to run and for any thread count.
 """
 
 from __future__ import annotations
@@ -21,21 +26,20 @@ from loopclosure.sparse.deterministic import linear, mm, outer_sum, scale_shift
 from loopclosure.sparse.tensor import SparseTensor
 
 
-def gather_mm_scatter(
-    source: torch.Tensor,
-    kernel: torch.Tensor,
-    source_maps: list[torch.Tensor],
-    target_maps: list[torch.Tensor],
-    n_target: int,
-    identity: int | None,
-) -> torch.Tensor:
-    """``out[target_maps[k]] += source[source_maps[k]] @ kernel[k]`` for every offset k, in offset order."""
-    out = source.new_zeros(n_target, kernel.shape[2])
-    for k in range(kernel.shape[0]):
-        if k == identity:
-            out += mm(source, kernel[k])
-        elif source_maps[k].numel():
-            out.index_add_(0, target_maps[k], mm(source.index_select(0, source_maps[k]), kernel[k]))
+def gather_mm_scatter(source: torch.Tensor, kernel: torch.Tensor, kernel_map: KernelMap, reverse: bool = False):
+    """``out[t] += source[s] @ W[k]`` over the pairs (s, t) of every offset k; ``reverse`` runs the transposed
+    map with ``W[k].T`` (the feature gradient). The identity offset first, then the others in offset order."""
+    weights = kernel.transpose(1, 2) if reverse else kernel
+    sources, targets = (
+        (kernel_map.out_maps, kernel_map.in_maps) if reverse else (kernel_map.in_maps, kernel_map.out_maps)
+    )
+    n_target = kernel_map.n_in if reverse else kernel_map.n_out
+    identity = kernel_map.identity
+    # The identity offset covers every row, so starting from its product saves a zero fill and one pass.
+    out = mm(source, weights[identity]) if identity is not None else source.new_zeros(n_target, weights.shape[2])
+    for k in range(weights.shape[0]):
+        if k != identity and sources[k].numel():
+            out.index_add_(0, targets[k], mm(source.index_select(0, sources[k]), weights[k]))
     return out
 
 
@@ -46,8 +50,7 @@ class SparseConvolutionFunction(torch.autograd.Function):
     def forward(ctx, features: torch.Tensor, kernel: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
         ctx.save_for_backward(features, kernel)
         ctx.kernel_map = kernel_map
-        m = kernel_map
-        return gather_mm_scatter(features, kernel, m.in_maps, m.out_maps, m.n_out, m.identity)
+        return gather_mm_scatter(features, kernel, kernel_map)
 
     @staticmethod
     @once_differentiable
@@ -56,25 +59,23 @@ class SparseConvolutionFunction(torch.autograd.Function):
         m: KernelMap = ctx.kernel_map
         grad_out = grad_out.contiguous()
         want_features, want_kernel = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        grad_features = features.new_zeros(features.shape) if want_features else None
-        grad_kernel = torch.zeros_like(kernel) if want_kernel else None
+        if want_features and not want_kernel:
+            return gather_mm_scatter(grad_out, kernel, m, reverse=True), None, None
+        grad_features = None
+        if want_features:
+            grad_features = (
+                mm(grad_out, kernel[m.identity].t()) if m.identity is not None else features.new_zeros(features.shape)
+            )
+        grad_kernel = torch.zeros_like(kernel)
+        if m.identity is not None:
+            grad_kernel[m.identity] = outer_sum(features, grad_out)
         for k in range(kernel.shape[0]):
-            if k == m.identity:
-                rows_in, rows_out = features, grad_out
-            elif m.in_maps[k].numel():
-                rows_in, rows_out = None, grad_out.index_select(0, m.out_maps[k])  # gathered once for both grads
-            else:
+            if k == m.identity or not m.in_maps[k].numel():
                 continue
+            rows_out = grad_out.index_select(0, m.out_maps[k])  # gathered once for both gradients
             if want_features:
-                product = mm(rows_out, kernel[k].t())
-                if k == m.identity:
-                    grad_features += product
-                else:
-                    grad_features.index_add_(0, m.in_maps[k], product)
-            if want_kernel:
-                if rows_in is None:
-                    rows_in = features.index_select(0, m.in_maps[k])
-                grad_kernel[k] = outer_sum(rows_in, rows_out)
+                grad_features.index_add_(0, m.in_maps[k], mm(rows_out, kernel[k].t()))
+            grad_kernel[k] = outer_sum(features.index_select(0, m.in_maps[k]), rows_out)
         return grad_features, grad_kernel, None
 
 

@@ -18,14 +18,14 @@ MAX_REDUCTION = 1024
 ROW_BLOCK = 256
 
 
-def mm(a: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """``a @ w`` with a reduction order that does not depend on the thread count."""
+def mm(a: torch.Tensor, w: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """``a @ w`` (written into ``out`` if given, outside autograd) with a thread-count independent sum order."""
     if a.shape[1] <= MAX_REDUCTION:
-        return a @ w
-    out = a[:, :MAX_REDUCTION] @ w[:MAX_REDUCTION]
+        return a @ w if out is None else torch.mm(a, w, out=out)
+    result = a[:, :MAX_REDUCTION] @ w[:MAX_REDUCTION]
     for start in range(MAX_REDUCTION, a.shape[1], MAX_REDUCTION):
-        out = out + a[:, start : start + MAX_REDUCTION] @ w[start : start + MAX_REDUCTION]
-    return out
+        result = result + a[:, start : start + MAX_REDUCTION] @ w[start : start + MAX_REDUCTION]
+    return result if out is None else out.copy_(result)
 
 
 def row_sum(x: torch.Tensor) -> torch.Tensor:
