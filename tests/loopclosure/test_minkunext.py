@@ -306,3 +306,112 @@ def test_compact_variants_scale_widths_and_cut_the_decoder():
     assert out.shape == (2, 512) and torch.isfinite(out).all() and not torch.equal(out[0], out[1])
     with pytest.raises(ValueError):
         MinkUNeXtConfig(decoder_stages=4)
+
+
+def randomize(model, seed):
+    """Non-trivial values everywhere (BN running statistics and LN gains too), so no layer is an identity."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, tensor in list(model.named_parameters()) + list(model.named_buffers()):
+            if name.endswith("num_batches_tracked"):
+                continue
+            if name.endswith("running_var"):
+                tensor.copy_(torch.rand(tensor.shape, generator=g) + 0.5)
+            elif name == "GeM_pool.p":
+                tensor.fill_(2.5)
+            elif name.endswith("weight") and tensor.dim() == 1:
+                tensor.copy_(1 + 0.2 * torch.randn(tensor.shape, generator=g))
+            else:
+                fan = tensor.shape[-2] * (tensor.shape[0] if tensor.dim() == 3 else 1) if tensor.dim() > 1 else 10
+                tensor.copy_(torch.randn(tensor.shape, generator=g) / math.sqrt(fan))
+    return model
+
+
+def dense_network(model, coords, feats, size):
+    """The whole MinkUNeXt on dense grids per level (A.8): level l holds the sites of tensor stride 2^l at index
+    c / 2^l; strided convs are stride-2 conv3d onto the floor-parents, transposed convs conv_transpose3d onto the
+    encoder's sites; inactive sites are zeroed after every op."""
+    masks = [torch.zeros(1, 1, size, size, size)]
+    masks[0][0, 0, coords[:, 0], coords[:, 1], coords[:, 2]] = 1
+    for _ in range(4):
+        masks.append(F.max_pool3d(masks[-1], 2))
+    x = torch.zeros(1, feats.shape[1], size, size, size)
+    x[0, :, coords[:, 0], coords[:, 1], coords[:, 2]] = feats.T
+
+    def submanifold(t, kernel, level):
+        k = round(kernel.shape[0] ** (1 / 3))
+        weight = kernel.view(k, k, k, kernel.shape[1], kernel.shape[2]).permute(4, 3, 2, 1, 0)
+        return F.conv3d(t, weight, padding=k // 2) * masks[level]
+
+    def down(t, conv, level):
+        weight = conv.kernel.view(2, 2, 2, *conv.kernel.shape[1:]).permute(4, 3, 2, 1, 0)
+        return F.conv3d(t, weight, stride=2) * masks[level + 1]
+
+    def up(t, conv, level):
+        weight = conv.kernel.view(2, 2, 2, *conv.kernel.shape[1:]).permute(3, 4, 2, 1, 0)
+        return F.conv_transpose3d(t, weight, stride=2) * masks[level - 1]
+
+    def bn_relu(t, module, level):
+        bn = module.bn
+        out = F.batch_norm(t, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
+        return torch.relu(out) * masks[level]
+
+    def block(t, stage, level):
+        b = stage[0]
+        mask = masks[level]
+
+        def conv1(u, kernel):
+            return torch.einsum("bcxyz,co->boxyz", u, kernel) * mask
+
+        def ln(u, norm):
+            moved = F.layer_norm(u.permute(0, 2, 3, 4, 1), (u.shape[1],), norm.weight, norm.bias, norm.eps)
+            return moved.permute(0, 4, 1, 2, 3) * mask
+
+        out = F.gelu(ln(conv1(t, b.conv.kernel), b.norm)) * mask
+        out = F.gelu(ln(submanifold(out, b.pwconv1.kernel, level), b.norm1)) * mask
+        out = ln(submanifold(out, b.pwconv2.kernel, level), b.norm2)
+        if b.downsample is None:
+            shortcut = t
+        else:
+            bn = b.downsample[1].bn
+            shortcut = F.batch_norm(
+                conv1(t, b.downsample[0].kernel),
+                bn.running_mean,
+                bn.running_var,
+                bn.weight,
+                bn.bias,
+                False,
+                0.0,
+                bn.eps,
+            )
+            shortcut = shortcut * mask
+        return F.gelu(out + shortcut) * mask
+
+    out = bn_relu(submanifold(x, model.conv0p1s1.kernel, 0), model.bn0, 0)
+    out = bn_relu(down(out, model.conv1p1s2, 0), model.bn1, 1)
+    b1 = block(out, model.block1, 1)
+    b2 = block(bn_relu(down(b1, model.conv2p2s2, 1), model.bn2, 2), model.block2, 2)
+    b3 = block(bn_relu(down(b2, model.conv3p4s2, 2), model.bn3, 3), model.block3, 3)
+    out = block(bn_relu(down(b3, model.conv4p8s2, 3), model.bn4, 4), model.block4, 4)
+    out = block(torch.cat([bn_relu(up(out, model.convtr4p16s2, 4), model.bntr4, 3), b3], 1), model.block5, 3)
+    out = block(torch.cat([bn_relu(up(out, model.convtr5p8s2, 3), model.bntr5, 2), b2], 1), model.block6, 2)
+    out = block(torch.cat([bn_relu(up(out, model.convtr6p4s2, 2), model.bntr6, 1), b1], 1), model.block7, 1)
+    final = torch.einsum("bcxyz,co->boxyz", out, model.final.kernel) + model.final.bias.view(1, -1, 1, 1, 1)
+    active = masks[1][0, 0].bool()
+    values = final[0][:, active].T  # (voxels at stride 2, 512)
+    p, eps = model.GeM_pool.p, model.GeM_pool.eps
+    return values.clamp(min=eps).pow(p).mean(0, keepdim=True).pow(1 / p)
+
+
+def test_whole_network_matches_a_dense_recomputation():
+    model = randomize(MinkUNeXt(MinkUNeXtConfig.compact(), initialize=False), seed=9).eval()
+    rng = np.random.default_rng(2)
+    size = 16
+    flat = rng.choice(size**3, size=250, replace=False)
+    coords = np.stack(np.unravel_index(flat, (size,) * 3), 1)
+    feats = torch.from_numpy(rng.random((250, 1)).astype(np.float32))
+    with torch.no_grad():
+        sparse_out = model(ME.SparseTensor(feats, ME.batched_coordinates([coords])))
+        dense_out = dense_network(model, torch.from_numpy(coords), feats, size)
+    assert sparse_out.abs().max() > 1e-3
+    torch.testing.assert_close(sparse_out, dense_out, rtol=1e-4, atol=1e-6)
