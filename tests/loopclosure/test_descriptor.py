@@ -162,3 +162,20 @@ def test_kitti_descriptor_is_finite_and_deterministic(test_data):
     b = desc.describe(points, intensity)
     assert np.isfinite(a).all() and np.abs(a).sum() > 0
     np.testing.assert_array_equal(a, b)
+
+
+def test_simulated_vlp16_scan_with_raw_intensity():
+    pytest.importorskip("odometry.sim")
+    from odometry.datasets import open_sequence
+
+    sequence = open_sequence("sim:town?seed=1&sensor=vlp16&frames=2&length_m=60")
+    frame = sequence[0]
+    assert frame.intensity.max() > 1.0  # the sensor's 8-bit scale: the SI preprocessing equalises it
+    desc = load_descriptor("minkunext-si", weights=None, random_init=True, seed=0, model_config=TINY)
+    a = desc.describe(frame.points, frame.intensity, sensor=sequence.sensor)
+    np.testing.assert_array_equal(a, desc.describe(frame.points, frame.intensity, sensor=sequence.sensor))
+    assert np.isfinite(a).all()
+    sc = load_descriptor("scancontext")
+    images = [sc.describe(f.points) for f in (sequence[0], sequence[1])]
+    assert sc.distance(images[0], images[0])[0] == pytest.approx(0.0, abs=1e-9)
+    assert 0.0 < sc.distance(images[1], images[0])[0] < 0.3
