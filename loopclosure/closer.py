@@ -105,6 +105,7 @@ class LoopCloser:
         self.keyframes: dict[int, Keyframe] = {}
         self.constraints: list[LoopConstraint] = []
         self._session = 0
+        self._last: Keyframe | None = None  # the odometry chain continues from here
 
     # ----------------------------------------------------------------- the plug-in API
     def add_keyframe(
@@ -122,7 +123,7 @@ class LoopCloser:
             raise DataError(f"keyframe {id} was already added", frame=id)
         points, intensity = _checked_scan(points, intensity, id)
         pose = np.asarray(pose, dtype=np.float64)
-        previous = self.keyframes[max(self.keyframes)] if self.keyframes else None
+        previous = self._last
         travelled = (
             0.0 if previous is None else previous.travelled + float(np.linalg.norm(pose[:3, 3] - previous.pose[:3, 3]))
         )
@@ -143,6 +144,7 @@ class LoopCloser:
         self.graph.add_keyframe(id, pose, stamp)
         self.verifier.add(id, prepared)
         self.keyframes[id] = keyframe
+        self._last = keyframe
         accepted = self._close_loops(keyframe)
         self.detector.add(keyframe)
         return accepted
@@ -347,7 +349,7 @@ class LoopCloser:
             self.keyframes[kf.id] = kf
             self.verifier.add(kf.id, other.verifier.get(old_id))
             self.detector.add(kf)
-        self._session = previous.session
+        self._session, self._last = previous.session, previous
         for con in other.constraints:
             moved = dataclasses.replace(con, query_id=con.query_id + offset, match_id=con.match_id + offset)
             if moved.accepted:
@@ -382,7 +384,7 @@ class LoopCloser:
             self.keyframes[id] = kf
             self.verifier.add(id, self.verifier.prepare(kf.cloud_ds))
             self.detector.add(kf)
-        self._session = max((k.session for k in self.keyframes.values()), default=0)
+        self._session, self._last = (previous.session, previous) if previous is not None else (0, None)
         for row, reason in enumerate(reasons):
             query_id, match_id, num_inliers = (int(v) for v in a["loop_ids"][row])
             scores = a["loop_scores"][row]

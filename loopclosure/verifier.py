@@ -7,7 +7,8 @@ coarse GICP pass (sparser cloud, wide correspondence distance) runs from each in
 once one fits clearly; the guess whose result puts the most query points close to the match cloud wins and
 gets a fine pass on the full downsampled cloud with a tight correspondence distance. The
 candidate is accepted when that fine pass converged, enough query points lie within ``inlier_distance_m`` of
-the match cloud (``inlier_ratio``), and the RMSE of those inliers' point-to-plane distances is small.
+the match cloud (``inlier_ratio``), the RMSE of those inliers' point-to-plane distances is small, and the fit
+is not degenerate (the translation is constrained in every direction, see ``translation_conditioning``).
 
 The information matrix is small_gicp's Gauss-Newton Hessian ``H`` of the fine pass. small_gicp linearises
 ``T_target_source * Exp(xi)`` with ``xi = [rotation, translation]`` (checked against finite differences of
@@ -56,10 +57,17 @@ class VerifierConfig(BaseModel):
         20.0, ge=0, description="a fixed yaw this close to an already tried guess is skipped"
     )
     inlier_distance_m: float = Field(0.5, gt=0, description="query points this close to the match are inliers")
-    min_inlier_ratio: float = Field(0.35, ge=0, le=1, description="accepted only with this share of inliers")
+    min_inlier_ratio: float = Field(0.3, ge=0, le=1, description="accepted only with this share of inliers")
     min_inliers: int = Field(100, ge=1, description="accepted only with at least this many inliers")
     max_rmse_m: float = Field(
         0.2, gt=0, description="accepted only when the RMSE of the inliers' point-to-plane distances is below this"
+    )
+    min_conditioning: float = Field(
+        0.1,
+        ge=0,
+        le=1,
+        description="accepted only when the translation information's smallest/largest eigenvalue ratio is above "
+        "this (a fit that slides along a corridor or a ground-dominated scan is degenerate)",
     )
     information_scale: float = Field(
         3e-3, gt=0, description="information = scale * GICP Hessian (see module docstring)"
@@ -99,6 +107,7 @@ class Registration:
     inlier_ratio: float
     rmse: float
     yaw_init: float
+    conditioning: float
 
 
 class Verifier:
@@ -191,6 +200,7 @@ class Verifier:
             inlier_ratio=count / len(query.points),
             rmse=rmse,
             yaw_init=best_yaw,
+            conditioning=translation_conditioning(np.asarray(fine.H)),
         )
 
     def verify(
@@ -229,6 +239,8 @@ class Verifier:
             return f"low overlap (inlier ratio {reg.inlier_ratio:.2f}, {reg.num_inliers} inliers)"
         if not reg.rmse <= cfg.max_rmse_m:
             return f"high rmse ({reg.rmse:.3f} m > {cfg.max_rmse_m:g} m)"
+        if not reg.conditioning >= cfg.min_conditioning:
+            return f"degenerate (translation conditioning {reg.conditioning:.3f} < {cfg.min_conditioning:g})"
         return "accepted"
 
     def _align(self, query: PreparedCloud, match: PreparedCloud, T_init: np.ndarray, max_corr: float):
@@ -278,6 +290,21 @@ def _rejected(query_id: int, match_id: int, descriptor_distance: float, reason: 
         accepted=False,
         reason=reason,
     )
+
+
+def translation_conditioning(H: np.ndarray) -> float:
+    """Smallest over largest eigenvalue of the translation information with the rotation marginalised out.
+
+    Near 0 when the fit leaves a direction free (a corridor, a scan that is mostly ground): such a fit can slide
+    metres with many points still close to a surface, so its inlier ratio proves nothing.
+    """
+    H = 0.5 * (H + H.T)
+    try:
+        marginal = H[3:, 3:] - H[3:, :3] @ np.linalg.solve(H[:3, :3], H[:3, 3:])
+    except np.linalg.LinAlgError:
+        return 0.0
+    values = np.linalg.eigvalsh(marginal)
+    return float(values[0] / values[-1]) if values[-1] > 0 else 0.0
 
 
 def _finite_xyz(points: np.ndarray) -> np.ndarray:

@@ -111,13 +111,23 @@ def test_config_yaml_round_trip_and_errors(tmp_path):
 
 @pytest.fixture(scope="module")
 def sim_town():
-    """Keyframes of the first 560 frames of sim:town (VLP-16, deskewed as a front end would): the start is
-    revisited from frame ~490 on, crossing it at 90 degrees."""
+    """Keyframes of a 500 m sim:town drive (VLP-16, deskewed as a front end would): dense around the first
+    revisit and the place it revisits, sparse elsewhere, so that the test stays short."""
     datasets = pytest.importorskip("odometry.datasets")
     pytest.importorskip("odometry.sim")
-    seq = datasets.open_sequence("sim:town?seed=1&sensor=vlp16&frames=560&deskewed=1")
-    # dense keyframes where the drive starts and ends (the revisit), sparse in between to keep the test short
-    return seq, np.r_[0:100:10, 100:440:20, 440:560:10]
+    from loopclosure.geometry import cumulative_distance
+
+    seq = datasets.open_sequence("sim:town?seed=1&sensor=vlp16&length_m=500&deskewed=1")
+    xyz, travelled = seq.gt_poses[:, :3, 3], cumulative_distance(seq.gt_poses)
+    gap = np.linalg.norm(xyz[:, None] - xyz[None], axis=2)
+    revisit = (gap < 4.0) & (travelled[:, None] - travelled[None] > 50.0)
+    assert revisit.any(), "sim:town no longer revisits within 500 m"
+    query = int(np.argmax(revisit.any(axis=1)))
+    match = int(np.argmax(revisit[query]))
+    end = min(len(seq), query + 80)
+    dense = np.r_[max(0, match - 40) : match + 40 : 8, query - 8 : end : 8]
+    frames = np.unique(np.r_[0:end:25, dense])
+    return seq, frames
 
 
 def test_sim_town_loops_are_true_revisits_and_lower_the_ate(sim_town):
@@ -137,3 +147,14 @@ def test_sim_town_loops_are_true_revisits_and_lower_the_ate(sim_town):
         assert t_err < 0.5 and r_err < 2.0, (con.query_id, con.match_id, t_err, r_err)
     poses = closer.optimized_poses()
     assert ate(gt, np.array([poses[k] for k in range(len(frames))])) < 0.5 * ate(gt, odo)
+
+
+def test_covariance_gate_in_the_closer():
+    gt, odo, scans = drive()
+    config = LoopCloserConfig()
+    config.detector.gate = "covariance"
+    closer = LoopCloser("scancontext", config)
+    for i in range(len(gt)):
+        closer.add_keyframe(i, scans[i], None, odo[i], stamp=float(i))
+    accepted = [c for c in closer.constraints if c.accepted]
+    assert accepted and all(relative_error(c, gt)[0] < 0.2 for c in accepted)

@@ -125,3 +125,16 @@ def test_bad_input():
         graph.add_keyframe(1, np.full((4, 4), np.nan))
     with pytest.raises(DataError, match="not in the pose graph"):
         graph.add_loop(0, 7, np.eye(4), LOOP_INFO)
+
+
+def test_position_covariance_grows_with_travel_and_shrinks_with_a_loop():
+    graph, gt, _ = odometry_graph()
+    n = len(gt)
+    spread = [np.trace(graph.position_covariance(i)) for i in (1, 10, 20)]
+    assert spread[0] < spread[1] < spread[2]
+    far_end = np.trace(graph.position_covariance(n - 1))
+    graph.add_loop(0, n - 1, relative(gt[0], gt[n - 1]), LOOP_INFO)
+    assert np.trace(graph.position_covariance(n - 1)) < 0.1 * far_end
+    cov = graph.position_covariance(15)
+    np.testing.assert_allclose(cov, cov.T, atol=1e-12)
+    assert np.linalg.eigvalsh(cov).min() > 0

@@ -148,3 +148,27 @@ def test_empty_and_degenerate_clouds_are_rejected_with_a_reason(synthetic_pair):
         assert not con.accepted
         assert con.reason == "too few points"
         assert np.all(con.information == 0)
+
+
+def test_a_fit_that_can_slide_is_rejected_as_degenerate():
+    rng = np.random.default_rng(0)
+    ground = np.column_stack([rng.uniform(-20, 20, (6000, 2)), rng.normal(-1.8, 0.02, 6000)])
+    # two walls along x only: a corridor, the fit is free along it
+    walls = np.column_stack([rng.uniform(-20, 20, 3000), np.repeat([-4.0, 4.0], 1500), rng.uniform(-1.8, 2.0, 3000)])
+    corridor = np.vstack([ground, walls])
+    verifier = Verifier()
+    for cloud in (ground, corridor):
+        reg = verifier.register(
+            verifier.downsample(cloud), verifier.downsample(cloud + [5.0, 0.0, 0.0]), verifier.initial_guesses()
+        )
+        assert reg.inlier_ratio > 0.7 and reg.rmse < 0.05  # overlap and rmse alone would accept it
+        assert reg.conditioning < verifier.config.min_conditioning
+        assert verifier.judge(reg) != "accepted"
+    assert verifier.judge(reg).startswith("degenerate")  # the corridor converges, and is still rejected
+
+
+def test_real_pair_is_well_conditioned(real_pair):
+    source, target, T_ref = real_pair
+    verifier = Verifier()
+    reg = verifier.register(verifier.downsample(source), verifier.downsample(target), [(0.0, T_ref)])
+    assert reg.conditioning > 3 * verifier.config.min_conditioning
