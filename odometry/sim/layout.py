@@ -40,7 +40,7 @@ class TownStyle:
     lane_offset_m: float = 1.75
     floors: tuple[int, int] = (2, 7)
     floor_height_m: float = 3.2
-    block_kinds: tuple[tuple[str, float], ...] = (("built", 0.75), ("park", 0.15), ("parking", 0.10))
+    block_kinds: tuple[tuple[str, float], ...] = (("built", 0.8), ("park", 0.12), ("parking", 0.08))
     tree_spacing_m: float = 11.0
     tree_probability: float = 0.65
     car_probability: float = 0.55

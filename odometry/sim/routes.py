@@ -64,9 +64,9 @@ def _random_walk(layout, walk: list[Node], until_m: float, travelled: float, rng
         weights = []
         for option in options:
             known = frozenset((here, option)) in seen
-            weight = (4.0 if known else 1.0) if prefer_seen else (0.3 if known else 3.0)
+            weight = (4.0 if known else 1.0) if prefer_seen else (0.1 if known else 3.0)
             if previous is not None and np.all(np.subtract(option, here) == np.subtract(here, previous)):
-                weight *= 1.5  # going straight on is the most common choice
+                weight *= 2.5  # going straight on is the most common choice
             weights.append(weight)
         nxt = options[int(rng.choice(len(options), p=np.asarray(weights) / np.sum(weights)))]
         seen.add(frozenset((here, nxt)))
