@@ -98,6 +98,8 @@ class LoopCloser:
             descriptor = load_descriptor(descriptor, sensor=sensor)
         self.descriptor = descriptor
         self.config = config or LoopCloserConfig()
+        if self.config.detector.gate == "covariance" and self.config.posegraph.optimizer == "gnc":
+            raise ConfigError("the covariance gate needs iSAM2 marginals: use optimizer 'isam2' or another gate")
         self.sensor = sensor
         self.detector = LoopDetector(descriptor, self.config.detector)
         self.verifier = Verifier(self.config.verifier)

@@ -145,12 +145,6 @@ class Verifier:
     def add(self, id: int, prepared: PreparedCloud) -> None:
         self._cache[id] = prepared
 
-    def remove(self, id: int) -> None:
-        self._cache.pop(id, None)
-
-    def __contains__(self, id: int) -> bool:
-        return id in self._cache
-
     def get(self, id: int) -> PreparedCloud:
         return self._cache[id]
 

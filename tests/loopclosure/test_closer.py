@@ -158,3 +158,22 @@ def test_covariance_gate_in_the_closer():
         closer.add_keyframe(i, scans[i], None, odo[i], stamp=float(i))
     accepted = [c for c in closer.constraints if c.accepted]
     assert accepted and all(relative_error(c, gt)[0] < 0.2 for c in accepted)
+
+
+def test_covariance_gate_needs_isam2():
+    config = LoopCloserConfig()
+    config.detector.gate, config.posegraph.optimizer = "covariance", "gnc"
+    with pytest.raises(ConfigError, match="isam2"):
+        LoopCloser("scancontext", config)
+
+
+def test_faiss_backend_finds_the_same_loops():
+    exact = closed_drive()[0]
+    config = LoopCloserConfig()
+    config.detector.backend = "faiss"
+    closer = LoopCloser("scancontext", config)
+    gt, odo, scans = drive()
+    for i in range(len(gt)):
+        closer.add_keyframe(i, scans[i], None, odo[i], stamp=float(i))
+    pairs = [(c.query_id, c.match_id, c.accepted) for c in closer.constraints]
+    assert pairs == [(c.query_id, c.match_id, c.accepted) for c in exact.constraints]
