@@ -4,12 +4,18 @@ from __future__ import annotations
 
 import typer
 
+from eval import commands
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 
 
 @app.callback()
 def main() -> None:
     """Keeps typer in command-group mode whatever the number of commands."""
+
+
+# trajectory, loops, recall, report, compare, paper-tables (eval/commands.py).
+commands.register(app)
 
 
 sim_app = typer.Typer(add_completion=False, no_args_is_help=True, help="The LiDAR simulator: export and preview.")

@@ -1,0 +1,330 @@
+"""The ``loopclosure-eval`` evaluation commands; `register` adds them to the typer app of `eval.cli`.
+
+Each command prints a rich table and, with ``--json PATH``, writes its figures as JSON.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from loopclosure.errors import LoopClosureError
+from loopclosure.geometry import atomic_write
+
+console = Console()
+
+
+def fail(err: Exception) -> None:
+    console.print(f"[bold red]error:[/] {err}")
+    raise typer.Exit(2)
+
+
+def show(title: str, headers: list[str], rows: list[list]) -> None:
+    table = Table(title=title)
+    for header in headers:
+        table.add_column(header)
+    for row in rows:
+        table.add_row(*(_fmt(v) for v in row))
+    console.print(table)
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float | np.floating):
+        return "n/a" if not np.isfinite(value) else f"{value:.4g}"
+    return str(value)
+
+
+def write_json(path: Path | None, figures: dict) -> None:
+    if path is None:
+        return
+    from eval.report import _json_default
+
+    with atomic_write(path) as handle:
+        json.dump(figures, handle, indent=2, default=_json_default)
+    console.print(f"wrote {path}")
+
+
+# --------------------------------------------------------------------------------------------- trajectory
+
+
+def trajectory(
+    gt: Path = typer.Option(..., "--gt", help="ground-truth trajectory (KITTI 12 values or TUM 8 values per line)"),
+    est: Path = typer.Option(..., "--est", help="estimated trajectory, same format"),
+    fmt: str = typer.Option("auto", "--format", help="kitti | tum | auto (by the number of columns)"),
+    align: str = typer.Option("se3", help="se3 | sim3 | origin | none"),
+    max_diff: float = typer.Option(0.01, help="TUM: largest stamp difference (s) that associates two poses"),
+    json_path: Path = typer.Option(None, "--json", help="write the figures here"),
+    plot: Path = typer.Option(None, "--plot", help="write a PNG of both trajectories (aligned) and the error"),
+) -> None:
+    """ATE (after alignment), RPE (1 frame, 100 m) and the KITTI devkit segment error of an estimate."""
+    from eval.metrics.trajectory import align_trajectory, associate, ate, kitti_segment_error, rpe
+    from loopclosure.geometry import read_trajectory
+
+    try:
+        gt_stamps, gt_poses = read_trajectory(gt, fmt)
+        est_stamps, est_poses = read_trajectory(est, fmt)
+        stamps = {"gt_stamps": gt_stamps, "est_stamps": est_stamps, "max_diff": max_diff}
+        figures = {"ate": ate(gt_poses, est_poses, align, **stamps)}
+        figures["rpe_1_frame"] = rpe(gt_poses, est_poses, 1, "frames", **stamps)
+        figures["rpe_100_m"] = rpe(gt_poses, est_poses, 100.0, "m", **stamps) if _long_enough(gt_poses) else None
+        pair = associate(gt_poses, est_poses, gt_stamps, est_stamps, max_diff)
+        kitti = kitti_segment_error(pair.gt, pair.est)
+        figures["kitti"] = {k: kitti[k] for k in ("t_pct", "r_deg_per_100m", "segments")}
+    except LoopClosureError as err:
+        fail(err)
+    a, k = figures["ate"], figures["kitti"]
+    rows = [
+        [f"ATE ({align})", a["rmse"], a["mean"], a["median"], a["max"], f"{a['poses']} poses"],
+        ["ATE rotation (deg)", a["rotation_rmse_deg"], "", "", "", ""],
+        ["RPE 1 frame (m)", *(figures["rpe_1_frame"][s] for s in ("rmse", "mean", "median", "max")), ""],
+    ]
+    if figures["rpe_100_m"]:
+        r = figures["rpe_100_m"]
+        rows.append(["RPE 100 m (m)", r["rmse"], r["mean"], r["median"], r["max"], f"{r['pairs']} pairs"])
+    rows.append(["KITTI t %", k["t_pct"], "", "", "", f"{k['segments']} segments"])
+    rows.append(["KITTI deg/100 m", k["r_deg_per_100m"], "", "", "", ""])
+    show(f"{est.name} vs {gt.name}", ["metric", "rmse / value", "mean", "median", "max", "over"], rows)
+    write_json(json_path, figures)
+    if plot is not None:
+        from eval import plots
+
+        aligned = align_trajectory(pair.gt, pair.est, align)[0]
+        plots.plot_trajectories({"ground truth": pair.gt, f"estimate ({align})": aligned}, plot, title=est.name)
+        console.print(f"wrote {plot}")
+
+
+def _long_enough(poses: np.ndarray) -> bool:
+    from loopclosure.geometry import path_length
+
+    return path_length(poses) > 200.0
+
+
+# ------------------------------------------------------------------------------------------------ loops
+
+
+def loops(
+    run: Path = typer.Argument(..., help="a SLAM run folder or its loops.csv"),
+    gt_poses: Path = typer.Option(..., "--gt-poses", help="ground-truth poses of every frame (KITTI format)"),
+    revisit: float = typer.Option(3.0, help="a closure is correct when its frames are at most this far apart (m)"),
+    exclusion_s: float = typer.Option(30.0, help="revisits must be at least this many seconds apart"),
+    rate_hz: float = typer.Option(10.0, help="frame rate used for stamps when the run has no poses_tum.txt"),
+    json_path: Path = typer.Option(None, "--json", help="write the figures here"),
+) -> None:
+    """Precision and recall of the accepted loop closures, and how well descriptor distance separates loops."""
+    from eval.groundtruth import LoopParams, loop_ground_truth
+    from eval.metrics.loops import binary_pr_curve, loop_precision_recall
+    from eval.runfiles import read_loops_csv
+    from loopclosure.errors import DataError
+    from loopclosure.geometry import read_kitti_poses, read_tum_poses
+
+    try:
+        csv_path = run / "loops.csv" if run.is_dir() else run
+        table = read_loops_csv(csv_path)
+        gt = read_kitti_poses(gt_poses)
+        tum = csv_path.parent / "poses_tum.txt"
+        stamps = read_tum_poses(tum)[0] if tum.is_file() else np.arange(len(gt)) / rate_hz
+        if len(stamps) != len(gt):
+            stamps = np.arange(len(gt)) / rate_hz
+        truth = loop_ground_truth(gt[:, :3, 3], stamps, LoopParams(revisit_radius=revisit, exclusion_s=exclusion_s))
+        frames = np.column_stack([table.query_frame, table.match_frame])
+        if len(frames) and frames.max() >= len(gt):
+            raise DataError(f"loops name frame {frames.max()} but the ground truth has {len(gt)} poses", path=csv_path)
+        scores = loop_precision_recall(
+            table.accepted_frames, truth.positions, np.flatnonzero(truth.is_revisit), revisit
+        )
+        gaps = np.linalg.norm(gt[frames[:, 0], :3, 3] - gt[frames[:, 1], :3, 3], axis=1)
+        correct = gaps <= revisit
+        candidates = binary_pr_curve(-table.descriptor_distance, correct).as_dict() if correct.any() else None
+    except LoopClosureError as err:
+        fail(err)
+    figures = {"closures": scores, "candidates_by_descriptor_distance": candidates, "tried": len(table)}
+    rows = [
+        ["tried candidates", len(table)],
+        ["accepted", scores["accepted"]],
+        ["correct / wrong", f"{scores['true_positives']} / {scores['false_positives']}"],
+        ["precision", scores["precision"]],
+        ["recall (revisit frames closed)", scores["recall"]],
+        ["revisit frames in ground truth", scores["revisits"]],
+    ]
+    if candidates:
+        rows += [["candidates F1max (distance)", candidates["f1max"]], ["candidates AP", candidates["ap"]]]
+    show(f"loop closures of {csv_path}", ["figure", "value"], rows)
+    write_json(json_path, figures)
+
+
+# ----------------------------------------------------------------------------------------------- recall
+
+
+def _descriptor(name: str, weights: Path | None, sensor=None):
+    from loopclosure.descriptor import load_descriptor
+
+    if weights is not None:
+        return load_descriptor(weights, sensor=sensor)
+    return load_descriptor(name, sensor=sensor)
+
+
+def _open_all(uris: list[str]):
+    from odometry.datasets import open_sequence, parse_uri
+
+    sequences = []
+    for uri in uris:
+        parsed = parse_uri(uri)
+        if parsed.scheme == "sim" and "sessions" in parsed.options and "session" not in parsed.options:
+            from odometry.sim import open_sessions
+
+            sequences += open_sessions(uri)
+        else:
+            sequences.append(open_sequence(uri))
+    return sequences
+
+
+def recall(
+    uris: list[str] = typer.Argument(..., help="sequence URIs (pnv: 2+ runs, or one sim:campus?sessions=N)"),
+    protocol: str = typer.Option("pnv", help="pnv | kitti | loops"),
+    descriptor: str = typer.Option("scancontext", help="scancontext | minkunext-si"),
+    weights: Path = typer.Option(None, help="MinkUNeXt-SI checkpoint (implies minkunext-si)"),
+    radius: float = typer.Option(None, help="true-positive radius (m); default: the paper's for the dataset"),
+    every: int = typer.Option(1, help="use every N-th scan"),
+    exclusion_s: float = typer.Option(30.0, help="loops: exclusion window (s)"),
+    revisit: float = typer.Option(3.0, help="loops: revisit radius (m)"),
+    json_path: Path = typer.Option(None, "--json", help="write the figures here"),
+    plot: Path = typer.Option(None, "--plot", help="PNG: Recall@N curve (pnv, kitti) or PR curve (loops)"),
+) -> None:
+    """Retrieval recall: cross-session (PointNetVLAD), KITTI 170 s split, or within-sequence loop detection."""
+    from eval import plots
+    from eval.protocols.describe import describe_sequence, descriptor_ranker
+
+    try:
+        sequences = _open_all(uris)
+        desc = _descriptor(descriptor, weights, sequences[0].sensor)
+        ranker = descriptor_ranker(desc)
+        if protocol == "pnv":
+            from eval.protocols.pnv import PAPER_RADII, evaluate_runs, runs_from_sequences
+
+            r = radius or PAPER_RADII.get(_scheme(uris[0]), 25.0)
+            result = evaluate_runs(runs_from_sequences(sequences, desc, every), r, ranker=ranker)
+            figures = {**result.as_dict(), "radius": r}
+            rows = [
+                [p["database"], p["query"], p["recall_at_1"], p["recall_at_1_percent"], p["evaluated"]]
+                for p in figures["pairs"]
+            ]
+            rows.append(["mean", "", result.recall_at_1, result.one_percent, ""])
+            show(
+                f"cross-session recall ({desc.name}, {r} m)", ["database", "query", "R@1 %", "R@1% %", "queries"], rows
+            )
+            curve = {desc.name: result.recall}
+        elif protocol == "kitti":
+            from eval.protocols.kitti import KittiProtocol, evaluate_kitti, kitti_split
+
+            seq = sequences[0]
+            proto = KittiProtocol(radius=radius or KittiProtocol.radius)
+            database, queries = kitti_split(seq.stamps, _positions(seq), proto)
+            db_desc = describe_sequence(seq, desc, database)
+            q_desc = describe_sequence(seq, desc, queries)
+            pos = _positions(seq)
+            result = evaluate_kitti(db_desc, q_desc, pos[database], pos[queries], proto.radius, ranker)
+            figures = {
+                "recall_at_1": result.recall_at_1,
+                "recall_at_1_percent": result.one_percent,
+                "recall_at_n": result.recall.tolist(),
+                "database": len(database),
+                "queries": len(queries),
+                "evaluated": result.evaluated,
+                "threshold": result.threshold,
+                "radius": proto.radius,
+            }
+            show(
+                f"KITTI generalisation ({desc.name})",
+                ["database", "queries", "evaluated", "R@1 %", "R@1% %"],
+                [[len(database), len(queries), result.evaluated, result.recall_at_1, result.one_percent]],
+            )
+            curve = {desc.name: result.recall}
+        elif protocol == "loops":
+            from eval.groundtruth import LoopParams, loop_ground_truth
+            from eval.protocols.loops import evaluate_loops
+
+            seq = sequences[0]
+            indices = np.arange(0, len(seq), every)
+            params = LoopParams(revisit_radius=revisit, exclusion_s=exclusion_s)
+            gt = loop_ground_truth(_positions(seq)[indices], seq.stamps[indices], params)
+            result = evaluate_loops(describe_sequence(seq, desc, indices), gt, desc)
+            figures = result.as_dict()
+            show(
+                f"loop detection on {seq.name} ({desc.name})",
+                ["F1max", "AP", "Recall@1 %", "queries", "revisits"],
+                [
+                    [
+                        figures["f1max"],
+                        figures["ap"],
+                        figures["recall_at_1"],
+                        figures["queries"],
+                        figures["revisit_queries"],
+                    ]
+                ],
+            )
+            curve = None
+            if plot is not None:
+                plots.plot_pr_curves({desc.name: result.curve}, plot, seq.name)
+        else:
+            raise typer.BadParameter(f"unknown protocol {protocol!r}: use pnv, kitti or loops")
+    except LoopClosureError as err:
+        fail(err)
+    write_json(json_path, figures)
+    if plot is not None and curve is not None:
+        plots.plot_recall_at_n(curve, plot, protocol)
+    if plot is not None:
+        console.print(f"wrote {plot}")
+
+
+def _scheme(uri: str) -> str:
+    from odometry.datasets import parse_uri
+
+    return parse_uri(uri).scheme
+
+
+def _positions(sequence) -> np.ndarray:
+    from loopclosure.errors import DataError
+
+    positions = sequence.positions
+    if positions is None:
+        raise DataError(f"{sequence.name} has no ground-truth positions")
+    return positions
+
+
+# ----------------------------------------------------------------------------------------------- report
+
+
+def report(
+    run: Path = typer.Argument(..., help="a SLAM run folder"),
+    gt_poses: Path = typer.Option(None, "--gt-poses", help="ground truth (default: the folder's gt_poses_kitti.txt)"),
+    out: Path = typer.Option(None, "--out", help="report folder (default RUN/report)"),
+) -> None:
+    """Markdown report of a SLAM run: trajectory error before/after loop closure, closures, plots."""
+    from eval.report import run_report
+
+    try:
+        path = run_report(run, gt_poses, out)
+    except LoopClosureError as err:
+        fail(err)
+    figures = json.loads((path.parent / "figures.json").read_text())
+    rows = [
+        [name.split("/", 1)[1], f["ate_se3"]["rmse"], f["kitti"]["t_pct"]]
+        for name, f in figures.items()
+        if name.startswith("trajectory/")
+    ]
+    if rows:
+        show(f"run {run.name}", ["trajectory", "ATE SE(3) m", "KITTI t %"], rows)
+    console.print(f"wrote {path}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the evaluation commands to ``app``."""
+    app.command()(trajectory)
+    app.command()(loops)
+    app.command()(recall)
+    app.command()(report)

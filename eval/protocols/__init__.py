@@ -1,0 +1,1 @@
+"""Evaluation protocols: cross-session retrieval (`pnv`), KITTI generalisation (`kitti`), loops (`loops`)."""
