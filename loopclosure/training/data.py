@@ -46,6 +46,8 @@ class ScanSet:
 
     def __post_init__(self) -> None:
         self._keys = [_sequence_key(seq) for seq in self.sequences]
+        self.worlds = sorted({world_key(seq) for seq in self.sequences})
+        self._world_of_source = np.array([self.worlds.index(world_key(seq)) for seq in self.sequences])
 
     def __len__(self) -> int:
         return len(self.frame)
@@ -56,6 +58,16 @@ class ScanSet:
     def session(self) -> np.ndarray:
         """(M,) source index of every element (the session id in multi-session worlds)."""
         return self.source.copy()
+
+    def world(self) -> np.ndarray:
+        """(M,) index into ``worlds`` of every element: sequences of one world share a position frame."""
+        return self._world_of_source[self.source]
+
+    def place_positions(self) -> np.ndarray:
+        """Positions with every world moved WORLD_SEPARATION_M apart, so no distance test pairs two worlds."""
+        shifted = self.positions.copy()
+        shifted[:, 0] += WORLD_SEPARATION_M * self.world()
+        return shifted
 
     def subset(self, indices: np.ndarray) -> ScanSet:
         indices = np.asarray(indices, dtype=np.int64)
@@ -95,6 +107,23 @@ class ScanSet:
                 self.scan(i)
             if progress is not None:
                 progress()
+
+
+#: Different simulated worlds reuse the same coordinates; their elements are kept this far apart.
+WORLD_SEPARATION_M = 1e7
+
+
+def world_key(sequence) -> str:
+    """Which position frame a sequence lives in: each simulator scenario + seed is its own world; every
+    other sequence is taken to share one global frame (UTM or a dataset's map frame)."""
+    uri = getattr(sequence, "uri", "") or ""
+    if not uri.startswith("sim:"):
+        return "global"
+    from urllib.parse import parse_qs, urlsplit
+
+    parts = urlsplit(uri.replace("sim:", "sim://", 1))
+    seed = parse_qs(parts.query).get("seed", ["1"])[0]
+    return f"sim:{parts.netloc or parts.path.strip('/')}?seed={seed}"
 
 
 def _sequence_key(sequence) -> str:
@@ -165,38 +194,32 @@ class VoxelBatcher:
         coords, features = self.augmenter.element(coords, features, rng)
         return coords @ transform, features
 
-    def batch(self, indices: Iterable[int], seed: Sequence[int] | None = None) -> list[Voxels]:
-        """Voxels of the elements; with ``seed`` (e.g. [seed, epoch, step]) augmented, else plain."""
+    def batch(self, indices: Iterable[int], seed: Sequence[int] | None = None, offset: int = 0) -> list[Voxels]:
+        """Voxels of the elements; with ``seed`` (e.g. [seed, epoch, step]) shuffled and augmented, else plain.
+
+        ``offset`` is the position of ``indices[0]`` in the global batch (a DDP rank's share starts there), so
+        element j of the global batch gets the same randomness whichever rank voxelises it.
+        """
         indices = list(indices)
-        if seed is None or self.augmenter is None:
+        if seed is None:
             return [self.voxels(i) for i in indices]
-        transform = self.augmenter.batch_transform(np.random.default_rng([*seed, -1]))
-        return [self.voxels(i, np.random.default_rng([*seed, j]), transform) for j, i in enumerate(indices)]
+        transform = None
+        if self.augmenter is not None:
+            transform = self.augmenter.batch_transform(np.random.default_rng([*seed, 2**31 - 1]))
+        return [self.voxels(i, np.random.default_rng([*seed, offset + j]), transform) for j, i in enumerate(indices)]
 
 
 def _with_shuffle(config: PreprocessConfig, seed: int) -> PreprocessConfig:
     return replace(config, shuffle_seed=seed)
 
 
-@dataclass
-class SparseChunk:
-    """One chunk of clouds as the network's input: batched coordinates (N, 4) int32 and features (N, C)."""
+def collate(voxels: Sequence[Voxels], device: str | torch.device = "cpu"):
+    """Batch voxel sets into one `loopclosure.sparse.SparseTensor` (batch index prepended, like ME)."""
+    from loopclosure import sparse as ME
 
-    coordinates: torch.Tensor
-    features: torch.Tensor
-    size: int
-
-    def __len__(self) -> int:
-        return self.size
-
-
-def collate(voxels: Sequence[Voxels], device: str | torch.device = "cpu") -> SparseChunk:
-    """Batch voxel sets into one chunk (batch index prepended, like ME.utils.batched_coordinates)."""
-    from loopclosure.sparse import batched_coordinates
-
-    coordinates = batched_coordinates([v.coordinates for v in voxels], dtype=torch.int32)
+    coordinates = ME.batched_coordinates([v.coordinates for v in voxels], dtype=torch.int32)
     features = torch.from_numpy(np.concatenate([v.features for v in voxels], axis=0))
-    return SparseChunk(coordinates.to(device), features.to(device), len(voxels))
+    return ME.SparseTensor(features.to(device), coordinates.to(device))
 
 
 def chunked(items: Sequence, size: int) -> list:

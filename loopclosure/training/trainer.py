@@ -1,0 +1,391 @@
+"""The training loop: tuples, sampler, multi-staged TSAP steps, validation, checkpoints, logs, DDP.
+
+Launch with ``loopclosure train CONFIG`` on one process, or ``torchrun --nproc_per_node=K -m
+loopclosure.training CONFIG`` for DDP (gloo on CPU, nccl on GPU): each rank embeds its contiguous share of
+every global batch, the embeddings are all-gathered and the loss is over the global batch; only rank 0
+writes checkpoints and logs.
+
+Exact resumption: every random choice of an epoch (batches, augmentations, point shuffles) derives from
+(seed, epoch, step, element) rather than from a running generator, and ``last.pt`` holds the model,
+optimiser, scheduler, sampler and global RNG states, so 1 epoch + resume + 1 epoch equals 2 epochs bit for bit.
+"""
+
+from __future__ import annotations
+
+import csv
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.console import Console
+
+from loopclosure.errors import ConfigError, WeightsError
+from loopclosure.geometry import atomic_write
+from loopclosure.preprocess import PreprocessConfig
+from loopclosure.progress import progress_bar
+from loopclosure.training import distributed
+from loopclosure.training.augment import Augmenter
+from loopclosure.training.config import TrainConfig
+from loopclosure.training.data import ScanSet, VoxelBatcher, chunked, collate, scan_set
+from loopclosure.training.loss import TruncatedSmoothAP
+from loopclosure.training.multistage import embed, multistaged_step
+from loopclosure.training.sampler import PositivePairBatchSampler
+from loopclosure.training.tuples import RegionSplit, TestRegion, build_tuples, split_test_regions
+from loopclosure.training.validation import cross_session_recall
+
+LOG_FIELDS = [
+    "epoch", "steps", "samples", "loss", "ap", "batch_recall1", "val_recall1", "val_recall1pct", "lr",
+    "epoch_s", "samples_per_s",
+]  # fmt: skip
+console = Console()
+
+
+def open_sources(uris: list[str]) -> list:
+    """Sequences of the URIs; ``sim:campus?sessions=N`` without ``session=`` expands to its N sessions."""
+    from odometry.datasets import open_sequence, parse_uri
+    from odometry.sim import open_sessions
+
+    sequences = []
+    for uri in uris:
+        parsed = parse_uri(uri)
+        if parsed.scheme == "sim" and "sessions" in parsed.options and "session" not in parsed.options:
+            sequences.extend(open_sessions(uri))
+        else:
+            sequences.append(open_sequence(uri))
+    return sequences
+
+
+def pick_device(name: str) -> str:
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
+def build_model(config: TrainConfig) -> torch.nn.Module:
+    from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
+
+    channels = 1
+    return MinkUNeXt(MinkUNeXtConfig(in_channels=channels, **config.model.model_dump()), seed=config.seed)
+
+
+def preprocess_config(config: TrainConfig, shuffle: bool) -> PreprocessConfig:
+    p = config.preprocess
+    return PreprocessConfig(
+        coordinates=p.coordinates,
+        feature=p.feature,
+        quantization=p.quantization,
+        shuffle_seed=0 if (shuffle and p.shuffle) else None,
+        max_range=p.max_range,
+        equalize=p.equalize,
+    )
+
+
+# The global numpy / python generators are saved and seeded because user code and libraries may draw from
+# them; this library's own randomness uses seeded Generators.
+def rng_states() -> dict:
+    states = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}  # noqa: NPY002
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def set_rng_states(states: dict) -> None:
+    torch.set_rng_state(states["torch"])
+    np.random.set_state(states["numpy"])  # noqa: NPY002
+    random.setstate(states["python"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002
+    torch.manual_seed(seed)
+
+
+@dataclass
+class EpochResult:
+    epoch: int
+    steps: int
+    samples: int
+    loss: float
+    stats: dict
+    seconds: float
+
+
+class Trainer:
+    """One training run. ``model`` / ``sequences`` / ``val_sequences`` override what the config would build
+    or open (tests pass small synthetic ones)."""
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        model: torch.nn.Module | None = None,
+        sequences: list | None = None,
+        val_sequences: list | None = None,
+        quiet: bool = False,
+    ) -> None:
+        self.config = config
+        self.quiet = quiet
+        self.device = pick_device(config.device)
+        self.dist = distributed.init_from_env(self.device)
+        if self.dist.enabled and self.device.startswith("cuda"):
+            self.device = f"cuda:{self.dist.local_rank}"
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        if config.batch_size % (2 * self.dist.world_size):
+            raise ConfigError(f"batch_size {config.batch_size} must split into pairs over {self.dist.world_size} ranks")
+        seed_everything(config.seed)
+        self.out_dir = Path(config.out_dir).expanduser()
+
+        self.train_set, self.val_set = self._scan_sets(sequences, val_sequences)
+        self.tuples = build_tuples(
+            self.train_set.place_positions(), config.data.positive_radius_m, config.data.non_negative_radius_m
+        )
+        self.sampler = PositivePairBatchSampler(
+            self.tuples, config.batch_size, seed=config.seed, multiple_of=2 * self.dist.world_size
+        )
+        augmenter = Augmenter(config.augment) if config.augment.enabled else None
+        self.batcher = VoxelBatcher(self.train_set, preprocess_config(config, shuffle=True), augmenter)
+        self.val_batcher = (
+            VoxelBatcher(self.val_set, preprocess_config(config, shuffle=False)) if self.val_set else None
+        )
+        self.loss_fn = TruncatedSmoothAP(config.loss.tau, config.loss.positives_per_query, config.loss.similarity)
+
+        self.model = (model if model is not None else build_model(config)).to(self.device)
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(), lr=config.optim.lr, weight_decay=config.optim.weight_decay
+        )
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
+            self.optimizer, milestones=config.optim.milestones, gamma=config.optim.gamma
+        )
+        self.epoch = 0  # epochs completed
+        if config.resume and (self.out_dir / "last.pt").is_file():
+            self.load_state(self.out_dir / "last.pt")
+        self.ddp_model = distributed.wrap_model(self.model, self.dist)
+
+    # data ---------------------------------------------------------------------------------------------
+    def _scan_sets(self, sequences, val_sequences) -> tuple[ScanSet, ScanSet | None]:
+        data = self.config.data
+        if sequences is None:
+            if not data.train:
+                raise ConfigError("the training config lists no data.train URI")
+            sequences = open_sources(data.train)
+        scans = scan_set(sequences, data.min_spacing_m, data.cache_dir)
+        split = self._split(scans)
+        if len(split.train) == 0:
+            raise ConfigError("no training element left outside the test regions and their buffer")
+        if val_sequences is None and data.val:
+            val_sequences = open_sources(data.val)
+        if val_sequences:
+            val = scan_set(val_sequences, data.min_spacing_m, data.cache_dir)
+        else:
+            val = scans.subset(split.test) if len(split.test) else None
+        return scans.subset(split.train), val
+
+    def _split(self, scans: ScanSet) -> RegionSplit:
+        """Test-region split world by world (each region applies to its world, or to all)."""
+        data, world = self.config.data, scans.world()
+        unknown = {r.world for r in data.test_regions if r.world is not None} - set(scans.worlds)
+        if unknown:
+            raise ConfigError(f"test regions name worlds {sorted(unknown)} that no sequence is in: {scans.worlds}")
+        parts = {"train": [], "test": [], "dropped": []}
+        for w, name in enumerate(scans.worlds):
+            ids = np.flatnonzero(world == w)
+            regions = [TestRegion(*r.box) for r in data.test_regions if r.world in (None, name)]
+            split = split_test_regions(scans.positions[ids], regions, data.test_buffer_m)
+            for key in parts:
+                parts[key].append(ids[getattr(split, key)])
+        return RegionSplit(**{key: np.sort(np.concatenate(v)) for key, v in parts.items()})
+
+    def fill_caches(self) -> None:
+        """Read (render) every scan once so epochs only load them; rank 0 only, the others wait."""
+        if self.dist.is_main:
+            for name, scans in (("train", self.train_set), ("val", self.val_set)):
+                if scans is None or scans.cache_dir is None:
+                    continue
+                with progress_bar(transient=self.quiet) as bar:
+                    task = bar.add_task(f"caching {name} scans", total=len(scans), unit="scans")
+                    scans.fill_cache(lambda task=task: bar.advance(task))
+        if self.dist.enabled:
+            torch.distributed.barrier()
+
+    def _chunks(self, voxels: list) -> list:
+        return [collate(part, self.device) for part in chunked(voxels, self.config.chunk_size)]
+
+    # training -----------------------------------------------------------------------------------------
+    def train_epoch(self) -> EpochResult:
+        epoch = self.epoch
+        self.sampler.set_epoch(epoch)
+        batches = self.sampler.batches()
+        if not batches:
+            raise ConfigError("the sampler produced no batch: too few elements with positives")
+        total = sum(len(b) for b in batches)
+        start, losses, stats_sum = time.perf_counter(), [], {}
+        with progress_bar(transient=self.quiet or not self.dist.is_main) as bar:
+            task = bar.add_task(f"epoch {epoch + 1}/{self.config.epochs}", total=total, unit="samples")
+            for step, batch in enumerate(batches):
+                loss, stats = self.train_step(batch, step)
+                losses.append(loss)
+                for key, value in stats.items():
+                    stats_sum[key] = stats_sum.get(key, 0.0) + value
+                bar.update(task, advance=len(batch), description=f"epoch {epoch + 1} loss {loss:.4f}")
+        self.scheduler.step()
+        self.epoch += 1
+        stats = {k: v / len(batches) for k, v in stats_sum.items()}
+        return EpochResult(epoch + 1, len(batches), total, float(np.mean(losses)), stats, time.perf_counter() - start)
+
+    def train_step(self, batch: list[int], step: int) -> tuple[float, dict]:
+        rows = distributed.local_rows(len(batch), self.dist)
+        local = batch[rows]
+        voxels = self.batcher.batch(local, seed=[self.config.seed, self.epoch, step], offset=rows.start)
+        positives, negatives = self.tuples.masks(batch)
+
+        def loss_fn(embeddings):
+            return self.loss_fn(embeddings, positives, negatives)
+
+        return multistaged_step(self.ddp_model, self._chunks(voxels), loss_fn, self.optimizer)
+
+    @torch.no_grad()
+    def embed_set(self, batcher: VoxelBatcher, indices: np.ndarray | None = None) -> np.ndarray:
+        """Descriptors of elements of a set, eval mode, no augmentation."""
+        indices = np.arange(len(batcher.scans)) if indices is None else indices
+        self.model.eval()
+        out = []
+        for part in chunked(list(indices), self.config.val_chunk_size):
+            out.append(embed(self.model, collate(batcher.batch(part), self.device)).float().cpu().numpy())
+        return np.concatenate(out)
+
+    def validate(self) -> dict[str, float]:
+        if self.val_batcher is None or not self.dist.is_main:
+            return {}
+        embeddings = self.embed_set(self.val_batcher)
+        return cross_session_recall(
+            embeddings, self.val_set.place_positions(), self.val_set.session(), self.config.data.positive_radius_m
+        )
+
+    def run(self, max_epochs: int | None = None) -> list[EpochResult]:
+        """Train until ``config.epochs`` (or ``max_epochs`` more epochs); returns the epochs run here."""
+        self.fill_caches()
+        results = []
+        if self.dist.is_main and not self.quiet:
+            console.print(
+                f"training on {len(self.train_set)} scans ({self.dist.world_size} process(es), {self.device}); "
+                f"validation on {0 if self.val_set is None else len(self.val_set)}; from epoch {self.epoch}"
+            )
+        while self.epoch < self.config.epochs and (max_epochs is None or len(results) < max_epochs):
+            result = self.train_epoch()
+            val = {}
+            if self.config.val_every and result.epoch % self.config.val_every == 0:
+                val = self.validate()
+            if self.dist.is_main:
+                self.log(result, val)
+                self.save_state(self.out_dir / "last.pt")
+            results.append(result)
+        if self.epoch >= self.config.epochs and self.dist.is_main:
+            self.save_final()
+        return results
+
+    # outputs ------------------------------------------------------------------------------------------
+    def log(self, result: EpochResult, val: dict) -> None:
+        row = {
+            "epoch": result.epoch,
+            "steps": result.steps,
+            "samples": result.samples,
+            "loss": f"{result.loss:.6f}",
+            "ap": f"{result.stats.get('ap', float('nan')):.6f}",
+            "batch_recall1": f"{result.stats.get('recall1', float('nan')):.4f}",
+            "val_recall1": f"{val.get('recall1', float('nan')):.2f}",
+            "val_recall1pct": f"{val.get('recall1pct', float('nan')):.2f}",
+            "lr": f"{self.optimizer.param_groups[0]['lr']:.3g}",
+            "epoch_s": f"{result.seconds:.1f}",
+            "samples_per_s": f"{result.samples / max(result.seconds, 1e-9):.2f}",
+        }
+        path = self.out_dir / "log.csv"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        new = not path.exists()
+        with open(path, "a", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=LOG_FIELDS)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+        self._tensorboard(result, val)
+        if not self.quiet:
+            console.print("  ".join(f"{k}={v}" for k, v in row.items()))
+
+    def _tensorboard(self, result: EpochResult, val: dict) -> None:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:  # TensorBoard is optional; log.csv has the same numbers
+            return
+        if not hasattr(self, "_tb"):
+            self._tb = SummaryWriter(str(self.out_dir / "tensorboard"))
+        self._tb.add_scalar("train/loss", result.loss, result.epoch)
+        for key, value in {**{f"train/{k}": v for k, v in result.stats.items()}, **val}.items():
+            self._tb.add_scalar(key, value, result.epoch)
+
+    def state(self) -> dict:
+        return {
+            "epoch": self.epoch,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "sampler": self.sampler.state_dict(),
+            "rng": rng_states(),
+            "config": self.config.model_dump(mode="json"),
+        }
+
+    def save_state(self, path: Path) -> None:
+        with atomic_write(path, "wb") as handle:
+            torch.save(self.state(), handle)
+
+    def load_state(self, path: Path) -> None:
+        try:
+            state = torch.load(path, map_location=self.device, weights_only=False)
+            self.model.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+            self.sampler.load_state_dict(state["sampler"])
+            set_rng_states(state["rng"])
+            self.epoch = int(state["epoch"])
+        except (OSError, KeyError, RuntimeError, ValueError) as err:
+            raise WeightsError(f"cannot resume from this training checkpoint: {err}", path=path) from err
+
+    def save_final(self) -> None:
+        """``final.pt`` in out_dir (and ``final_weights``): a descriptor checkpoint with its header."""
+        from loopclosure.models.minkunext import MinkUNeXt
+
+        targets = [self.out_dir / "final.pt"] + ([Path(self.config.final_weights)] if self.config.final_weights else [])
+        sensors = sorted(
+            {self.train_set.sensor(i).name for i in np.unique(self.train_set.source, return_index=True)[1]}
+        )
+        for target in targets:
+            if isinstance(self.model, MinkUNeXt):
+                from loopclosure.models.checkpoint import save_checkpoint
+
+                save_checkpoint(
+                    target, self.model, preprocess_config(self.config, shuffle=False), sensors, self.describe_data()
+                )
+            else:
+                with atomic_write(target, "wb") as handle:
+                    torch.save(self.model.state_dict(), handle)
+
+    def describe_data(self) -> str:
+        names = sorted({getattr(s, "name", "?") for s in self.train_set.sequences})
+        return (
+            f"{len(self.train_set)} scans from {len(names)} sequences ({', '.join(names[:8])}"
+            f"{', ...' if len(names) > 8 else ''}); {self.config.epochs} epochs, batch {self.config.batch_size}, "
+            f"positives {self.config.data.positive_radius_m} m, "
+            f"non-negatives {self.config.data.non_negative_radius_m} m"
+        )
+
+
+def train(config_path: str, epochs: int | None = None) -> list[EpochResult]:
+    """`loopclosure train CONFIG`: train as the YAML says (resuming from out_dir/last.pt when present)."""
+    config = TrainConfig.from_yaml(config_path)
+    if epochs is not None:
+        config = config.model_copy(update={"epochs": epochs})
+    return Trainer(config).run()

@@ -1,0 +1,40 @@
+"""Validation recall during training: cross-session retrieval on the held-out elements.
+
+The PointNetVLAD protocol in small (spec D.2-D.3): every session is in turn the database and every other
+session the queries; a query counts if it has a true neighbour (within ``radius``) in the database, and
+Recall@1 / Recall@1% are averaged over the ordered (database, query) session pairs. `eval.metrics.recall`
+holds the full benchmark version; this one lives here because training (layer 1) may not import eval.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def cross_session_recall(
+    embeddings: np.ndarray, positions: np.ndarray, sessions: np.ndarray, radius: float
+) -> dict[str, float]:
+    """Mean Recall@1 and Recall@1% (percent) over ordered session pairs; NaN when no pair has a query."""
+    r1, r1pct = [], []
+    for db in np.unique(sessions):
+        db_ids = np.flatnonzero(sessions == db)
+        k = max(int(round(len(db_ids) / 100.0)), 1)
+        emb_tree, pos_tree = cKDTree(embeddings[db_ids]), cKDTree(positions[db_ids])
+        for query in np.unique(sessions):
+            if query == db:
+                continue
+            q_ids = np.flatnonzero(sessions == query)
+            truth = pos_tree.query_ball_point(positions[q_ids], r=radius)
+            evaluated = [i for i, t in enumerate(truth) if t]
+            if not evaluated:
+                continue
+            _, ranked = emb_tree.query(embeddings[q_ids[evaluated]], k=k)
+            ranked = ranked.reshape(len(evaluated), k)
+            hits1 = [ranked[j, 0] in truth[i] for j, i in enumerate(evaluated)]
+            hitsk = [bool(set(ranked[j]) & set(truth[i])) for j, i in enumerate(evaluated)]
+            r1.append(100.0 * np.mean(hits1))
+            r1pct.append(100.0 * np.mean(hitsk))
+    if not r1:
+        return {"recall1": float("nan"), "recall1pct": float("nan")}
+    return {"recall1": float(np.mean(r1)), "recall1pct": float(np.mean(r1pct))}

@@ -1,0 +1,85 @@
+import numpy as np
+import torch
+from _training_toy import FakeSession, ToyPointNet
+
+from loopclosure.training.config import TrainConfig
+from loopclosure.training.trainer import Trainer
+
+
+def small_config(tmp_path, **changes) -> TrainConfig:
+    values = {
+        "seed": 3,
+        "epochs": 2,
+        "batch_size": 12,
+        "chunk_size": 4,
+        "out_dir": str(tmp_path / "run"),
+        "data": {
+            "min_spacing_m": 0.0,
+            "cache_dir": str(tmp_path / "cache"),
+            "test_regions": [{"box": [40, -20, 80, 20]}],
+        },
+        "preprocess": {"quantization": [1.0, 6.0, 4.0]},
+    }
+    values.update(changes)
+    return TrainConfig.model_validate(values)
+
+
+def sessions():
+    return [FakeSession(k) for k in range(2)]
+
+
+def toy():
+    torch.manual_seed(0)
+    return ToyPointNet(dim=8).float()
+
+
+def test_resume_continues_bit_identically(tmp_path):
+    straight = Trainer(small_config(tmp_path / "a"), model=toy(), sequences=sessions(), quiet=True)
+    straight.run()
+    first = Trainer(small_config(tmp_path / "b"), model=toy(), sequences=sessions(), quiet=True)
+    first.run(max_epochs=1)
+    assert first.epoch == 1 and (tmp_path / "b" / "run" / "last.pt").is_file()
+    resumed = Trainer(small_config(tmp_path / "b"), model=toy(), sequences=sessions(), quiet=True)
+    assert resumed.epoch == 1
+    resumed.run()
+    a, b = straight.model.state_dict(), resumed.model.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    assert resumed.scheduler.last_epoch == straight.scheduler.last_epoch == 2
+    assert not torch.equal(a["lin1.weight"], toy().state_dict()["lin1.weight"])
+    log = (tmp_path / "b" / "run" / "log.csv").read_text().splitlines()
+    assert len(log) == 3 and log[0].startswith("epoch,")  # header + one row per epoch across the resume
+
+
+def test_test_region_elements_are_held_out(tmp_path):
+    trainer = Trainer(small_config(tmp_path), model=toy(), sequences=sessions(), quiet=True)
+    x, y = trainer.train_set.positions.T
+    assert not ((x >= 40 - 10) & (x <= 80 + 10) & (y >= -20 - 10) & (y <= 20 + 10)).any()
+    assert trainer.val_set is not None and len(trainer.val_set) > 0
+
+
+def test_smoke_training_with_compact_minkunext_decreases_the_loss(tmp_path):
+    from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
+
+    torch.manual_seed(0)
+    model = MinkUNeXt(MinkUNeXtConfig(width=0.125, out_channels=32, decoder_stages=1, keep_unused=False), seed=0)
+    config = small_config(
+        tmp_path,
+        epochs=3,
+        batch_size=16,
+        chunk_size=16,
+        val_every=3,
+        augment={"enabled": False},
+        optim={"lr": 3e-3},
+    )
+    trainer = Trainer(config, model=model, sequences=[FakeSession(k, frames=8) for k in range(2)], quiet=True)
+    results = trainer.run()
+    losses = [r.loss for r in results]
+    assert np.isfinite(losses).all()
+    assert losses[-1] < losses[0] - 0.02, losses
+    assert (tmp_path / "run" / "final.pt").is_file()
+    from loopclosure.models.checkpoint import load_checkpoint
+
+    loaded = load_checkpoint(tmp_path / "run" / "final.pt")
+    assert loaded.header.model.width == 0.125 and loaded.header.sensors == ["vlp16"]
