@@ -126,7 +126,7 @@ class Linearizer:
 
 @dataclass
 class KernelMap:
-    """Per kernel offset k, the pairs ``out[out_maps[k]] += in[in_maps[k]] @ W[k]``.
+    """Per kernel offset k, the pairs ``out[out_maps[k]] += in[in_maps[k]] @ W[k]``, by ascending input row.
 
     For every offset an output row appears at most once (and an input row at most once), which makes the
     per-offset scatter collision free, hence deterministic on every device. ``identity`` names the offset whose
@@ -244,13 +244,26 @@ def build_kernel_map(
                 position = position + 1  # a row always finds itself
                 continue
             clamped = position.clamp(max=n_in - 1)
-            hit = keys[clamped] == query
+            hit = keys.index_select(0, clamped) == query
             found = hit.nonzero().flatten()
-            in_maps[k], out_maps[k] = order[clamped[found]], out_rows[found]
+            sources = order.index_select(0, clamped.index_select(0, found))
+            targets = out_rows.index_select(0, found)
+            in_maps[k], out_maps[k] = _by_source_row(sources, targets, n_in)
             position = position + hit
             if mirror is not None and in_maps[mirror[k]] is None:
-                in_maps[mirror[k]], out_maps[mirror[k]] = out_maps[k], in_maps[k]
+                in_maps[mirror[k]], out_maps[mirror[k]] = _by_source_row(targets, sources, n_out)
     return KernelMap(in_maps, out_maps, n_in, n_out, identity)
+
+
+def _by_source_row(sources: torch.Tensor, targets: torch.Tensor, n_sources: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pairs reordered by ascending source row, so the convolution gathers its rows in memory order.
+
+    Sources are unique within an offset, so this is a scatter into a row mask instead of a sort.
+    """
+    present = torch.zeros(n_sources, dtype=torch.bool, device=sources.device).index_fill_(0, sources, True)
+    partner = torch.empty(n_sources, dtype=targets.dtype, device=targets.device).index_copy_(0, sources, targets)
+    rows = present.nonzero().flatten()
+    return rows, partner.index_select(0, rows)
 
 
 def _searchsorted(keys: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
