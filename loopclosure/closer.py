@@ -25,7 +25,7 @@ from loopclosure.detector import DetectorConfig, LoopDetector
 from loopclosure.errors import ConfigError, DataError, EmptyScanError, MapFileError, NonFiniteError
 from loopclosure.geometry import invert
 from loopclosure.mapstore import load_map, save_map
-from loopclosure.posegraph import PoseGraph, PoseGraphConfig
+from loopclosure.posegraph import PoseGraph, PoseGraphConfig, checked_pose
 from loopclosure.types import Keyframe, LoopConstraint
 from loopclosure.verifier import PreparedCloud, Verifier, VerifierConfig
 
@@ -124,7 +124,7 @@ class LoopCloser:
         if id in self.keyframes:
             raise DataError(f"keyframe {id} was already added", frame=id)
         points, intensity = _checked_scan(points, intensity, id)
-        pose = np.asarray(pose, dtype=np.float64)
+        pose = checked_pose(pose, id)
         previous = self._last
         travelled = (
             0.0 if previous is None else previous.travelled + float(np.linalg.norm(pose[:3, 3] - previous.pose[:3, 3]))

@@ -54,7 +54,10 @@ class PoseGraphConfig(BaseModel):
         5.0, gt=0, description="kernel width in whitened (sigma) units; wide enough for accepted loops to keep weight"
     )
     max_loop_chi2: float = Field(
-        300.0, gt=0, description="a loop whose innovation chi2 exceeds this is removed as inconsistent"
+        300.0,
+        gt=0,
+        description="a loop whose innovation chi2 exceeds this is removed as inconsistent; far above chi2(6) "
+        "quantiles because real odometry drift is biased, not white (a wrong loop metres off scores 1e4+)",
     )
     loop_iterations: int = Field(5, ge=0, description="extra iSAM2 iterations after adding a loop")
     optimizer: Literal["isam2", "gnc"] = Field("isam2", description="incremental iSAM2 or batch GNC-TLS")
@@ -106,7 +109,7 @@ class PoseGraph:
     # ----------------------------------------------------------------- building
     def add_keyframe(self, id: int, odometry_pose: np.ndarray, stamp: float = float("nan")) -> None:
         """Append a keyframe of the current session: a prior if it is the first, else an odometry factor."""
-        odometry_pose = _checked_pose(odometry_pose, id)
+        odometry_pose = checked_pose(odometry_pose, id)
         previous = self._last_id
         if previous is None:
             self.add_pose(id, odometry_pose, odometry_pose, stamp)
@@ -129,20 +132,20 @@ class PoseGraph:
             raise DataError(f"keyframe id {id} is negative; the pose graph needs non-negative ids", frame=id)
         if id in self._initial:
             raise DataError(f"keyframe {id} is already in the pose graph", frame=id)
-        initial = _checked_pose(initial, id)
+        initial = checked_pose(initial, id)
         self._initial[id] = initial
-        self._odometry[id] = initial if odometry_pose is None else _checked_pose(odometry_pose, id)
+        self._odometry[id] = initial if odometry_pose is None else checked_pose(odometry_pose, id)
         self._stamps[id] = float(stamp)
         self._pending_values.insert(X(id), gtsam.Pose3(initial))
         self._last_id = id
 
     def add_prior(self, id: int, pose: np.ndarray, sigmas: np.ndarray | None = None) -> None:
         sigmas = np.asarray(self.config.prior_sigmas if sigmas is None else sigmas, dtype=np.float64)
-        self._queue(Factor("prior", id, id, _checked_pose(pose, id), np.diag(1.0 / sigmas**2)))
+        self._queue(Factor("prior", id, id, checked_pose(pose, id), np.diag(1.0 / sigmas**2)))
 
     def add_odometry(self, i: int, j: int, T_ij: np.ndarray, information: np.ndarray | None = None) -> None:
         """Odometry between-factor; without ``information`` the distance-proportional default noise is used."""
-        T_ij = _checked_pose(T_ij, j)
+        T_ij = checked_pose(T_ij, j)
         if information is None:
             information = self.odometry_information(float(np.linalg.norm(T_ij[:3, 3])))
         self._queue(Factor("odometry", i, j, T_ij, np.asarray(information, dtype=np.float64)))
@@ -162,7 +165,7 @@ class PoseGraph:
         for id in (i, j):
             if id not in self._initial:
                 raise DataError(f"loop refers to keyframe {id}, which is not in the pose graph", frame=id)
-        record = Factor("loop", i, j, _checked_pose(T_ij, i), np.asarray(information, dtype=np.float64))
+        record = Factor("loop", i, j, checked_pose(T_ij, i), np.asarray(information, dtype=np.float64))
         if not check:
             self._queue(record)
             return True
@@ -354,7 +357,8 @@ class PoseGraph:
                 f.active = False
 
 
-def _checked_pose(pose: np.ndarray, id: int) -> np.ndarray:
+def checked_pose(pose: np.ndarray, id: int | None) -> np.ndarray:
+    """``pose`` as a float64 4x4 matrix, or a DataError naming the keyframe."""
     pose = np.asarray(pose, dtype=np.float64)
     if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
         raise DataError(f"pose must be a finite 4x4 matrix, got shape {pose.shape}", frame=id)
