@@ -14,7 +14,8 @@ import torch
 # Input-channel blocks of a product stay at most this wide (the tests check 1 vs 2 threads up to it); wider
 # products are summed block by block in a fixed order.
 MAX_REDUCTION = 1024
-# Row block of ``outer_sum``: BLAS never splits a block this short, and the blocks keep the product fast.
+# Row block of ``outer_sum``: BLAS keeps a block's reduction in one thread (the tests check 1 vs 2 threads;
+# 512-row blocks of a 1-channel input were already split between threads, so longer blocks are not safe).
 ROW_BLOCK = 256
 
 
