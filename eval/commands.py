@@ -322,9 +322,107 @@ def report(
     console.print(f"wrote {path}")
 
 
+# ------------------------------------------------------------------------------------------ paper tables
+
+
+def paper_tables(
+    model: list[str] = typer.Option(
+        ..., "--model", help="LABEL=CHECKPOINT (e.g. USyd=usyd.pt) or LABEL=scancontext; repeat for more models"
+    ),
+    oxford: Path = typer.Option(None, help="PointNetVLAD benchmark root (Oxford runs)"),
+    usyd: Path = typer.Option(None, help="USyd root (weeks/output_weekNN)"),
+    kitti: Path = typer.Option(None, help="KITTI odometry root (sequences/00, poses/00.txt)"),
+    nclt: Path = typer.Option(None, help="NCLT root (date folders)"),
+    arvc: Path = typer.Option(None, help="ARVC root (one folder per run)"),
+    boxes: Path = typer.Option(None, help='JSON {"usyd": [[northing, easting, half_width], ...], ...}'),
+    every: int = typer.Option(1, help="use every N-th scan (quick looks; the paper uses all)"),
+    json_path: Path = typer.Option(None, "--json", help="write the figures here"),
+) -> None:
+    """Recall@1 / Recall@1% tables laid out like the paper's (training, KITTI, NCLT/ARVC generalisation)."""
+    from eval.paper import paper_tables as build
+    from loopclosure.descriptor import load_descriptor
+
+    roots = {k: v for k, v in dict(oxford=oxford, usyd=usyd, kitti=kitti, nclt=nclt, arvc=arvc).items() if v}
+    if not roots:
+        raise typer.BadParameter("give at least one dataset root (--oxford, --usyd, --kitti, --nclt, --arvc)")
+    models = {}
+    for text in model:
+        label, sep, source = text.partition("=")
+        if not sep:
+            raise typer.BadParameter(f"--model {text!r}: expected LABEL=CHECKPOINT")
+        models[label] = lambda source=source: load_descriptor(source)
+    try:
+        chosen_boxes = json.loads(boxes.read_text()) if boxes else None
+        tables = build(models, roots, chosen_boxes, every)
+    except (LoopClosureError, json.JSONDecodeError) as err:
+        fail(err)
+    for dataset, row in tables.training.items():
+        show(
+            f"training results: {dataset}",
+            ["model", "Recall@1 %", "Recall@1% %", "note"],
+            [[m, c.recall_at_1, c.recall_at_1_percent, c.note] for m, c in row.items()],
+        )
+    if tables.kitti:
+        show(
+            "generalisation: KITTI 00",
+            ["trained on", "Recall@1% %", "Recall@1 %", "note"],
+            [[m, c.recall_at_1_percent, c.recall_at_1, c.note] for m, c in tables.kitti.items()],
+        )
+    if tables.others:
+        show(
+            "generalisation: NCLT / ARVC",
+            ["trained on", "evaluated on", "Recall@1% %", "Recall@1 %", "note"],
+            [[m, d, c.recall_at_1_percent, c.recall_at_1, c.note] for (m, d), c in tables.others.items()],
+        )
+    write_json(json_path, tables.as_dict())
+
+
 def register(app: typer.Typer) -> None:
     """Add the evaluation commands to ``app``."""
     app.command()(trajectory)
     app.command()(loops)
     app.command()(recall)
     app.command()(report)
+    app.command()(compare)
+    app.command("paper-tables")(paper_tables)
+
+
+# ---------------------------------------------------------------------------------------------- compare
+
+
+def compare(
+    uri: str = typer.Argument(..., help="sequence URI with ground truth, e.g. sim:town or kitti:/data/kitti?seq=00"),
+    out: Path = typer.Option(Path("compare"), "--out", help="folder for the runs and report.md"),
+    baselines: bool = typer.Option(True, help="also run kiss-slam 0.0.2 and map_closures 2.2.0"),
+    create_venv: bool = typer.Option(False, help="build ~/.cache/loopclosure/baselines-venv if missing (~1 GB)"),
+    max_frames: int = typer.Option(None, help="our pipeline: only the first N frames"),
+    json_path: Path = typer.Option(None, "--json", help="write the figures here"),
+) -> None:
+    """All methods on one sequence: KISS-ICP odometry, ours + Scan Context / MinkUNeXt-SI, kiss-slam, MapClosures."""
+    from eval.compare import BASELINES
+    from eval.compare import compare as run_compare
+
+    try:
+        path, rows = run_compare(
+            uri, out, baselines=BASELINES if baselines else (), create_venv=create_venv, max_frames=max_frames
+        )
+    except LoopClosureError as err:
+        fail(err)
+    figures = {row.name: row.figures() for row in rows}
+    show(
+        f"comparison on {uri}",
+        ["method", "ATE SE(3) m", "KITTI t %", "closures", "time s", "note"],
+        [
+            [
+                n,
+                f.get("ate_se3_m", float("nan")),
+                f.get("kitti_t_pct", float("nan")),
+                f["closures"] if f["closures"] is not None else "",
+                f["seconds"] if f["seconds"] is not None else "",
+                f["note"][:60],
+            ]
+            for n, f in figures.items()
+        ],
+    )
+    write_json(json_path, figures)
+    console.print(f"wrote {path}")

@@ -139,14 +139,14 @@ def test_cli_reports_bad_input_clearly(tmp_path):
     write_tum_poses(tmp_path / "gt.txt", stamps, gt)
     write_tum_poses(tmp_path / "late.txt", stamps + 500.0, gt)
     out = runner.invoke(app, ["trajectory", "--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "late.txt")])
-    assert out.exit_code == 2 and "do not share a clock" in out.output
+    assert out.exit_code == 2 and "do not share a clock" in " ".join(out.output.split())
     write_kitti_poses(tmp_path / "a.txt", gt)
     write_kitti_poses(tmp_path / "b.txt", gt[:40])
     out = runner.invoke(app, ["trajectory", "--gt", str(tmp_path / "a.txt"), "--est", str(tmp_path / "b.txt")])
-    assert out.exit_code == 2 and "different lengths" in out.output
+    assert out.exit_code == 2 and "different lengths" in " ".join(out.output.split())
     (tmp_path / "loops.csv").write_text("query_frame,match_frame\n1,2\n")
     out = runner.invoke(app, ["loops", str(tmp_path / "loops.csv"), "--gt-poses", str(tmp_path / "a.txt")])
-    assert out.exit_code == 2 and "lacks columns" in out.output
+    assert out.exit_code == 2 and "lacks columns" in " ".join(out.output.split())
 
 
 def test_loops_csv_with_wrong_values_raises(tmp_path):

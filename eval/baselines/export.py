@@ -1,0 +1,35 @@
+"""The KITTI-layout copy of a sequence that the baselines read."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from loopclosure.geometry import read_kitti_poses
+from odometry.datasets import open_sequence, parse_uri
+
+
+def kitti_layout(uri: str, work_dir: Path) -> tuple[Path, str]:
+    """(dataset root holding ``sequences/<seq>`` and ``poses/<seq>.txt``, sequence id) for ``uri``.
+
+    A ``kitti:`` URI is used in place; anything else is exported once into ``work_dir/kitti`` with
+    `odometry.sim.export_kitti` (reused when already there).
+    """
+    parsed = parse_uri(uri)
+    if parsed.scheme == "kitti":
+        seq = parsed.option("seq")
+        root = Path(parsed.path).expanduser()
+        if seq is None:  # kitti:ROOT/sequences/NN
+            return root.parent.parent, root.name
+        return root, f"{int(seq):02d}" if seq.isdigit() else seq
+    root = work_dir / "kitti"
+    if not (root / "sequences" / "00" / "times.txt").is_file():
+        from odometry.sim import export_kitti
+
+        export_kitti(open_sequence(uri), root, seq="00")
+    return root, "00"
+
+
+def kitti_ground_truth(root: Path, seq: str):
+    """The camera-frame ground truth of the export (what the tools' KITTI poses compare with), or None."""
+    path = root / "poses" / f"{seq}.txt"
+    return read_kitti_poses(path) if path.is_file() else None

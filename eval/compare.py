@@ -1,0 +1,145 @@
+"""All methods side by side on one sequence: KISS-ICP odometry only, our SLAM with Scan Context and with
+MinkUNeXt-SI, kiss-slam 0.0.2 and map_closures 2.2.0 (see `eval.baselines`). One report compares them.
+
+Our runs are scored in the LiDAR frame against the sequence's ground truth; the baselines write KITTI
+camera-frame poses and are scored against the camera-frame ground truth of the KITTI-layout export.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from eval import plots
+from eval.metrics.trajectory import ate, kitti_segment_error
+from eval.report import Report, _json_default
+from loopclosure.errors import LoopClosureError
+
+DESCRIPTORS = ("scancontext", "minkunext-si")
+BASELINES = ("kiss-slam", "map_closures")
+
+
+@dataclass
+class MethodRow:
+    name: str
+    poses: np.ndarray | None
+    gt: np.ndarray | None
+    closures: int | None = None
+    seconds: float | None = None
+    note: str = ""
+
+    def figures(self) -> dict:
+        out = {"closures": self.closures, "seconds": self.seconds, "note": self.note}
+        if self.poses is None or self.gt is None:
+            return out
+        try:
+            out["ate_se3_m"] = ate(self.gt, self.poses, "se3")["rmse"]
+            kitti = kitti_segment_error(self.gt, self.poses)
+            out["kitti_t_pct"], out["kitti_r_deg_per_100m"] = kitti["t_pct"], kitti["r_deg_per_100m"]
+        except LoopClosureError as err:
+            out["note"] = f"{self.note} {err}".strip()
+        return out
+
+
+def _ours(uri: str, out: Path, descriptors, max_frames: int | None) -> list[MethodRow]:
+    from loopclosure.slam import resolve_descriptor, run_slam
+    from odometry.datasets import open_sequence
+
+    rows: list[MethodRow] = []
+    sequence = open_sequence(uri)
+    for name in descriptors:
+        try:
+            chosen, notice = resolve_descriptor(name, None)
+        except LoopClosureError as err:
+            chosen, notice = None, f"skipped: {err}"
+        if chosen != name:
+            rows.append(MethodRow(f"ours + {name}", None, None, note=notice or f"{name} unavailable"))
+            continue
+        result = run_slam(sequence, out_dir=out / f"slam_{name}", descriptor=name, max_frames=max_frames)
+        gt = sequence.gt_poses[: len(result.poses)] if sequence.gt_poses is not None else None
+        if not rows or all(r.name != "KISS-ICP odometry" for r in rows):
+            rows.insert(0, MethodRow("KISS-ICP odometry", result.odometry_poses, gt, 0))
+        seconds = result.summary.get("wall_s")
+        rows.append(MethodRow(f"ours + {name}", result.poses, gt, len(result.accepted_loops), seconds))
+    return rows
+
+
+def _baselines(uri: str, out: Path, names, create_venv: bool) -> list[MethodRow]:
+    from eval.baselines.export import kitti_ground_truth, kitti_layout
+    from eval.baselines.runners import run_baseline
+
+    root, seq = kitti_layout(uri, out)
+    gt = kitti_ground_truth(root, seq)
+    rows = []
+    for name in names:
+        result = run_baseline(name, root, seq, out / name, create_venv)
+        if not result.ok:
+            rows.append(MethodRow(name, None, None, note=f"skipped: {result.skipped}"))
+            continue
+        unit = f" ({result.closure_unit}s)" if result.closure_unit != "frame" else ""
+        rows.append(MethodRow(result.name, result.poses, gt, len(result.closures), result.seconds, f"closures{unit}"))
+    return rows
+
+
+def compare(
+    uri: str,
+    out_dir: str | Path,
+    descriptors=DESCRIPTORS,
+    baselines=BASELINES,
+    create_venv: bool = False,
+    max_frames: int | None = None,
+) -> tuple[Path, list[MethodRow]]:
+    """Run every method on ``uri`` and write ``out_dir/report.md`` + ``figures.json``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = _ours(uri, out, descriptors, max_frames)
+    if baselines:
+        rows += _baselines(uri, out, baselines, create_venv)
+    report = Report(f"Comparison on {uri}", out)
+    table, ates = [], {}
+    for row in rows:
+        f = row.figures()
+        report.figures[row.name] = f
+        table.append(
+            [
+                row.name,
+                f.get("ate_se3_m", float("nan")),
+                f.get("kitti_t_pct", float("nan")),
+                f.get("kitti_r_deg_per_100m", float("nan")),
+                _opt(row.closures),
+                _opt(row.seconds),
+                f["note"],
+            ]
+        )
+        if "ate_se3_m" in f:
+            ates[row.name] = f["ate_se3_m"]
+    report.table(["method", "ATE SE(3) m", "KITTI t %", "KITTI deg/100 m", "closures", "time s", "note"], table)
+    if ates:
+        report.image(plots.plot_bars(ates, out / "ate.png", "ATE RMSE (m)", "Trajectory error by method"), "ATE")
+    ours = {
+        r.name: r.poses
+        for r in rows
+        if r.poses is not None and r.gt is not None and r.name.startswith(("ours", "KISS"))
+    }
+    if ours:
+        gt = next(r.gt for r in rows if r.name in ours)
+        from eval.metrics.trajectory import align_trajectory
+
+        drawn = {"ground truth": gt, **{k: align_trajectory(gt, v, "se3")[0] for k, v in ours.items()}}
+        report.image(
+            plots.plot_trajectories(drawn, out / "trajectories.png", title="Trajectories (SE(3)-aligned)"),
+            "trajectories",
+        )
+    report.write()
+    (out / "figures.json").write_text(json.dumps(report.figures, indent=2, default=_json_default))
+    return out / "report.md", rows
+
+
+def _opt(value):
+    return "" if value is None else value
+
+
+__all__ = ["BASELINES", "DESCRIPTORS", "MethodRow", "compare"]
