@@ -80,6 +80,13 @@ class PreprocessConfig:
             raise DataError(f"unknown preprocessing variant {name!r}; known: {', '.join(presets)}")
         return cls(**{**presets[name.lower()], **changes})
 
+    @classmethod
+    def oxford_benchmark(cls, intensity: bool = False, **changes) -> PreprocessConfig:
+        """The PointNetVLAD Oxford clouds: normalised to [-1, 1], so Cartesian 0.01 and no metric range filter."""
+        feature = "intensity" if intensity else "ones"
+        values = dict(coordinates="cartesian", feature=feature, quantization=OXFORD_BENCHMARK_QUANTIZATION)
+        return cls(**{**values, "range_filter": False, **changes})
+
     @property
     def uses_intensity(self) -> bool:
         return self.feature == "intensity"

@@ -122,6 +122,14 @@ def test_quantisation_sizes_come_from_config_then_sensor_then_defaults():
     np.testing.assert_allclose(PreprocessConfig.variant("i").quantization_for(tuned), CARTESIAN_QUANTIZATION)
 
 
+def test_oxford_benchmark_preset_quantises_normalised_clouds_at_0_01():
+    rng = np.random.default_rng(8)
+    cloud = rng.uniform(-1, 1, size=(4096, 3))
+    voxels = preprocess(cloud, None, "oxford", PreprocessConfig.oxford_benchmark())
+    assert len(voxels.coordinates) == len(np.unique(np.floor(cloud / 0.01), axis=0))
+    assert np.all(voxels.features == 1.0) and np.abs(voxels.coordinates).max() <= 100
+
+
 def test_variants_choose_coordinates_and_features():
     points, intensity = random_scan()
     config = dict(range_filter=False)
