@@ -68,13 +68,23 @@ def _ours(uri: str, out: Path, descriptors, max_frames: int | None) -> list[Meth
 
 
 def _baselines(uri: str, out: Path, names, create_venv: bool) -> list[MethodRow]:
+    from eval.baselines import venv
+    from eval.baselines.common import BaselineUnavailable
     from eval.baselines.export import kitti_ground_truth, kitti_layout
-    from eval.baselines.runners import run_baseline
+    from eval.baselines.runners import TOOLS, run_baseline
 
+    rows, ready = [], []
+    for name in names:
+        try:  # before the export: it costs a full pass over the sequence
+            venv.tool(TOOLS[name], create_venv)
+            ready.append(name)
+        except BaselineUnavailable as err:
+            rows.append(MethodRow(name, None, None, note=f"skipped: {err}"))
+    if not ready:
+        return rows
     root, seq = kitti_layout(uri, out)
     gt = kitti_ground_truth(root, seq)
-    rows = []
-    for name in names:
+    for name in ready:
         result = run_baseline(name, root, seq, out / name, create_venv)
         if not result.ok:
             rows.append(MethodRow(name, None, None, note=f"skipped: {result.skipped}"))

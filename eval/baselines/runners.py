@@ -58,6 +58,7 @@ def read_g2o_closures(path: Path) -> np.ndarray:
 
 
 RUNNERS: dict[str, Callable[..., BaselineResult]] = {"kiss-slam": run_kiss_slam, "map_closures": run_map_closures}
+TOOLS: dict[str, str] = {"kiss-slam": "kiss_slam_pipeline", "map_closures": "map_closure_pipeline"}
 
 
 def run_baseline(name: str, root: Path, seq: str, out_dir: Path, create_venv: bool = True) -> BaselineResult:

@@ -121,3 +121,34 @@ def test_baseline_without_its_environment_is_skipped_with_a_reason(tmp_path, mon
     assert not result.ok and "not installed" in result.skipped and "--create-venv" in result.skipped
     with pytest.raises(BaselineUnavailable, match="not installed"):
         venv.tool("map_closure_pipeline", create=False)
+
+
+def test_compare_wires_our_runs_and_skips_missing_baselines(tmp_path, monkeypatch):
+    """The compare table scores each run against the ground truth; run_slam is replaced by a canned result."""
+    import types
+
+    from eval import compare as compare_module
+    from eval.metrics.trajectory import ate
+    from loopclosure.geometry import yaw_pose
+
+    gt = np.stack([yaw_pose(0.01 * i, [i * 1.0, np.sin(i / 5.0), 0.0]) for i in range(60)])
+    odometry = gt.copy()
+    odometry[:, 1, 3] += np.linspace(0, 2.0, 60)
+    optimised = gt.copy()
+    optimised[:, 1, 3] += np.linspace(0, 0.5, 60)
+    sequence = types.SimpleNamespace(gt_poses=gt)
+    result = types.SimpleNamespace(
+        poses=optimised, odometry_poses=odometry, accepted_loops=[1, 2], summary={"wall_s": 3.0}
+    )
+    monkeypatch.setattr("odometry.datasets.open_sequence", lambda uri: sequence)
+    monkeypatch.setattr("loopclosure.slam.run_slam", lambda *a, **k: result)
+    monkeypatch.setattr("loopclosure.slam.resolve_descriptor", lambda name, weights: (name, None))
+    monkeypatch.setenv("LOOPCLOSURE_BASELINES_VENV", str(tmp_path / "no-venv"))
+    path, rows = compare_module.compare("sim:fake", tmp_path / "cmp", descriptors=("scancontext",))
+    by_name = {r.name: r.figures() for r in rows}
+    assert by_name["KISS-ICP odometry"]["ate_se3_m"] == pytest.approx(ate(gt, odometry)["rmse"])
+    assert by_name["ours + scancontext"]["ate_se3_m"] == pytest.approx(ate(gt, optimised)["rmse"])
+    assert by_name["ours + scancontext"]["closures"] == 2
+    assert by_name["kiss-slam"]["note"].startswith("skipped:") and not (tmp_path / "cmp" / "kitti").exists()
+    report = path.read_text()
+    assert "ate.png" in report and "trajectories.png" in report and (tmp_path / "cmp" / "ate.png").is_file()
