@@ -173,6 +173,7 @@ class SortedIndex:
         if coordinates.shape[0] == 0:
             return True
         rows = coordinates.to(torch.int64)
+        reach = reach.to(rows.device)
         low = self.linearizer.low.clone()
         high = low + self.linearizer.span - 1
         low[1:] += reach
@@ -309,13 +310,13 @@ class CoordinateManager:
 
     def insert(self, coordinates: torch.Tensor, tensor_stride: tuple[int, ...]) -> CoordinateKey:
         """Register a validated, duplicate-free coordinate set; the first set of a stride gets the tag ``""``."""
+        for key, existing in self._sets.items():
+            if key.tensor_stride == tensor_stride and existing is coordinates:
+                return key
         validate_coordinates(coordinates, tensor_stride)
         index = SortedIndex.build(coordinates, tuple(_DEFAULT_PAD * s for s in tensor_stride))
         if bool((index.keys[1:] == index.keys[:-1]).any()):
             raise DataError("coordinates hold duplicate rows; merge them with sparse_quantize first")
-        for key, existing in self._sets.items():
-            if key.tensor_stride == tensor_stride and existing is coordinates:
-                return key
         tag, count = "", len(self._sets)
         while CoordinateKey(tensor_stride, tag) in self._sets:
             tag, count = str(count), count + 1
