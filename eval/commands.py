@@ -92,10 +92,16 @@ def trajectory(
     write_json(json_path, figures)
     if plot is not None:
         from eval import plots
+        from eval.metrics.trajectory import absolute_errors
 
         aligned = align_trajectory(pair.gt, pair.est, align)[0]
         plots.plot_trajectories({"ground truth": pair.gt, f"estimate ({align})": aligned}, plot, title=est.name)
-        console.print(f"wrote {plot}")
+        errors = absolute_errors(pair.gt, aligned)[0]
+        times = pair.stamps if pair.stamps is not None else np.arange(len(errors), dtype=float)
+        error_plot = plot.with_name(f"{plot.stem}_error{plot.suffix}")
+        xlabel = "time (s)" if pair.stamps is not None else "frame"
+        plots.plot_trajectory_error(times, errors, error_plot, f"{est.name}: ATE ({align}) along the run", xlabel)
+        console.print(f"wrote {plot} and {error_plot}")
 
 
 def _long_enough(poses: np.ndarray) -> bool:

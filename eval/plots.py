@@ -66,39 +66,53 @@ def plot_trajectories(
     loop_positions_from: str | None = None,
     title: str = "Trajectories",
 ) -> Path:
-    """Top view (x, y) of each (M, 4, 4) or (M, 3) trajectory; ``loops`` (K, 2) frame pairs drawn as segments.
+    """Top view of each (M, 4, 4) or (M, 3) trajectory; ``loops`` (K, 2) frame pairs drawn as segments.
+
+    The view is the plane of the two axes of largest spread (x-z for KITTI camera-frame poses).
 
     The loop segments join the two frames' positions on trajectory ``loop_positions_from`` (default: the last).
     """
     fig = Figure(figsize=(7, 6))
     ax = fig.add_subplot()
     xyz = {name: (t[:, :3, 3] if t.ndim == 3 else t) for name, t in trajectories.items()}
+    first = next(iter(xyz.values()))
+    u, v = ground_plane_axes(first)
     for name, points in xyz.items():
-        ax.plot(points[:, 0], points[:, 1], lw=1.6, label=name)
+        ax.plot(points[:, u], points[:, v], lw=1.6, label=name)
     if loops is not None and len(loops):
         points = xyz[loop_positions_from or list(xyz)[-1]]
         loops = np.asarray(loops, dtype=int)
         for k, (a, b) in enumerate(loops):
-            ax.plot(*points[[a, b], :2].T, color="red", lw=0.8, alpha=0.7, label="loop closures" if k == 0 else None)
-        ax.scatter(*points[loops[:, 0], :2].T, s=10, color="red", zorder=3)
-    first = next(iter(xyz.values()))
-    ax.plot(first[0, 0], first[0, 1], "k^", ms=9, label="start")
-    ax.set(xlabel="x (m)", ylabel="y (m)", title=title)
+            ax.plot(
+                *points[[a, b]][:, [u, v]].T, color="red", lw=0.8, alpha=0.7, label="loop closures" if k == 0 else None
+            )
+        ax.scatter(points[loops[:, 0], u], points[loops[:, 0], v], s=10, color="red", zorder=3)
+    ax.plot(first[0, u], first[0, v], "k^", ms=9, label="start")
+    ax.set(xlabel=f"{'xyz'[u]} (m)", ylabel=f"{'xyz'[v]} (m)", title=title)
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
     return _save(fig, path)
 
 
-def plot_trajectory_error(stamps: np.ndarray, errors: np.ndarray, path: str | PathLike[str], title="ATE") -> Path:
-    """Position error (m) along the run after alignment."""
+def ground_plane_axes(points: np.ndarray) -> tuple[int, int]:
+    """The two axes of largest spread: x-y for LiDAR/world frames, x-z for KITTI camera-frame poses."""
+    if points.shape[1] < 3:
+        return 0, 1
+    u, v = sorted(np.argsort(np.ptp(points, axis=0))[1:])
+    return int(u), int(v)
+
+
+def plot_trajectory_error(
+    times: np.ndarray, errors: np.ndarray, path: str | PathLike[str], title: str = "ATE", xlabel: str = "time (s)"
+) -> Path:
+    """Position error (m) along the run after alignment, with its RMSE."""
     fig = Figure(figsize=(7, 3.5))
     ax = fig.add_subplot()
-    ax.plot(stamps, errors, lw=1.2, label="position error")
-    ax.axhline(
-        float(np.sqrt(np.mean(errors**2))), color="red", ls="--", label=f"RMSE {np.sqrt(np.mean(errors**2)):.3f} m"
-    )
-    ax.set(xlabel="time (s)" if stamps is not None else "frame", ylabel="error (m)", title=title)
+    rmse = float(np.sqrt(np.mean(errors**2)))
+    ax.plot(times, errors, lw=1.2, label="position error")
+    ax.axhline(rmse, color="red", ls="--", label=f"RMSE {rmse:.3f} m")
+    ax.set(xlabel=xlabel, ylabel="error (m)", title=title)
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left")
     return _save(fig, path)

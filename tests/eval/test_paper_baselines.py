@@ -152,3 +152,24 @@ def test_compare_wires_our_runs_and_skips_missing_baselines(tmp_path, monkeypatc
     assert by_name["kiss-slam"]["note"].startswith("skipped:") and not (tmp_path / "cmp" / "kitti").exists()
     report = path.read_text()
     assert "ate.png" in report and "trajectories.png" in report and (tmp_path / "cmp" / "ate.png").is_file()
+
+
+def test_cli_recall_pnv_matches_the_protocol(tmp_path):
+    _write_usyd(tmp_path / "USyd", scans=6)
+    uris = [f"usyd:{tmp_path / 'USyd'}?week={w}" for w in ("01", "02")]
+    out = runner.invoke(
+        app,
+        ["recall", *uris, "--protocol", "pnv", "--json", str(tmp_path / "r.json"), "--plot", str(tmp_path / "r.png")],
+    )
+    assert out.exit_code == 0, out.output
+    figures = json.loads((tmp_path / "r.json").read_text())
+    assert figures["radius"] == 10.0 and len(figures["pairs"]) == 2
+    assert figures["recall_at_1"] == pytest.approx(np.mean([p["recall_at_1"] for p in figures["pairs"]]))
+    assert (tmp_path / "r.png").stat().st_size > 10_000
+    out = runner.invoke(app, ["recall", uris[0], "--protocol", "bogus"])
+    assert out.exit_code != 0
+
+
+def test_cli_recall_kitti_on_a_too_short_sequence_says_why(test_data):
+    out = runner.invoke(app, ["recall", f"kitti:{test_data / 'kitti'}?seq=00", "--protocol", "kitti"])
+    assert out.exit_code == 2 and "database and" in " ".join(out.output.split())
