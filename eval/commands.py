@@ -200,6 +200,7 @@ def recall(
     revisit: float = typer.Option(3.0, help="loops: revisit radius (m)"),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
     plot: Path = typer.Option(None, "--plot", help="PNG: Recall@N curve (pnv, kitti) or PR curve (loops)"),
+    save_gt: Path = typer.Option(None, "--save-gt", help="loops: write the ground truth used (.json or .npz)"),
 ) -> None:
     """Retrieval recall: cross-session (PointNetVLAD), KITTI 170 s split, or within-sequence loop detection."""
     from eval import plots
@@ -258,6 +259,10 @@ def recall(
             indices = np.arange(0, len(seq), every)
             params = LoopParams(revisit_radius=revisit, exclusion_s=exclusion_s)
             gt = loop_ground_truth(_positions(seq)[indices], seq.stamps[indices], params)
+            if save_gt is not None:
+                from eval.groundtruth import save_ground_truth
+
+                console.print(f"wrote {save_ground_truth(save_gt, gt)}")
             result = evaluate_loops(describe_sequence(seq, desc, indices), gt, desc)
             figures = result.as_dict()
             show(
