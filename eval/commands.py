@@ -145,7 +145,11 @@ def loops(
         )
         gaps = np.linalg.norm(gt[frames[:, 0], :3, 3] - gt[frames[:, 1], :3, 3], axis=1)
         correct = gaps <= revisit
-        candidates = binary_pr_curve(-table.descriptor_distance, correct).as_dict() if correct.any() else None
+        scored = np.isfinite(table.descriptor_distance)
+        has_both = correct[scored].any()
+        candidates = (
+            binary_pr_curve(-table.descriptor_distance[scored], correct[scored]).as_dict() if has_both else None
+        )
     except LoopClosureError as err:
         fail(err)
     figures = {"closures": scores, "candidates_by_descriptor_distance": candidates, "tried": len(table)}
