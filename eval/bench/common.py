@@ -81,7 +81,7 @@ def print_table(title: str, headers: Sequence[str], rows: Sequence[Sequence[obje
         table.add_column(header)
     for row in rows:
         table.add_row(*(f"{v:.4g}" if isinstance(v, float) else str(v) for v in row))
-    Console().print(table)
+    Console(width=max(Console().width, 120)).print(table)  # no wrapped rows when piped to a file
 
 
 def write_json(path: str | Path | None, figures: dict, machine: dict) -> None:
