@@ -4,8 +4,8 @@
 # all for a CPU budget of about an hour: quarter width, coarser voxels, small batches, a few epochs.
 # Run:  loopclosure train loopclosure/configs/train_sim_multisensor.yaml
 seed: 42
-epochs: 3
-batch_size: 32              # paper: 2048 (one step per epoch would be too few here)
+epochs: 4
+batch_size: 16              # paper: 2048 (one step per epoch would be too few here)
 chunk_size: 16              # paper: 16 (multi-staged backprop chunk, BatchNorm population)
 val_chunk_size: 16
 val_every: 1
@@ -30,6 +30,7 @@ data:
     - "sim:campus?seed=103&sessions=4&session=3&sensor=hdl32&length_m=400"
   val: []
   min_spacing_m: 4.0
+  take_every: 4             # ~260 scans: what 2 shared CPU cores train in half an hour
   positive_radius_m: 10.0
   non_negative_radius_m: 25.0
   test_regions:             # validation places, held out with a 10 m buffer
@@ -59,5 +60,5 @@ loss:
 optim:
   lr: 0.001
   weight_decay: 0.0001
-  milestones: [2]
+  milestones: [3]
   gamma: 0.1

@@ -33,6 +33,7 @@ class DataConfig(_Strict):
     )
     val: list[str] = Field(default_factory=list, description="validation URIs (else: the test regions of train)")
     min_spacing_m: float = Field(5.0, description="keep one scan every this many metres along each sequence")
+    take_every: int = Field(1, ge=1, description="then keep every k-th of those scans (a quick smaller set)")
     positive_radius_m: float = Field(10.0, description="positives lie within this distance (USyd/Oxford: 10)")
     non_negative_radius_m: float = Field(25.0, description="negatives lie beyond this (USyd 25, Oxford 50)")
     test_regions: list[TestRegionConfig] = Field(default_factory=list, description="held-out places")

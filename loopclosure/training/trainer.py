@@ -175,6 +175,8 @@ class Trainer:
                 raise ConfigError("the training config lists no data.train URI")
             sequences = open_sources(data.train)
         scans = scan_set(sequences, data.min_spacing_m, data.cache_dir)
+        if data.take_every > 1:
+            scans = scans.subset(np.arange(0, len(scans), data.take_every))
         split = self._split(scans)
         if len(split.train) == 0:
             raise ConfigError("no training element left outside the test regions and their buffer")
@@ -233,6 +235,12 @@ class Trainer:
                 for key, value in stats.items():
                     stats_sum[key] = stats_sum.get(key, 0.0) + value
                 bar.update(task, advance=len(batch), description=f"epoch {epoch + 1} loss {loss:.4f}")
+                if self.dist.is_main and not self.quiet and not console.is_terminal:
+                    # A log file gets no live bar: one line per step instead.
+                    rate = sum(len(b) for b in batches[: step + 1]) / (time.perf_counter() - start)
+                    console.print(
+                        f"epoch {epoch + 1} step {step + 1}/{len(batches)} loss {loss:.4f} {rate:.2f} samples/s"
+                    )
         self.scheduler.step()
         self.epoch += 1
         stats = {k: v / len(batches) for k, v in stats_sum.items()}
@@ -381,6 +389,36 @@ class Trainer:
             f"positives {self.config.data.positive_radius_m} m, "
             f"non-negatives {self.config.data.non_negative_radius_m} m"
         )
+
+
+def export_weights(state_path: str | Path, out: str | Path, config: TrainConfig | None = None) -> None:
+    """Write the model of a training checkpoint (``last.pt``) as descriptor weights with their header.
+
+    For a run stopped before its last epoch; the header's training text records how many epochs it had.
+    """
+    from loopclosure.models.checkpoint import save_checkpoint
+    from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
+
+    try:
+        state = torch.load(state_path, map_location="cpu", weights_only=False)
+        config = config or TrainConfig.model_validate(state["config"])
+        model = MinkUNeXt(MinkUNeXtConfig(**config.model.model_dump()))
+        model.load_state_dict(state["model"])
+    except (OSError, KeyError, RuntimeError, ValueError) as err:
+        raise WeightsError(f"not a training checkpoint of this trainer: {err}", path=state_path) from err
+    sensors = sorted({_uri_sensor(uri) for uri in config.data.train} - {None})
+    text = (
+        f"{len(config.data.train)} sequences ({', '.join(config.data.train[:2])}, ...); "
+        f"{state['epoch']} of {config.epochs} epochs, batch {config.batch_size}"
+    )
+    save_checkpoint(out, model, preprocess_config(config, shuffle=False), sensors, text)
+
+
+def _uri_sensor(uri: str) -> str | None:
+    for part in uri.split("?", 1)[-1].split("&"):
+        if part.startswith("sensor="):
+            return part.split("=", 1)[1]
+    return None
 
 
 def train(config_path: str, epochs: int | None = None) -> list[EpochResult]:
