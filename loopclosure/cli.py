@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -46,6 +48,22 @@ def info(
     for key, value in summary.rows():
         table.add_row(key, value)
     console.print(table)
+
+
+@app.command()
+def train(
+    config: Path = typer.Argument(..., help="training YAML, e.g. loopclosure/configs/train_sim_multisensor.yaml"),
+    epochs: int = typer.Option(None, help="override the config's epoch count"),
+) -> None:
+    """Train MinkUNeXt-SI (resumes from OUT_DIR/last.pt). Multi-GPU/CPU: torchrun -m loopclosure.training."""
+    from loopclosure.training.trainer import train as run_training
+
+    try:
+        results = run_training(str(config), epochs=epochs)
+    except LoopClosureError as err:
+        fail(err)
+    if results:
+        console.print(f"trained {len(results)} epoch(s); last loss {results[-1].loss:.4f}")
 
 
 if __name__ == "__main__":
