@@ -83,3 +83,36 @@ def test_smoke_training_with_compact_minkunext_decreases_the_loss(tmp_path):
 
     loaded = load_checkpoint(tmp_path / "run" / "final.pt")
     assert loaded.header.model.width == 0.125 and loaded.header.sensors == ["vlp16"]
+
+
+def test_train_command_reports_a_bad_config(tmp_path):
+    from typer.testing import CliRunner
+
+    from loopclosure.cli import app
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("epochs: 3\nbatch_sise: 16\n")  # misspelt key: strict configs refuse it
+    result = CliRunner().invoke(app, ["train", str(bad)])
+    assert result.exit_code == 2
+    assert "batch_sise" in result.output and str(bad) in result.output
+
+
+def test_export_weights_from_a_training_checkpoint(tmp_path):
+    from loopclosure.models.checkpoint import load_checkpoint
+    from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
+    from loopclosure.training.trainer import export_weights
+
+    config = small_config(
+        tmp_path, model={"width": 0.125, "out_channels": 16, "decoder_stages": 1, "keep_unused": False}
+    )
+    config.data.train = ["sim:campus?seed=5&sessions=2&session=0&sensor=hdl32"]
+    model = MinkUNeXt(MinkUNeXtConfig(**config.model.model_dump()), seed=1)
+    torch.save(
+        {"epoch": 1, "model": model.state_dict(), "config": config.model_dump(mode="json")}, tmp_path / "last.pt"
+    )
+    export_weights(tmp_path / "last.pt", tmp_path / "w.pt")
+    loaded = load_checkpoint(tmp_path / "w.pt")
+    assert loaded.header.sensors == ["hdl32"] and "1 of 2 epochs" in loaded.header.training_data
+    assert loaded.header.preprocess.quantization == (1.0, 6.0, 4.0)
+    for key, value in model.state_dict().items():
+        assert torch.equal(loaded.model.state_dict()[key], value)
