@@ -229,7 +229,7 @@ def build_kernel_map(
     if n_in == 0 or n_out == 0:
         return KernelMap([empty] * volume, [empty] * volume, n_in, n_out, identity)
     mirror = _mirror(offsets) if same_set else None
-    deltas = index.linearizer.delta(offsets)
+    deltas = index.linearizer.delta(offsets).tolist()
     last_components = offsets[:, -1].tolist()
     for ks in _offset_columns(offsets).values():
         if all(in_maps[k] is not None for k in ks):
