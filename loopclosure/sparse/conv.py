@@ -2,9 +2,9 @@
 
 Per kernel offset: gather the source rows of its pairs, multiply by the offset's kernel slice, ``index_add_``
 the products onto the target rows. The identity offset of a submanifold map starts the sum as a plain matmul.
-Measured alternatives (eval/bench/sparse.py, notes in the module docstring there): one im2col GEMM is 3-4x
-slower (it multiplies the missing neighbours too), and batching the offsets' pairs into big buffers with one
-CSR scatter loses the cache locality of a single offset's products.
+Measured alternatives on 25k LiDAR voxels: one im2col GEMM is 3-4x slower (it multiplies the missing
+neighbours too; ``eval.bench.sparse`` keeps timing it), and batching several offsets' pairs into big buffers
+with one CSR scatter was slower as well (it loses the cache locality of a single offset's products).
 
 Determinism: within an offset every target row appears at most once, so ``index_add_`` has no colliding writes
 (no atomics race on CUDA) and offsets are added in a fixed order; the products reduce over input channels only
