@@ -4,15 +4,7 @@
 the scenarios and options, `export_kitti` to write one to disk in the KITTI odometry layout.
 """
 
+from odometry.sim.export import export_kitti
 from odometry.sim.sequence import SimSequence, open_sessions, open_sim
 
 __all__ = ["SimSequence", "export_kitti", "open_sessions", "open_sim"]
-
-
-def __getattr__(name: str):
-    # export pulls in file IO only when used.
-    if name == "export_kitti":
-        from odometry.sim.export import export_kitti
-
-        return export_kitti
-    raise AttributeError(name)

@@ -7,6 +7,7 @@ carries the small pitch, roll and heave of a real car (terrain, braking, road ro
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
@@ -188,16 +189,16 @@ def speed_profile(ds: np.ndarray, curvature: np.ndarray, cruise: np.ndarray, sty
     return v
 
 
-class Route:
+class Route(ABC):
     """A trajectory: ``pose_at(times)`` gives (T, 4, 4) sensor poses for times in [0, duration]."""
 
     duration: float
 
-    def pose_at(self, times: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+    @abstractmethod
+    def pose_at(self, times: np.ndarray) -> np.ndarray: ...
 
-    def xy_samples(self, spacing_m: float = 5.0) -> np.ndarray:
-        """(N, 2) positions along the route (to decide which blocks to build)."""
+    def xy_samples(self) -> np.ndarray:
+        """(N, 2) positions along the route, three per second (to decide which blocks to build)."""
         times = np.linspace(0.0, self.duration, max(int(self.duration * 3), 2))
         return self.pose_at(times)[:, :2, 3]
 
@@ -213,6 +214,8 @@ class DrivenRoute(Route):
         self.s = np.concatenate([[0.0], np.cumsum(ds)])
         self.xy = xy
         self.speed = speed
+        # Acceleration on the route grid, so that the pitch it causes is a function of time alone.
+        self._accel = np.gradient(speed, self.t) if len(self.t) > 1 else np.zeros_like(speed)
         tangent = np.gradient(xy, axis=0)
         self.yaw = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
         self.terrain = terrain
@@ -242,7 +245,7 @@ class DrivenRoute(Route):
         grad = self.terrain.gradient(x, y)
         pitch = -np.arctan(np.einsum("ij,ij->i", grad, forward))
         roll = np.arctan(np.einsum("ij,ij->i", grad, left))
-        accel = np.gradient(speed, times) if len(times) > 1 and np.ptp(times) > 0 else np.zeros_like(times)
+        accel = np.interp(times, self.t, self._accel)
         shake = np.sin(2 * np.pi * np.outer(times, self._vib_freq)[..., None] + self._vib_phase)  # (T, 3 freq, 3 axes)
         shake = (shake * np.array([1.0, 0.5, 0.25])[None, :, None]).sum(axis=1) * np.clip(speed / 10.0, 0.0, 1.5)[
             :, None

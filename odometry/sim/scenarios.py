@@ -14,7 +14,7 @@ calibration errors), ``agents`` (0|1: pedestrians and moving cars).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
@@ -62,7 +62,6 @@ class SimOptions:
     poses: str | None = None
     format: str = "auto"
     frame: str = "auto"
-    extra: dict[str, str] = field(default_factory=dict)
 
 
 def _as_int(key: str, text: str) -> int:

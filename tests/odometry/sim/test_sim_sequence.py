@@ -37,6 +37,8 @@ def test_per_point_times_increase_across_the_sweep(short_vlp16):
     np.testing.assert_allclose(np.diff(short_vlp16.stamps), sweep)
     assert frame.stamp == pytest.approx(short_vlp16.stamps[3])
     np.testing.assert_array_equal(frame.gt_pose, short_vlp16.gt_poses[3])
+    # The pose is a function of time alone: asking for one stamp gives the same pose as for all of them.
+    np.testing.assert_allclose(short_vlp16.plan.route.pose_at(short_vlp16.stamps[3:4])[0], frame.gt_pose, atol=1e-12)
 
 
 def test_motion_distortion_is_the_sensor_motion_during_the_sweep(short_uri):
