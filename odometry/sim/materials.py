@@ -117,7 +117,7 @@ def native_intensity(
 ) -> np.ndarray:
     """The intensity each sensor would report, as float32 holding the sensor's own values.
 
-    - hdl64 (KITTI reflectance): float in [0, 1] in steps of 0.01.
+    - hdl64 (KITTI reflectance): float in [0, 1] in steps of 0.01, compressed like KITTI's (square root).
     - vlp16, hdl32 (Velodyne calibrated reflectivity, 8 bit): 0..100 for diffuse surfaces,
       101..255 for retro-reflectors.
     - os1_128 (Ouster signal photons, 16 bit): uncompensated, so it falls with 1/r^2; a few thousand
@@ -133,5 +133,7 @@ def native_intensity(
         photons = photons / np.maximum(ranges, 1.0) ** 2
         photons = rng.poisson(np.minimum(photons, 1e6) + 4.0)  # shot noise over a small ambient floor
         return np.clip(photons, 0, profile.intensity_max).astype(np.float32)
-    values = np.clip(0.9 * signal + rng.normal(0.0, 0.01, len(signal)), 0.0, 1.0)
+    # KITTI's reflectance is compressed: dark asphalt reads about 0.25, vegetation 0.35-0.5 (the medians of a
+    # real KITTI 00 scan are 0.29 on the ground and 0.35 above it); a square root of the signal matches that.
+    values = np.clip(np.sqrt(signal) + rng.normal(0.0, 0.01, len(signal)), 0.0, 1.0)
     return (np.round(values, 2)).astype(np.float32)

@@ -69,3 +69,15 @@ def test_lane_markings_stand_out_after_equalisation():
     road = np.isin(sweep.materials, [Material.PAINT, Material.ASPHALT])
     top = equalised[road] >= np.quantile(equalised[road], 0.97)
     assert (sweep.materials[road][top] == Material.PAINT).mean() > 0.5
+
+
+def test_hdl64_scan_statistics_resemble_a_real_kitti_scan(test_data):
+    """Against a real KITTI 00 scan: point count, range and reflectance distributions of the same order."""
+    real = np.fromfile(test_data / "kitti/sequences/00/velodyne/000005.bin", dtype=np.float32).reshape(-1, 4)
+    sim = open_sequence("sim:town?seed=1&length_m=150&sensor=hdl64")[100]
+    assert 0.7 < len(sim) / len(real) < 1.3
+    real_range = np.median(np.linalg.norm(real[:, :3], axis=1))
+    sim_range = np.median(np.linalg.norm(sim.points, axis=1))
+    assert 0.6 < sim_range / real_range < 1.6
+    quartiles = [25, 50, 75]
+    np.testing.assert_allclose(np.percentile(sim.intensity, quartiles), np.percentile(real[:, 3], quartiles), atol=0.1)
