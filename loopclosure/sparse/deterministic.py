@@ -17,6 +17,9 @@ MAX_REDUCTION = 1024
 # Row block of ``outer_sum``: BLAS keeps a block's reduction in one thread (the tests check 1 vs 2 threads;
 # 512-row blocks of a 1-channel input were already split between threads, so longer blocks are not safe).
 ROW_BLOCK = 256
+# Results of ``outer_sum`` with at most this many entries are summed elementwise (a 1 x 8 kernel gradient in
+# 256-row blocks was split between 2 threads).
+NARROW_RESULT = 256
 
 
 def mm(a: torch.Tensor, w: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -37,8 +40,14 @@ def row_sum(x: torch.Tensor) -> torch.Tensor:
 
 
 def outer_sum(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``a.T @ b`` summed over rows in fixed blocks of ``ROW_BLOCK`` rows, independent of the thread count."""
+    """``a.T @ b`` summed over rows in fixed blocks of ``ROW_BLOCK`` rows, independent of the thread count.
+
+    Products with a tiny result (the stem's 1 -> C kernel) are formed elementwise and summed serially, since
+    BLAS splits even short reductions between threads when the result has only a few entries.
+    """
     n = a.shape[0]
+    if a.shape[1] * b.shape[1] <= NARROW_RESULT:
+        return row_sum((a[:, :, None] * b[:, None, :]).flatten(1)).view(a.shape[1], b.shape[1])
     if n <= ROW_BLOCK:
         return a.t() @ b
     blocks = n // ROW_BLOCK
