@@ -42,11 +42,11 @@ def row_sum(x: torch.Tensor) -> torch.Tensor:
 def outer_sum(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a.T @ b`` summed over rows in fixed blocks of ``ROW_BLOCK`` rows, independent of the thread count.
 
-    Products with a tiny result (the stem's 1 -> C kernel) are formed elementwise and summed serially, since
-    BLAS splits even short reductions between threads when the result has only a few entries.
+    Products with a tiny or single-row result (the stem's 1 -> C kernel) are formed elementwise and summed
+    serially, since BLAS splits even short reductions between threads for such shapes.
     """
     n = a.shape[0]
-    if a.shape[1] * b.shape[1] <= NARROW_RESULT:
+    if a.shape[1] * b.shape[1] <= NARROW_RESULT or min(a.shape[1], b.shape[1]) == 1:
         return row_sum((a[:, :, None] * b[:, None, :]).flatten(1)).view(a.shape[1], b.shape[1])
     if n <= ROW_BLOCK:
         return a.t() @ b
