@@ -414,7 +414,7 @@ def compare(
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
 ) -> None:
     """All methods on one sequence: KISS-ICP odometry, ours + Scan Context / MinkUNeXt-SI, kiss-slam, MapClosures."""
-    from eval.compare import BASELINES
+    from eval.compare import BASELINES, add_ratios, reference_row
     from eval.compare import compare as run_compare
 
     try:
@@ -424,16 +424,17 @@ def compare(
     except LoopClosureError as err:
         fail(err)
     figures = {row.name: row.figures() for row in rows}
+    reference = reference_row(rows, figures)
+    add_ratios(figures, reference)
     show(
-        f"comparison on {uri}",
-        ["method", "ATE SE(3) m", "KITTI t %", "closures", "time s", "note"],
+        f"comparison on {uri}" + (f" (ratios: {reference} / row)" if reference else ""),
+        ["method", "ATE SE(3) m", "KITTI t %", "closures", "time s", "fps", "ATE ours/this", "fps ours/this", "note"],
         [
             [
                 n,
                 f.get("ate_se3_m", float("nan")),
                 f.get("kitti_t_pct", float("nan")),
-                f["closures"] if f["closures"] is not None else "",
-                f["seconds"] if f["seconds"] is not None else "",
+                *("" if f[key] is None else f[key] for key in ("closures", "seconds", "fps", "ate_ratio", "fps_ratio")),
                 f["note"][:60],
             ]
             for n, f in figures.items()

@@ -3,6 +3,11 @@ MinkUNeXt-SI, kiss-slam 0.0.2 and map_closures 2.2.0 (see `eval.baselines`). One
 
 Our runs are scored in the LiDAR frame against the sequence's ground truth; the baselines write KITTI
 camera-frame poses and are scored against the camera-frame ground truth of the KITTI-layout export.
+
+Speed is frames per second of processing: ours without producing the frames (a ``sim:`` sequence ray-casts
+each scan, which ``time s`` includes), the baselines over their frame loop (reading a ``.bin`` scan is
+negligible). The ratio columns divide our reference run (`reference_row`) by each row: ATE below 1 and fps
+above 1 are in our favour.
 """
 
 from __future__ import annotations
@@ -19,6 +24,19 @@ from eval.report import Report, _json_default
 from loopclosure.errors import LoopClosureError
 
 DESCRIPTORS = ("scancontext", "minkunext-si")
+#: The report's columns; ``time s`` is the whole run's wall time.
+TABLE_HEADER = (
+    "method",
+    "ATE SE(3) m",
+    "KITTI t %",
+    "KITTI deg/100 m",
+    "closures",
+    "time s",
+    "fps",
+    "ATE ours/this",
+    "fps ours/this",
+    "note",
+)
 BASELINES = ("kiss-slam", "map_closures")
 
 
@@ -30,9 +48,10 @@ class MethodRow:
     closures: int | None = None
     seconds: float | None = None
     note: str = ""
+    fps: float | None = None
 
     def figures(self) -> dict:
-        out = {"closures": self.closures, "seconds": self.seconds, "note": self.note}
+        out = {"closures": self.closures, "seconds": self.seconds, "fps": self.fps, "note": self.note}
         if self.poses is None or self.gt is None:
             return out
         try:
@@ -60,11 +79,23 @@ def _ours(uri: str, out: Path, descriptors, max_frames: int | None) -> list[Meth
             continue
         result = run_slam(sequence, out_dir=out / f"slam_{name}", descriptor=name, max_frames=max_frames)
         gt = sequence.gt_poses[: len(result.poses)] if sequence.gt_poses is not None else None
+        timings = result.summary.get("timings", {})
         if not rows or all(r.name != "KISS-ICP odometry" for r in rows):
-            rows.insert(0, MethodRow("KISS-ICP odometry", result.odometry_poses, gt, 0))
+            odometry_fps = _fps(len(result.odometry_poses), timings, ("odometry",))
+            rows.insert(0, MethodRow("KISS-ICP odometry", result.odometry_poses, gt, 0, fps=odometry_fps))
         seconds = result.summary.get("wall_s")
-        rows.append(MethodRow(f"ours + {name}", result.poses, gt, len(result.accepted_loops), seconds))
+        fps = _fps(len(result.poses), timings, OUR_STAGES)
+        rows.append(MethodRow(f"ours + {name}", result.poses, gt, len(result.accepted_loops), seconds, fps=fps))
     return rows
+
+
+#: The top-level stages of our pipeline's timer that process frames (the nested ones lie inside these).
+OUR_STAGES = ("odometry", "loop_closure", "final_optimisation")
+
+
+def _fps(frames: int, timings: dict, stages) -> float | None:
+    seconds = sum(timings.get(stage, {}).get("total_s", 0.0) for stage in stages)
+    return frames / seconds if seconds > 0 else None
 
 
 def _baselines(uri: str, out: Path, names, create_venv: bool) -> list[MethodRow]:
@@ -90,8 +121,27 @@ def _baselines(uri: str, out: Path, names, create_venv: bool) -> list[MethodRow]
             rows.append(MethodRow(name, None, None, note=f"skipped: {result.skipped}"))
             continue
         unit = f" ({result.closure_unit}s)" if result.closure_unit != "frame" else ""
-        rows.append(MethodRow(result.name, result.poses, gt, len(result.closures), result.seconds, f"closures{unit}"))
+        rows.append(
+            MethodRow(
+                result.name, result.poses, gt, len(result.closures), result.seconds, f"closures{unit}", result.fps
+            )
+        )
     return rows
+
+
+def reference_row(rows: list[MethodRow], figures: dict[str, dict]) -> str | None:
+    """Our run the ratios divide: the last scored ``ours + ...`` row (MinkUNeXt-SI when it ran, else Scan Context)."""
+    ours = [r.name for r in rows if r.name.startswith("ours") and "ate_se3_m" in figures[r.name]]
+    return ours[-1] if ours else None
+
+
+def add_ratios(figures: dict[str, dict], reference: str | None) -> None:
+    """``ate_ratio`` (ours / row) and ``fps_ratio`` (ours / row) into every row's figures where both exist."""
+    ref = figures.get(reference, {})
+    for f in figures.values():
+        for key, ratio in (("ate_se3_m", "ate_ratio"), ("fps", "fps_ratio")):
+            mine, theirs = ref.get(key), f.get(key)
+            f[ratio] = mine / theirs if mine is not None and theirs else None
 
 
 def compare(
@@ -109,10 +159,13 @@ def compare(
     if baselines:
         rows += _baselines(uri, out, baselines, create_venv)
     report = Report(f"Comparison on {uri}", out)
+    for row in rows:
+        report.figures[row.name] = row.figures()
+    reference = reference_row(rows, report.figures)
+    add_ratios(report.figures, reference)
     table, ates = [], {}
     for row in rows:
-        f = row.figures()
-        report.figures[row.name] = f
+        f = report.figures[row.name]
         table.append(
             [
                 row.name,
@@ -121,12 +174,17 @@ def compare(
                 f.get("kitti_r_deg_per_100m", float("nan")),
                 _opt(row.closures),
                 _opt(row.seconds),
+                _opt(row.fps),
+                _opt(f["ate_ratio"]),
+                _opt(f["fps_ratio"]),
                 f["note"],
             ]
         )
         if "ate_se3_m" in f:
             ates[row.name] = f["ate_se3_m"]
-    report.table(["method", "ATE SE(3) m", "KITTI t %", "KITTI deg/100 m", "closures", "time s", "note"], table)
+    report.table(list(TABLE_HEADER), table)
+    if reference:
+        report.text(f"Ratios are {reference} divided by each row (ATE < 1 and fps > 1 favour ours).")
     if ates:
         report.image(plots.plot_bars(ates, out / "ate.png", "ATE RMSE (m)", "Trajectory error by method"), "ATE")
     ours = {
@@ -152,4 +210,4 @@ def _opt(value):
     return "" if value is None else value
 
 
-__all__ = ["BASELINES", "DESCRIPTORS", "MethodRow", "compare"]
+__all__ = ["BASELINES", "DESCRIPTORS", "TABLE_HEADER", "MethodRow", "add_ratios", "compare", "reference_row"]

@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
-from loopclosure.geometry import read_kitti_poses
+from loopclosure.geometry import atomic_write, read_kitti_poses
 from odometry.datasets import open_sequence, parse_uri
+
+#: Written next to an export: the URI it holds.
+SOURCE_FILE = "source_uri.txt"
 
 
 def kitti_layout(uri: str, work_dir: Path) -> tuple[Path, str]:
     """(dataset root holding ``sequences/<seq>`` and ``poses/<seq>.txt``, sequence id) for ``uri``.
 
-    A ``kitti:`` URI is used in place; anything else is exported once into ``work_dir/kitti`` with
-    `odometry.sim.export_kitti` (reused when already there).
+    A ``kitti:`` URI is used in place; anything else is exported into ``work_dir/kitti`` with
+    `odometry.sim.export_kitti`, reused only when `SOURCE_FILE` there names the same URI.
     """
     parsed = parse_uri(uri)
     if parsed.scheme == "kitti":
@@ -22,10 +26,16 @@ def kitti_layout(uri: str, work_dir: Path) -> tuple[Path, str]:
             return root.parent.parent, root.name
         return root, f"{int(seq):02d}" if seq.isdigit() else seq
     root = work_dir / "kitti"
-    if not (root / "sequences" / "00" / "times.txt").is_file():
+    source = root / SOURCE_FILE
+    # A folder exported from another URI would silently score the baselines on the wrong sequence.
+    if not (source.is_file() and source.read_text().strip() == uri and (root / "sequences/00/times.txt").is_file()):
         from odometry.sim import export_kitti
 
+        if root.exists():
+            shutil.rmtree(root)
         export_kitti(open_sequence(uri), root, seq="00")
+        with atomic_write(source) as handle:  # last, so an interrupted export is redone
+            handle.write(uri + "\n")
     return root, "00"
 
 
