@@ -5,7 +5,7 @@ translation error between 0.3 % and 3 %) and never diverge.
     python -m eval.bench.sim [--quick] [--json PATH]
 
 ``--quick`` times fewer scans, estimates the demo wall time from the per-scan time (marked so in the JSON:
-``demo_sequence_estimated`` = 1) and runs KISS-ICP on the first 400 frames only.
+``demo_sequence_estimated`` = 1) and runs KISS-ICP on the first 250 frames only (about 200 m).
 """
 
 from __future__ import annotations
@@ -80,18 +80,18 @@ def kiss_icp_run(uri: str, frames: int | None) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer scans, estimated demo time, 400-frame KISS-ICP")
+    parser.add_argument("--quick", action="store_true", help="fewer scans, estimated demo time, 250-frame KISS-ICP")
     parser.add_argument("--json", default=None, help="write the figures here")
     args = parser.parse_args()
 
     figures: dict[str, float] = {}
     rows = []
     for sensor in SENSORS:
-        seconds, rays = seconds_per_scan(sensor, 5 if args.quick else 20)
+        seconds, rays = seconds_per_scan(sensor, 3 if args.quick else 20)
         figures[f"s_per_scan_{sensor}"] = seconds
         rows.append((f"s_per_scan_{sensor}", seconds, f"{rays} rays"))
 
-    demo = kiss_icp_run(DEMO_URI, 400 if args.quick else None)
+    demo = kiss_icp_run(DEMO_URI, 250 if args.quick else None)
     full = open_sequence(DEMO_URI)
     if args.quick:
         figures["demo_sequence_s"] = demo["generate_s"] / demo["frames"] * len(full)
