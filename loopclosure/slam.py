@@ -1,0 +1,476 @@
+"""The SLAM pipeline: sequence -> KISS-ICP front end -> LoopCloser -> optimised trajectory, loops and map.
+
+This module is the composition root: it is the one place (with the CLI) where ``odometry`` and the loop-closure
+core meet, and it may use ``eval.metrics`` for the summary figures.
+
+``run_slam(sequence, config, out_dir)`` reads every frame (rendered or read ahead in worker processes), runs the
+front end, hands each keyframe to ``LoopCloser.add_keyframe`` (describe, retrieve, verify, pose graph), runs a
+final optimisation, gives non-keyframes their poses by the pose graph's SE(3) interpolation of keyframe
+corrections, and writes the outputs folder (see `loopclosure.outputs`). A run that is interrupted (Ctrl-C or an
+exception mid-sequence) still writes the outputs of the frames it finished, each file atomically, and then
+re-raises.
+
+``run_localize(map_path, sequence, ...)`` relocalises a new sequence against a saved map: odometry per frame, a
+localisation attempt per keyframe, and per-frame map poses from the latest successful one.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+import warnings
+from collections import defaultdict
+from collections.abc import Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from multiprocessing import get_all_start_methods, get_context
+from pathlib import Path
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from loopclosure.closer import LocalizationResult, LoopCloser, LoopCloserConfig
+from loopclosure.errors import ConfigError, DataError
+from loopclosure.geometry import invert
+from loopclosure.types import LoopConstraint
+from odometry.frame import Frame, Sequence
+from odometry.frontend import Frontend, FrontendConfig
+
+DESCRIPTOR_NAMES = ("minkunext-si", "scancontext")
+
+
+class OutputConfig(BaseModel):
+    """What the outputs folder holds."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    map_voxel_size: float = Field(0.5, gt=0, description="voxel (m) of the downsampled map.ply")
+    plot: bool = Field(True, description="write trajectory.png")
+    save_map: bool = Field(True, description="write map.lcmap (keyframes, descriptors, clouds) for localize/merge")
+    false_loop_m: float = Field(
+        2.0, gt=0, description="with ground truth: an accepted loop whose relative pose is off by more is false"
+    )
+
+
+class SlamConfig(BaseModel):
+    """The whole pipeline: front end, loop closer, outputs (``loopclosure dump-config`` writes the defaults)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    frontend: FrontendConfig = Field(default_factory=FrontendConfig, description="KISS-ICP odometry, keyframes")
+    loop_closer: LoopCloserConfig = Field(default_factory=LoopCloserConfig, description="loop detection and PGO")
+    output: OutputConfig = Field(default_factory=OutputConfig, description="outputs folder")
+    read_workers: int = Field(
+        1, ge=0, description="processes reading (or rendering) frames ahead of the pipeline; 0 reads inline"
+    )
+    final_iterations: int = Field(10, ge=1, description="iSAM2 iterations of the final optimisation")
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike[str]) -> SlamConfig:
+        path = Path(path)
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except (OSError, yaml.YAMLError) as err:
+            raise ConfigError(f"cannot read the config: {err}", path=path) from None
+        try:
+            return cls.model_validate(data)
+        except ValidationError as err:
+            raise ConfigError(f"invalid SLAM config: {err}", path=path) from None
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+@dataclass
+class SlamResult:
+    """What a run produced (the same content as its outputs folder).
+
+    Attributes:
+        out_dir: the outputs folder.
+        poses: (M, 4, 4) optimised ``T_world_sensor`` of every frame processed.
+        odometry_poses: (M, 4, 4) front-end poses of the same frames.
+        stamps: (M,) seconds.
+        keyframe_frames: frame index of each keyframe id.
+        constraints: every loop candidate verified (accepted and rejected).
+        summary: the content of summary.json.
+        closer: the loop closer, holding the map.
+    """
+
+    out_dir: Path
+    poses: np.ndarray
+    odometry_poses: np.ndarray
+    stamps: np.ndarray
+    keyframe_frames: list[int]
+    constraints: list[LoopConstraint]
+    summary: dict
+    closer: LoopCloser
+
+    @property
+    def accepted_loops(self) -> list[LoopConstraint]:
+        return [c for c in self.constraints if c.accepted]
+
+
+# ---------------------------------------------------------------------------------------------- descriptors
+def resolve_descriptor(descriptor: str | None, weights: str | os.PathLike[str] | None) -> tuple[str, str | None]:
+    """(name or checkpoint path for ``load_descriptor``, notice to print or None).
+
+    No descriptor named: MinkUNeXt-SI when default weights are installed (or ``weights`` is given), else Scan
+    Context with a notice.
+    """
+    from loopclosure.descriptor import DEFAULT_WEIGHTS
+
+    if descriptor is not None and descriptor not in DESCRIPTOR_NAMES:
+        raise ConfigError(f"unknown descriptor {descriptor!r}; expected one of {', '.join(DESCRIPTOR_NAMES)}")
+    if weights is not None:
+        if descriptor == "scancontext":
+            raise ConfigError("--weights is for minkunext-si; scancontext has no weights")
+        if not Path(weights).is_file():
+            raise ConfigError("weights file does not exist", path=weights)
+        return str(weights), None
+    if descriptor == "scancontext":
+        return "scancontext", None
+    if DEFAULT_WEIGHTS.is_file():
+        return "minkunext-si", None
+    if descriptor == "minkunext-si":
+        raise ConfigError(f"no default MinkUNeXt-SI weights at {DEFAULT_WEIGHTS}; pass --weights PATH")
+    return "scancontext", f"no MinkUNeXt-SI weights at {DEFAULT_WEIGHTS}: using Scan Context"
+
+
+# ---------------------------------------------------------------------------------------------- timing
+class StageTimer:
+    """Wall time and call count per pipeline stage."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+        self.calls: dict[str, int] = defaultdict(int)
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] += time.perf_counter() - start
+            self.calls[stage] += 1
+
+    def wrap(self, owner: object, method: str, stage: str) -> None:
+        """Time every call of ``owner.method`` (an instance attribute shadows the bound method)."""
+        inner = getattr(owner, method)
+
+        def timed(*args, **kwargs):
+            with self(stage):
+                return inner(*args, **kwargs)
+
+        setattr(owner, method, timed)
+
+    def report(self) -> dict[str, dict[str, float]]:
+        """stage -> total_s, calls, ms_per_call, hz (calls per second of that stage's own time)."""
+        out = {}
+        for stage, seconds in self.seconds.items():
+            calls = self.calls[stage]
+            out[stage] = {
+                "total_s": seconds,
+                "calls": calls,
+                "ms_per_call": 1000.0 * seconds / calls if calls else float("nan"),
+                "hz": calls / seconds if seconds > 0 else float("nan"),
+            }
+        return out
+
+
+class TimedDescriptor:
+    """A descriptor whose ``describe`` calls are timed; everything else is the wrapped descriptor's."""
+
+    def __init__(self, inner, timer: StageTimer, stage: str = "descriptor"):
+        self._inner, self._timer, self._stage = inner, timer, stage
+
+    def describe(self, *args, **kwargs):
+        with self._timer(self._stage):
+            return self._inner.describe(*args, **kwargs)
+
+    def __getattr__(self, name: str):
+        return getattr(self._inner, name)
+
+
+# ---------------------------------------------------------------------------------------------- reading
+def iter_frames(sequence: Sequence, count: int, workers: int = 0) -> Iterator[tuple[int, Frame | DataError]]:
+    """(index, frame) in order, or (index, error) for a frame the reader cannot produce.
+
+    With ``workers`` > 0, frames are read in that many worker processes a few frames ahead (a simulator
+    renders there while the pipeline works on the previous frame). Workers are forked where the platform can
+    (spawning would re-run a caller's unguarded script), else spawned.
+    """
+    if workers == 0:
+        for index in range(count):
+            try:
+                yield index, sequence[index]
+            except DataError as err:
+                yield index, err
+        return
+    ahead = 3 * workers
+    method = "fork" if "fork" in get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context(method)) as pool:
+        pending: dict[int, Future] = {}
+        try:
+            for index in range(count):
+                for nxt in range(index, min(count, index + ahead + 1)):
+                    if nxt not in pending:
+                        pending[nxt] = pool.submit(sequence.__getitem__, nxt)
+                try:
+                    yield index, pending.pop(index).result()
+                except DataError as err:
+                    yield index, err
+        finally:
+            for future in pending.values():
+                future.cancel()
+
+
+# ---------------------------------------------------------------------------------------------- the run
+@dataclass
+class SlamRun:
+    """The state of one SLAM run; `step` per frame, then `finish`."""
+
+    sequence: Sequence
+    config: SlamConfig
+    descriptor: object
+    out_dir: Path
+    timer: StageTimer = field(default_factory=StageTimer)
+    stamps: list[float] = field(default_factory=list)
+    keyframe_frames: list[int] = field(default_factory=list)
+    map_clouds: list[tuple[np.ndarray, np.ndarray | None]] = field(default_factory=list)
+    interrupted: str | None = None
+
+    def __post_init__(self) -> None:
+        self.frontend = Frontend(self.sequence.sensor, self.config.frontend)
+        self.closer = LoopCloser(
+            TimedDescriptor(self.descriptor, self.timer), self.config.loop_closer, sensor=self.sequence.sensor
+        )
+        self.timer.wrap(self.closer.verifier, "downsample", "icp_preparation")
+        self.timer.wrap(self.closer.verifier, "verify", "verification")
+        self.timer.wrap(self.closer.graph, "add_keyframe", "pose_graph")
+        self.timer.wrap(self.closer.graph, "add_loop", "pose_graph")
+        self.started = time.perf_counter()
+
+    def step(self, index: int, frame: Frame | DataError) -> None:
+        with self.timer("odometry"):
+            if isinstance(frame, DataError):
+                step = self.frontend.skip(index, float(self.sequence.stamps[index]), str(frame))
+            else:
+                step = self.frontend.register(frame)
+        self.stamps.append(step.stamp)
+        key = step.keyframe
+        if key is None:
+            return
+        with self.timer("loop_closure"):
+            self.closer.add_keyframe(
+                len(self.keyframe_frames), key.points, key.intensity, key.pose, stamp=key.stamp, frame_index=index
+            )
+        self.keyframe_frames.append(index)
+        intensity = None if key.cloud_ds_intensity is None else key.cloud_ds_intensity.astype(np.float32)
+        self.map_clouds.append((key.cloud_ds.astype(np.float32), intensity))
+
+    def finish(self) -> SlamResult:
+        from loopclosure.outputs import write_outputs
+
+        odometry = np.stack(self.frontend.poses) if self.frontend.poses else np.zeros((0, 4, 4))
+        stamps = np.asarray(self.stamps, dtype=np.float64)
+        with self.timer("final_optimisation"):
+            if self.keyframe_frames:
+                self.closer.graph.optimize(iterations=self.config.final_iterations)
+                poses = self.closer.graph.interpolate(stamps, odometry)
+            else:
+                poses = odometry.copy()
+        wall = time.perf_counter() - self.started
+        result = SlamResult(
+            out_dir=self.out_dir,
+            poses=poses,
+            odometry_poses=odometry,
+            stamps=stamps,
+            keyframe_frames=list(self.keyframe_frames),
+            constraints=list(self.closer.constraints),
+            summary={},
+            closer=self.closer,
+        )
+        result.summary = self.summary(result, wall)
+        with self.timer("outputs"):
+            write_outputs(self, result)
+        return result
+
+    def summary(self, result: SlamResult, wall_s: float) -> dict:
+        from loopclosure.outputs import loop_ground_truth_errors, trajectory_metrics
+
+        frames = len(result.poses)
+        timings = self.timer.report()
+        if "loop_closure" in timings:
+            inner = ("descriptor", "icp_preparation", "verification", "pose_graph")
+            nested = sum(timings.get(s, {}).get("total_s", 0.0) for s in inner)
+            retrieval = max(0.0, timings["loop_closure"]["total_s"] - nested)
+            calls = timings["loop_closure"]["calls"]
+            timings["retrieval"] = {
+                "total_s": retrieval,
+                "calls": calls,
+                "ms_per_call": 1000.0 * retrieval / calls,
+                "hz": calls / retrieval if retrieval > 0 else float("nan"),
+            }
+        accepted = result.accepted_loops
+        summary = {
+            "sequence": getattr(self.sequence, "uri", "") or self.sequence.name,
+            "sensor": self.sequence.sensor.name,
+            "descriptor": self.descriptor.name,
+            "frames": frames,
+            "frames_in_sequence": len(self.sequence),
+            "frames_skipped": len(self.frontend.skipped),
+            "skipped": [{"frame": i, "reason": r} for i, r in self.frontend.skipped],
+            "keyframes": len(self.keyframe_frames),
+            "candidates": len(result.constraints),
+            "loops_accepted": len(accepted),
+            "loops_rejected": len(result.constraints) - len(accepted),
+            "interrupted": self.interrupted,
+            "wall_s": wall_s,
+            "fps": frames / wall_s if wall_s > 0 else float("nan"),
+            "timings": timings,
+        }
+        gt = self._ground_truth(frames)
+        if gt is not None:
+            summary["metrics"] = trajectory_metrics(gt, result.odometry_poses, result.poses)
+            errors = loop_ground_truth_errors(gt, accepted, self.keyframe_frames)
+            summary["loops_false"] = int(sum(e["translation_m"] > self.config.output.false_loop_m for e in errors))
+            summary["loop_errors"] = errors
+        return summary
+
+    def _ground_truth(self, frames: int) -> np.ndarray | None:
+        """Ground truth of the processed frames, re-expressed in the first frame (like the estimates)."""
+        gt = self.sequence.gt_poses
+        if gt is None or frames == 0:
+            return None
+        gt = np.asarray(gt[:frames])
+        return invert(gt[0]) @ gt
+
+
+def run_slam(
+    sequence: Sequence | str,
+    config: SlamConfig | None = None,
+    out_dir: str | os.PathLike[str] = "results",
+    descriptor: str | None = None,
+    weights: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+    max_frames: int | None = None,
+) -> SlamResult:
+    """Run SLAM with loop closure on a sequence (object or URI) and write the outputs folder.
+
+    Args:
+        descriptor: ``"minkunext-si"`` or ``"scancontext"``; None picks MinkUNeXt-SI when default weights exist,
+            else Scan Context (see `resolve_descriptor`).
+        weights: a MinkUNeXt-SI checkpoint.
+        max_frames: process only the first N frames.
+    """
+    from loopclosure.descriptor import load_descriptor
+    from loopclosure.progress import progress_bar
+    from odometry.datasets import open_sequence
+
+    config = config or SlamConfig()
+    if isinstance(sequence, str):
+        sequence = open_sequence(sequence)
+    name, notice = resolve_descriptor(descriptor, weights)
+    if notice:
+        warnings.warn(notice, stacklevel=2)
+    run = SlamRun(sequence, config, load_descriptor(name, sensor=sequence.sensor), Path(out_dir))
+    count = len(sequence) if max_frames is None else min(max_frames, len(sequence))
+    try:
+        with progress_bar(transient=not progress) as bar:
+            task = bar.add_task("slam", total=count, unit="frames", visible=progress)
+            frames = iter_frames(sequence, count, config.read_workers)
+            while True:
+                with run.timer("read"):
+                    item = next(frames, None)
+                if item is None:
+                    break
+                run.step(*item)
+                bar.advance(task)
+    except BaseException as err:
+        run.interrupted = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
+        try:
+            run.finish()
+        except Exception as write_err:  # the original error is the one to report
+            warnings.warn(f"writing the partial outputs failed: {write_err}", stacklevel=2)
+        raise
+    return run.finish()
+
+
+# ---------------------------------------------------------------------------------------------- localisation
+@dataclass
+class LocalizeResult:
+    """Relocalisation of a sequence against a map.
+
+    Attributes:
+        attempts: per keyframe of the new sequence: (frame index, LocalizationResult or None).
+        poses: (M, 4, 4) ``T_map_sensor`` per frame (NaN until the first success), from the latest successful
+            localisation composed with the odometry since.
+        stamps: (M,) seconds.
+    """
+
+    attempts: list[tuple[int, LocalizationResult | None]]
+    poses: np.ndarray
+    stamps: np.ndarray
+
+    @property
+    def successes(self) -> int:
+        return sum(r is not None for _, r in self.attempts)
+
+
+def run_localize(
+    map_path: str | os.PathLike[str],
+    sequence: Sequence | str,
+    config: SlamConfig | None = None,
+    out_dir: str | os.PathLike[str] = "localize",
+    progress: bool = True,
+    max_frames: int | None = None,
+) -> LocalizeResult:
+    """Relocalise every keyframe of ``sequence`` in the saved map; write poses and localize.csv to ``out_dir``."""
+    from loopclosure.outputs import write_localization
+    from loopclosure.progress import progress_bar
+    from odometry.datasets import open_sequence
+
+    config = config or SlamConfig()
+    if isinstance(sequence, str):
+        sequence = open_sequence(sequence)
+    closer = LoopCloser.load(map_path, sensor=sequence.sensor)
+    frontend = Frontend(sequence.sensor, config.frontend)
+    count = len(sequence) if max_frames is None else min(max_frames, len(sequence))
+    attempts: list[tuple[int, LocalizationResult | None]] = []
+    stamps, map_from_odom = [], []
+    T_map_odom = None
+    with progress_bar(transient=not progress) as bar:
+        task = bar.add_task("localize", total=count, unit="frames", visible=progress)
+        for index, frame in iter_frames(sequence, count, config.read_workers):
+            if isinstance(frame, DataError):
+                step = frontend.skip(index, float(sequence.stamps[index]), str(frame))
+            else:
+                step = frontend.register(frame)
+            if step.keyframe is not None:
+                found = closer.localize(step.keyframe.points, step.keyframe.intensity)
+                attempts.append((index, found))
+                if found is not None:
+                    T_map_odom = found.pose @ invert(step.pose)
+            stamps.append(step.stamp)
+            map_from_odom.append(T_map_odom)
+            bar.advance(task)
+    poses = _map_poses(np.stack(frontend.poses), map_from_odom)
+    result = LocalizeResult(attempts, poses, np.asarray(stamps))
+    write_localization(Path(out_dir), result)
+    return result
+
+
+def _map_poses(odometry: np.ndarray, map_from_odom: list[np.ndarray | None]) -> np.ndarray:
+    """Frames before the first success take the first map<-odometry transform; NaN when none was found."""
+    first = next((T for T in map_from_odom if T is not None), None)
+    if first is None:
+        return np.full_like(odometry, math.nan)
+    out = np.empty_like(odometry)
+    current = first
+    for k, (pose, T) in enumerate(zip(odometry, map_from_odom, strict=True)):
+        current = current if T is None else T
+        out[k] = current @ pose
+    return out
