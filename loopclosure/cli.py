@@ -50,6 +50,98 @@ def info(
     console.print(table)
 
 
+def _slam_config(path: Path | None):
+    from loopclosure.slam import SlamConfig
+
+    return SlamConfig() if path is None else SlamConfig.from_yaml(path)
+
+
+@app.command()
+def slam(
+    uri: str = typer.Argument("sim:town", help="sequence URI; default: the built-in simulated town"),
+    out: Path = typer.Option(Path("results"), "--out", help="outputs folder"),
+    descriptor: str = typer.Option(
+        None, help="minkunext-si or scancontext; default minkunext-si when its default weights are installed"
+    ),
+    weights: Path = typer.Option(None, help="MinkUNeXt-SI checkpoint"),
+    config: Path = typer.Option(None, "--config", help="YAML config (see dump-config)"),
+    max_frames: int = typer.Option(None, help="process only the first N frames"),
+) -> None:
+    """Run LiDAR SLAM with loop closure and write poses, loops, pose graph, map and summary."""
+    from loopclosure.outputs import summary_rows
+    from loopclosure.slam import resolve_descriptor, run_slam
+
+    try:
+        cfg = _slam_config(config)
+        name, notice = resolve_descriptor(descriptor, weights)
+        if notice:
+            console.print(f"[yellow]note:[/] {notice}")
+        chosen = "scancontext" if name == "scancontext" else "minkunext-si"
+        console.print(f"SLAM on [bold]{uri}[/] with {chosen}; outputs in {out}/")
+        result = run_slam(uri, cfg, out, descriptor=chosen, weights=weights, max_frames=max_frames)
+    except LoopClosureError as err:
+        fail(err)
+    except KeyboardInterrupt:
+        console.print(f"[bold yellow]interrupted:[/] outputs of the frames processed so far are in {out}/")
+        raise typer.Exit(130) from None
+    table = Table(title=f"SLAM: {uri}", show_header=False)
+    for key, value in summary_rows(result.summary):
+        table.add_row(key, value)
+    console.print(table)
+
+
+@app.command("dump-config")
+def dump_config(path: Path = typer.Argument(None, help="YAML file to write; default: print it")) -> None:
+    """Write the full default SLAM configuration as YAML (every option with its default)."""
+    from loopclosure.geometry import atomic_write
+    from loopclosure.slam import SlamConfig
+
+    text = SlamConfig().to_yaml()
+    if path is None:
+        typer.echo(text, nl=False)
+        return
+    with atomic_write(path) as handle:
+        handle.write(text)
+    console.print(f"wrote {path}")
+
+
+@app.command()
+def localize(
+    map_file: Path = typer.Argument(..., metavar="MAP", help="map file saved by `loopclosure slam` (map.lcmap)"),
+    uri: str = typer.Argument(..., help="sequence URI to relocalise"),
+    out: Path = typer.Option(Path("localize"), "--out", help="outputs folder"),
+    config: Path = typer.Option(None, "--config", help="YAML config (front end settings are used)"),
+    max_frames: int = typer.Option(None, help="process only the first N frames"),
+) -> None:
+    """Relocalise a new sequence against a saved map; prints one row per keyframe attempt, writes poses."""
+    from loopclosure.slam import run_localize
+
+    try:
+        result = run_localize(map_file, uri, _slam_config(config), out, max_frames=max_frames)
+    except LoopClosureError as err:
+        fail(err)
+    table = Table(title=f"localize {uri} in {map_file}")
+    for column in ("frame", "found", "map keyframe", "fitness (m)", "inliers", "x", "y", "z"):
+        table.add_column(column)
+    for frame, found in result.attempts:
+        if found is None:
+            table.add_row(str(frame), "[red]no[/]", "", "", "", "", "", "")
+        else:
+            x, y, z = found.pose[:3, 3]
+            table.add_row(
+                str(frame),
+                "[green]yes[/]",
+                str(found.match_id),
+                f"{found.fitness:.3f}",
+                f"{found.inlier_ratio:.2f}",
+                f"{x:.2f}",
+                f"{y:.2f}",
+                f"{z:.2f}",
+            )
+    console.print(table)
+    console.print(f"{result.successes} of {len(result.attempts)} keyframes localised; poses in {out}/poses_tum.txt")
+
+
 @app.command()
 def train(
     config: Path = typer.Argument(..., help="training YAML, e.g. loopclosure/configs/train_sim_multisensor.yaml"),
@@ -64,6 +156,46 @@ def train(
         fail(err)
     if results:
         console.print(f"trained {len(results)} epoch(s); last loss {results[-1].loss:.4f}")
+
+
+map_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Saved keyframe maps: info, merge.")
+app.add_typer(map_app, name="map")
+
+
+@map_app.command("info")
+def map_info(map_file: Path = typer.Argument(..., metavar="MAP", help="map file (map.lcmap)")) -> None:
+    """Keyframes, sessions, loops and descriptor of a saved map."""
+    from loopclosure.closer import LoopCloser
+
+    try:
+        closer = LoopCloser.load(map_file)
+    except LoopClosureError as err:
+        fail(err)
+    table = Table(title=str(map_file), show_header=False)
+    sessions = sorted({k.session for k in closer.keyframes.values()})
+    table.add_row("descriptor", closer.descriptor.name)
+    table.add_row("keyframes", str(len(closer.keyframes)))
+    table.add_row("sessions", str(len(sessions)))
+    table.add_row("loops accepted", str(sum(c.accepted for c in closer.constraints)))
+    console.print(table)
+
+
+@map_app.command("merge")
+def map_merge(
+    first: Path = typer.Argument(..., help="the map to merge into"),
+    second: Path = typer.Argument(..., help="the session to merge in"),
+    out: Path = typer.Option(..., "--out", help="merged map file to write"),
+) -> None:
+    """Merge a second session's map into the first (inter-session loops anchor it) and save the result."""
+    from loopclosure.closer import LoopCloser
+
+    try:
+        merged = LoopCloser.load(first)
+        links = merged.merge(LoopCloser.load(second))
+        merged.save(out)
+    except LoopClosureError as err:
+        fail(err)
+    console.print(f"merged {second} into {first}: {len(links)} inter-session loops; wrote {out}")
 
 
 if __name__ == "__main__":
