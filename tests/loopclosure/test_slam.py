@@ -1,0 +1,190 @@
+"""The SLAM pipeline end to end on tiny simulated drives: outputs, skipped frames, interruption, CLI, config."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from loopclosure.errors import ConfigError, EmptyScanError
+from loopclosure.geometry import read_kitti_poses, read_tum_poses
+from loopclosure.outputs import LOOP_COLUMNS
+from loopclosure.slam import SlamConfig, run_slam
+from odometry.datasets import open_sequence
+from odometry.frame import Sequence
+
+TINY = "sim:town?length_m=20&sensor=vlp16&seed=2"
+
+
+class CachedSequence(Sequence):
+    """Renders each frame once for all tests; can report an empty scan or be interrupted at chosen frames."""
+
+    def __init__(self, inner: Sequence, cache: dict, empty=(), interrupt_at: int | None = None):
+        self.inner, self.cache, self.empty, self.interrupt_at = inner, cache, set(empty), interrupt_at
+        self.name, self.sensor, self.uri = inner.name, inner.sensor, inner.uri
+
+    def __len__(self) -> int:
+        return len(self.inner)
+
+    @property
+    def stamps(self) -> np.ndarray:
+        return self.inner.stamps
+
+    @property
+    def gt_poses(self) -> np.ndarray:
+        return self.inner.gt_poses
+
+    def _load(self, index: int):
+        if index == self.interrupt_at:
+            raise KeyboardInterrupt
+        if index in self.empty:
+            raise EmptyScanError("scan holds no point", path="scan.bin", frame=index)
+        if index not in self.cache:
+            self.cache[index] = self.inner[index]
+        return self.cache[index]
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    inner = open_sequence(TINY)
+    return lambda **kw: CachedSequence(inner, tiny.cache, **kw)
+
+
+tiny.cache = {}
+
+
+def _config() -> SlamConfig:
+    return SlamConfig(read_workers=0)
+
+
+@pytest.fixture(scope="module")
+def finished(tiny, tmp_path_factory):
+    out = tmp_path_factory.mktemp("slam")
+    sequence = tiny()
+    return sequence, run_slam(sequence, _config(), out, descriptor="scancontext", progress=False), out
+
+
+def _ply_vertices(path) -> np.ndarray:
+    data = path.read_bytes()
+    header, _, body = data.partition(b"end_header\n")
+    lines = header.decode().splitlines()
+    assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
+    assert [ln.split()[-1] for ln in lines if ln.startswith("property")] == ["x", "y", "z", "intensity"]
+    count = int(next(ln for ln in lines if ln.startswith("element vertex")).split()[-1])
+    vertices = np.frombuffer(body, dtype="<f4").reshape(-1, 4)
+    assert len(vertices) == count
+    return vertices
+
+
+def _check_outputs(out, frames: int, keyframes: int) -> dict:
+    import gtsam
+
+    assert len(read_kitti_poses(out / "poses_kitti.txt")) == frames
+    stamps, poses = read_tum_poses(out / "poses_tum.txt")
+    assert len(poses) == frames and np.all(np.diff(stamps) > 0)
+    assert len(read_kitti_poses(out / "odometry_poses_kitti.txt")) == frames
+    assert len(read_kitti_poses(out / "gt_poses_kitti.txt")) == frames
+    with open(out / "loops.csv") as handle:
+        rows = list(csv.reader(handle))
+    assert rows[0] == LOOP_COLUMNS
+    graph, values = gtsam.readG2o(str(out / "graph.g2o"), True)
+    assert values.size() == keyframes and graph.size() == keyframes - 1  # odometry chain (the prior is skipped)
+    assert "EDGE_SE3_PRIOR" in (out / "graph.g2o").read_text()
+    vertices = _ply_vertices(out / "map.ply")
+    assert len(vertices) > 100 and np.all(np.isfinite(vertices))
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("frames", "keyframes", "candidates", "loops_accepted", "frames_skipped", "timings", "fps", "metrics"):
+        assert key in summary
+    assert summary["frames"] == frames and summary["keyframes"] == keyframes
+    assert (out / "trajectory.png").stat().st_size > 10_000
+    assert SlamConfig.from_yaml(out / "config.yaml") == _config()
+    return summary
+
+
+def test_outputs_exist_and_parse(finished):
+    sequence, result, out = finished
+    assert len(result.poses) == len(sequence)
+    summary = _check_outputs(out, len(sequence), len(result.keyframe_frames))
+    assert summary["metrics"]["optimised"]["ate_rmse_m"] < 0.5
+    assert {"odometry", "descriptor", "verification"} <= set(summary["timings"]) or summary["candidates"] == 0
+    # Poses in the files are the result's, at full precision.
+    np.testing.assert_array_equal(read_kitti_poses(out / "poses_kitti.txt"), result.poses)
+
+
+def test_drive_without_revisit_reports_no_loop(finished):
+    _, result, out = finished
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["loops_accepted"] == 0 and not result.accepted_loops
+    assert summary["loops_false"] == 0
+    # Without loops the optimised trajectory is the odometry.
+    np.testing.assert_allclose(result.poses, result.odometry_poses, atol=1e-6)
+
+
+def test_unreadable_frame_is_skipped_and_the_run_goes_on(tiny, tmp_path):
+    sequence = tiny(empty={6})
+    with pytest.warns(UserWarning, match="frame 6 skipped"):
+        result = run_slam(sequence, _config(), tmp_path, descriptor="scancontext", progress=False)
+    assert result.summary["frames_skipped"] == 1
+    assert result.summary["skipped"][0]["frame"] == 6 and "no point" in result.summary["skipped"][0]["reason"]
+    assert len(result.poses) == len(sequence)
+    # The skipped frame lies between its neighbours (constant-velocity prediction, then interpolation).
+    p = result.poses[:, :3, 3]
+    assert np.linalg.norm(p[6] - (p[5] + p[7]) / 2) < 0.3
+
+
+def test_interrupted_run_leaves_whole_outputs(tiny, tmp_path):
+    sequence = tiny(interrupt_at=12)
+    with pytest.raises(KeyboardInterrupt):
+        run_slam(sequence, _config(), tmp_path, descriptor="scancontext", progress=False)
+    keyframes = json.loads((tmp_path / "summary.json").read_text())["keyframes"]
+    summary = _check_outputs(tmp_path, 12, keyframes)
+    assert summary["interrupted"] == "KeyboardInterrupt"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary file left behind
+
+
+def test_cli_slam_and_dump_config_round_trip(tmp_path):
+    from loopclosure.cli import app
+
+    runner = CliRunner()
+    config = tmp_path / "slam.yaml"
+    dumped = runner.invoke(app, ["dump-config", str(config)])
+    assert dumped.exit_code == 0, dumped.output
+    assert SlamConfig.from_yaml(config) == SlamConfig()
+    text = config.read_text().replace("read_workers: 1", "read_workers: 0")
+    config.write_text(text)
+    out = tmp_path / "run"
+    result = runner.invoke(
+        app,
+        ["slam", TINY, "--out", str(out), "--descriptor", "scancontext", "--config", str(config), "--max-frames", "8"],
+    )
+    assert result.exit_code == 0, result.output
+    assert "loops accepted" in result.output and "ATE RMSE" in result.output
+    assert len(read_kitti_poses(out / "poses_kitti.txt")) == 8
+    assert (out / "map.lcmap").is_file()
+
+
+def test_bad_config_and_descriptor_are_clear_errors(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("frontend:\n  keyframe_distance_m: -1\n")
+    with pytest.raises(ConfigError, match="bad.yaml"):
+        SlamConfig.from_yaml(bad)
+    with pytest.raises(ConfigError, match="unknown descriptor"):
+        run_slam(TINY, _config(), tmp_path, descriptor="pointnetvlad", progress=False)
+
+
+@pytest.mark.skipif(
+    not os.environ.get("LOOPCLOSURE_SLOW_TESTS"),
+    reason="needs a 523-frame drive (sim:town length 400 m, the shortest simulated route with a revisit): "
+    "minutes on 2 cores; set LOOPCLOSURE_SLOW_TESTS=1",
+)
+def test_loops_are_true_revisits_and_lower_the_ate(tmp_path):
+    result = run_slam("sim:town?length_m=400&seed=1&sensor=vlp16", SlamConfig(), tmp_path, descriptor="scancontext")
+    summary = result.summary
+    assert summary["loops_accepted"] >= 1
+    assert summary["loops_false"] == 0
+    assert all(e["translation_m"] < 1.0 for e in summary["loop_errors"])
+    assert summary["metrics"]["optimised"]["ate_rmse_m"] < summary["metrics"]["odometry"]["ate_rmse_m"]
