@@ -1,0 +1,182 @@
+"""SLAM benchmark on ``sim:town`` (HDL-64E): odometry only, our SLAM with Scan Context and with MinkUNeXt-SI,
+and kiss-slam 0.0.2, all on the same exported KITTI-layout sequence, side by side.
+
+    python -m eval.bench.slam [--quick] [--json PATH] [--uri URI] [--no-baseline]
+
+Every system reads the same ``.bin`` scans (the simulator renders once, into the export), so frames per
+second are those of SLAM alone, reading files included. The KITTI layout has no per-point times, so the
+sequence is rendered already deskewed (``deskewed=1``): neither system could undo the distortion.
+
+Figures: ``ate_odometry_m`` (KISS-ICP front end alone), ``ate_scancontext_m``, ``ate_minkunext_m``,
+``ate_kiss_slam_m`` (SE(3)-aligned ATE RMSE), KITTI segment errors, accepted and ``false_loops_*`` (accepted
+loops whose relative pose is off the ground truth by more than 2 m), ``fps_ours`` (Scan Context run, end to
+end), ``fps_kiss_slam`` (its frame loop), ``peak_rss_mb`` (this process: our runs). Targets (issue 6): ATE
+after loop closure <= 0.3x odometry ATE, zero false loops, >= 10 frames/s on 2 cores, ATE and speed at least
+as good as kiss-slam. ``--quick`` runs the first 300 frames (no revisit yet: a smoke test of the wiring).
+A figure that could not be measured (no default MinkUNeXt-SI weights, no kiss-slam environment) is null,
+with the reason under ``skipped``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from eval.bench.common import machine_info, print_table, write_json
+from loopclosure.descriptor import DEFAULT_WEIGHTS
+from loopclosure.slam import SlamConfig, SlamResult, run_slam
+
+URI = "sim:town?seed=1&sensor=hdl64&deskewed=1"
+QUICK_FRAMES = 300
+
+
+def _ours(kitti_uri: str, descriptor: str, out: Path) -> tuple[SlamResult, float]:
+    start = time.perf_counter()
+    result = run_slam(kitti_uri, SlamConfig(), out, descriptor=descriptor)
+    return result, time.perf_counter() - start
+
+
+def _metrics(result: SlamResult, which: str) -> dict:
+    return result.summary.get("metrics", {}).get(which, {})
+
+
+def _kiss_slam(root: Path, seq: str, work: Path):
+    from eval.baselines.export import kitti_ground_truth
+    from eval.baselines.runners import run_baseline
+    from eval.metrics.trajectory import ate, kitti_segment_error
+
+    result = run_baseline("kiss-slam", root, seq, work / "kiss-slam")
+    if not result.ok:
+        return None, result.skipped
+    gt = kitti_ground_truth(root, seq)
+    n = min(len(gt), len(result.poses))
+    return {
+        "ate_m": ate(gt[:n], result.poses[:n], align="se3")["rmse"],
+        "kitti_t_pct": kitti_segment_error(gt[:n], result.poses[:n])["t_pct"],
+        "closures": len(result.closures),
+        "fps": result.fps,
+        "seconds": result.seconds,
+    }, None
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help=f"first {QUICK_FRAMES} frames only")
+    parser.add_argument("--json", default=None, help="write the figures here")
+    parser.add_argument("--uri", default=URI, help="sequence to benchmark (exported to the KITTI layout)")
+    parser.add_argument("--no-baseline", action="store_true", help="skip kiss-slam")
+    parser.add_argument("--work", default=None, help="folder for the export and the outputs (default: temporary)")
+    args = parser.parse_args()
+
+    from eval.baselines.export import kitti_layout
+
+    uri = f"{args.uri}&frames={QUICK_FRAMES}" if args.quick else args.uri
+    work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="bench-slam-"))
+    export_start = time.perf_counter()
+    root, seq = kitti_layout(uri, work)
+    export_s = time.perf_counter() - export_start
+    kitti_uri = f"kitti:{root}?seq={seq}"
+
+    figures: dict = {"export_s": export_s}
+    skipped: dict[str, str] = {}
+    rows = []
+
+    sc, sc_wall = _ours(kitti_uri, "scancontext", work / "ours-scancontext")
+    odo, opt = _metrics(sc, "odometry"), _metrics(sc, "optimised")
+    figures.update(
+        ate_odometry_m=odo.get("ate_rmse_m"),
+        kitti_t_odometry_pct=odo.get("kitti_t_pct"),
+        ate_scancontext_m=opt.get("ate_rmse_m"),
+        kitti_t_scancontext_pct=opt.get("kitti_t_pct"),
+        loops_scancontext=sc.summary["loops_accepted"],
+        false_loops_scancontext=sc.summary.get("loops_false"),
+        fps_ours=len(sc.poses) / sc_wall,
+        frames=len(sc.poses),
+    )
+    rows.append(["KISS-ICP odometry (our front end)", odo.get("ate_rmse_m"), odo.get("kitti_t_pct"), "-", "-", "-"])
+    rows.append(
+        [
+            "ours + Scan Context",
+            opt.get("ate_rmse_m"),
+            opt.get("kitti_t_pct"),
+            sc.summary["loops_accepted"],
+            sc.summary.get("loops_false"),
+            figures["fps_ours"],
+        ]
+    )
+
+    if DEFAULT_WEIGHTS.is_file():
+        mk, mk_wall = _ours(kitti_uri, "minkunext-si", work / "ours-minkunext")
+        m = _metrics(mk, "optimised")
+        figures.update(
+            ate_minkunext_m=m.get("ate_rmse_m"),
+            kitti_t_minkunext_pct=m.get("kitti_t_pct"),
+            loops_minkunext=mk.summary["loops_accepted"],
+            false_loops_minkunext=mk.summary.get("loops_false"),
+            fps_minkunext=len(mk.poses) / mk_wall,
+        )
+        rows.append(
+            [
+                "ours + MinkUNeXt-SI",
+                m.get("ate_rmse_m"),
+                m.get("kitti_t_pct"),
+                mk.summary["loops_accepted"],
+                mk.summary.get("loops_false"),
+                figures["fps_minkunext"],
+            ]
+        )
+    else:
+        figures.update(ate_minkunext_m=None, false_loops_minkunext=None)
+        skipped["minkunext-si"] = f"no default weights at {DEFAULT_WEIGHTS}"
+        rows.append(["ours + MinkUNeXt-SI", "missing weights", "", "", "", ""])
+    figures["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+    if args.no_baseline:
+        figures.update(ate_kiss_slam_m=None, fps_kiss_slam=None)
+        skipped["kiss-slam"] = "--no-baseline"
+    else:
+        kiss, reason = _kiss_slam(root, seq, work)
+        if kiss is None:
+            figures.update(ate_kiss_slam_m=None, fps_kiss_slam=None)
+            skipped["kiss-slam"] = reason
+            rows.append(["kiss-slam 0.0.2", "skipped", reason[:60], "", "", ""])
+        else:
+            figures.update(
+                ate_kiss_slam_m=kiss["ate_m"],
+                kitti_t_kiss_slam_pct=kiss["kitti_t_pct"],
+                closures_kiss_slam=kiss["closures"],
+                fps_kiss_slam=kiss["fps"],
+                peak_rss_kiss_slam_mb=resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0,
+            )
+            rows.append(["kiss-slam 0.0.2", kiss["ate_m"], kiss["kitti_t_pct"], kiss["closures"], "n/a", kiss["fps"]])
+
+    odometry_ate = figures["ate_odometry_m"]
+    if odometry_ate and figures["ate_scancontext_m"] is not None:
+        figures["ate_ratio_scancontext"] = figures["ate_scancontext_m"] / odometry_ate
+    if figures.get("fps_kiss_slam"):
+        figures["fps_ratio_ours_kiss_slam"] = figures["fps_ours"] / figures["fps_kiss_slam"]
+    print_table(
+        f"SLAM on {uri} ({figures['frames']} frames)",
+        ["system", "ATE RMSE (m)", "KITTI t (%)", "loops", "false loops", "frames/s"],
+        rows,
+    )
+    print_table("figures", ["figure", "value"], [[k, v] for k, v in sorted(figures.items())])
+    for name, reason in skipped.items():
+        print(f"skipped {name}: {reason}")
+    figures = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in figures.items()}
+    machine = machine_info(threads=SlamConfig().frontend.max_threads)
+    write_json(args.json, figures, machine)
+    if args.json:  # why a figure is null, and what was measured, beside the figures
+        data = json.loads(Path(args.json).read_text())
+        data.update(skipped=skipped, uri=uri)
+        Path(args.json).write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+if __name__ == "__main__":
+    main()
