@@ -81,7 +81,25 @@ class SlamConfig(BaseModel):
             raise ConfigError(f"invalid SLAM config: {err}", path=path) from None
 
     def to_yaml(self) -> str:
-        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+        """Every option with its value, each under a comment saying what it does."""
+        return "\n".join(_commented_yaml(self)) + "\n"
+
+
+def _commented_yaml(model: BaseModel, depth: int = 0) -> list[str]:
+    pad = "  " * depth
+    values = model.model_dump(mode="json")
+    lines = []
+    for name, info in type(model).model_fields.items():
+        if info.description:
+            lines.append(f"{pad}# {info.description}")
+        value = getattr(model, name)
+        if isinstance(value, BaseModel):
+            lines.append(f"{pad}{name}:")
+            lines.extend(_commented_yaml(value, depth + 1))
+        else:
+            text = yaml.safe_dump(values[name], default_flow_style=True, width=1000).strip()
+            lines.append(f"{pad}{name}: {text.removesuffix('...').strip()}")
+    return lines
 
 
 @dataclass
