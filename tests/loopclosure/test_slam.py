@@ -188,3 +188,19 @@ def test_loops_are_true_revisits_and_lower_the_ate(tmp_path):
     assert summary["loops_false"] == 0
     assert all(e["translation_m"] < 1.0 for e in summary["loop_errors"])
     assert summary["metrics"]["optimised"]["ate_rmse_m"] < summary["metrics"]["odometry"]["ate_rmse_m"]
+
+
+def test_localize_against_the_saved_map(finished, tiny, tmp_path):
+    from loopclosure.slam import run_localize
+
+    _, mapped, out = finished
+    result = run_localize(out / "map.lcmap", tiny(), _config(), tmp_path, progress=False)
+    assert result.attempts and result.successes >= len(result.attempts) // 2
+    # The same drive relocalised in its own map lands on its own optimised poses.
+    for frame, found in result.attempts:
+        if found is not None:
+            assert np.linalg.norm(found.pose[:3, 3] - mapped.poses[frame, :3, 3]) < 0.5
+    stamps, poses = read_tum_poses(tmp_path / "poses_tum.txt")
+    assert len(poses) == np.isfinite(result.poses).all(axis=(1, 2)).sum()
+    with open(tmp_path / "localize.csv") as handle:
+        assert len(list(csv.reader(handle))) == len(result.attempts) + 1
