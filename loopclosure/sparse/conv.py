@@ -1,12 +1,13 @@
 """Sparse convolution: gather, GEMM, scatter per kernel offset, with ME's weight layout and sparsity rules.
 
-Per kernel offset: gather the source rows of its pairs, multiply by the offset's kernel slice, ``index_add_``
-the products onto the target rows. The identity offset of a submanifold map starts the sum as a plain matmul.
+Per kernel offset: gather the source rows of its pairs, multiply by the offset's kernel slice, add the
+products onto the target rows (``add_rows``). The identity offset of a submanifold map starts the sum as a plain
+matmul.
 Measured alternatives on 25k LiDAR voxels: one im2col GEMM is 3-4x slower (it multiplies the missing
 neighbours too; ``eval.bench.sparse`` keeps timing it), and batching several offsets' pairs into big buffers
 with one CSR scatter was slower as well (it loses the cache locality of a single offset's products).
 
-Determinism: within an offset every target row appears at most once, so ``index_add_`` has no colliding writes
+Determinism: within an offset every target row appears at most once, so the scatter has no colliding writes
 (no atomics race on CUDA) and offsets are added in a fixed order; the products reduce over input channels only
 (BLAS keeps that order for any thread count) and the kernel gradient's reduction over rows is summed in fixed
 row blocks (see ``deterministic``). Results are bit-identical run to run and for any thread count.
@@ -26,6 +27,19 @@ from loopclosure.sparse.deterministic import linear, mm, outer_sum, scale_shift
 from loopclosure.sparse.tensor import SparseTensor
 
 
+def add_rows(out: torch.Tensor, rows: torch.Tensor, values: torch.Tensor) -> None:
+    """``out[rows] += values`` for unique ``rows``; the same sums, hence the same bits, on either path.
+
+    On CPU with several threads ``index_add_`` (a ``scatter_add_``) enters an OpenMP region on every call, which
+    on a loaded machine cost 10-70 ms of spinning per call of a few hundred rows (vs 0.05 ms for gather, add,
+    ``index_copy_``); with one thread, or on other devices, ``index_add_`` is 2-3x faster than the gather.
+    """
+    if out.device.type == "cpu" and torch.get_num_threads() > 1:
+        out.index_copy_(0, rows, out.index_select(0, rows).add_(values))
+    else:
+        out.index_add_(0, rows, values)
+
+
 def gather_mm_scatter(source: torch.Tensor, kernel: torch.Tensor, kernel_map: KernelMap, reverse: bool = False):
     """``out[t] += source[s] @ W[k]`` over the pairs (s, t) of every offset k; ``reverse`` runs the transposed
     map with ``W[k].T`` (the feature gradient). The identity offset first, then the others in offset order."""
@@ -36,10 +50,11 @@ def gather_mm_scatter(source: torch.Tensor, kernel: torch.Tensor, kernel_map: Ke
     n_target = kernel_map.n_in if reverse else kernel_map.n_out
     identity = kernel_map.identity
     # The identity offset covers every row, so starting from its product saves a zero fill and one pass.
-    out = mm(source, weights[identity]) if identity is not None else source.new_zeros(n_target, weights.shape[2])
-    for k in range(weights.shape[0]):
+    slices = weights.unbind(0)  # one call instead of a select per offset
+    out = mm(source, slices[identity]) if identity is not None else source.new_zeros(n_target, weights.shape[2])
+    for k, w in enumerate(slices):
         if k != identity and sources[k].numel():
-            out.index_add_(0, targets[k], mm(source.index_select(0, sources[k]), weights[k]))
+            add_rows(out, targets[k], mm(source.index_select(0, sources[k]), w))
     return out
 
 
@@ -74,7 +89,7 @@ class SparseConvolutionFunction(torch.autograd.Function):
                 continue
             rows_out = grad_out.index_select(0, m.out_maps[k])  # gathered once for both gradients
             if want_features:
-                grad_features.index_add_(0, m.in_maps[k], mm(rows_out, kernel[k].t()))
+                add_rows(grad_features, m.in_maps[k], mm(rows_out, kernel[k].t()))
             grad_kernel[k] = outer_sum(features.index_select(0, m.in_maps[k]), rows_out)
         return grad_features, grad_kernel, None
 

@@ -120,9 +120,10 @@ def global_pool(x: SparseTensor, mode: str = "avg", p: torch.Tensor | float = 3.
     if mode not in POOLING_MODES:
         raise ConfigError(f"pooling mode must be one of {POOLING_MODES}, got {mode!r}")
     batch = x.C[:, 0].long()
-    order = torch.sort(batch, stable=True).indices
     lengths = torch.bincount(batch, minlength=x.batch_size)
-    features = x.F[order]
+    features = x.F
+    if batch.numel() and bool((batch[1:] < batch[:-1]).any()):  # batched_coordinates rows are already in order
+        features = features.index_select(0, torch.sort(batch, stable=True).indices)
     if mode == "gem":
         features = features.clamp(min=eps).pow(p)
     if mode == "max":
