@@ -10,7 +10,8 @@ sequence is rendered already deskewed (``deskewed=1``): neither system could und
 Figures: ``ate_odometry_m`` (KISS-ICP front end alone), ``ate_scancontext_m``, ``ate_minkunext_m``,
 ``ate_kiss_slam_m`` (SE(3)-aligned ATE RMSE), KITTI segment errors, accepted and ``false_loops_*`` (accepted
 loops whose relative pose is off the ground truth by more than 2 m), ``fps_ours`` (Scan Context run, end to
-end), ``fps_kiss_slam`` (its frame loop), ``peak_rss_mb`` (this process: our runs). Targets (issue 6): ATE
+end), ``fps_kiss_slam`` (its frame loop), ``peak_rss_mb`` (this process: our runs; the frame-reading worker
+and kiss-slam's own memory are not in it). Targets (issue 6): ATE
 after loop closure <= 0.3x odometry ATE, zero false loops, >= 10 frames/s on 2 cores, ATE and speed at least
 as good as kiss-slam. ``--quick`` runs the first 300 frames (no revisit yet: a smoke test of the wiring).
 A figure that could not be measured (no default MinkUNeXt-SI weights, no kiss-slam environment) is null,
@@ -152,7 +153,6 @@ def main() -> None:
                 kitti_t_kiss_slam_pct=kiss["kitti_t_pct"],
                 closures_kiss_slam=kiss["closures"],
                 fps_kiss_slam=kiss["fps"],
-                peak_rss_kiss_slam_mb=resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0,
             )
             rows.append(["kiss-slam 0.0.2", kiss["ate_m"], kiss["kitti_t_pct"], kiss["closures"], "n/a", kiss["fps"]])
 
