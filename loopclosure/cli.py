@@ -20,6 +20,10 @@ def main() -> None:
 
 console = Console()
 
+#: The demo: the simulated town through a VLP-16, whose sweeps render and register fast enough for the whole
+#: 1.2 km drive (revisits included) to run in minutes on a laptop-class CPU.
+DEMO_URI = "sim:town?sensor=vlp16"
+
 
 def fail(err: LoopClosureError) -> None:
     console.print(f"[bold red]error:[/] {err}")
@@ -58,10 +62,13 @@ def _slam_config(path: Path | None):
 
 @app.command()
 def slam(
-    uri: str = typer.Argument("sim:town", help="sequence URI; default: the built-in simulated town"),
+    uri: str = typer.Argument(
+        DEMO_URI, help="sequence URI; default: the built-in simulated town seen by a VLP-16 (fast to render)"
+    ),
     out: Path = typer.Option(Path("results"), "--out", help="outputs folder"),
     descriptor: str = typer.Option(
-        None, help="minkunext-si or scancontext; default minkunext-si when its default weights are installed"
+        None,
+        help="minkunext-si or scancontext (default: scancontext; the shipped MinkUNeXt-SI weights are a placeholder)",
     ),
     weights: Path = typer.Option(None, help="MinkUNeXt-SI checkpoint"),
     config: Path = typer.Option(None, "--config", help="YAML config (see dump-config)"),

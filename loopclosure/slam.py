@@ -135,8 +135,9 @@ class SlamResult:
 def resolve_descriptor(descriptor: str | None, weights: str | os.PathLike[str] | None) -> tuple[str, str | None]:
     """(name or checkpoint path for ``load_descriptor``, notice to print or None).
 
-    No descriptor named: MinkUNeXt-SI when default weights are installed (or ``weights`` is given), else Scan
-    Context with a notice.
+    No descriptor named: Scan Context. The shipped MinkUNeXt-SI weights come from a short CPU run and retrieve
+    worse than Scan Context (docs/model_card.md), so MinkUNeXt-SI is used only when asked for by name or when
+    ``weights`` is given.
     """
     from loopclosure.descriptor import DEFAULT_WEIGHTS
 
@@ -148,13 +149,11 @@ def resolve_descriptor(descriptor: str | None, weights: str | os.PathLike[str] |
         if not Path(weights).is_file():
             raise ConfigError("weights file does not exist", path=weights)
         return str(weights), None
-    if descriptor == "scancontext":
-        return "scancontext", None
-    if DEFAULT_WEIGHTS.is_file():
-        return "minkunext-si", None
     if descriptor == "minkunext-si":
-        raise ConfigError(f"no default MinkUNeXt-SI weights at {DEFAULT_WEIGHTS}; pass --weights PATH")
-    return "scancontext", f"no MinkUNeXt-SI weights at {DEFAULT_WEIGHTS}: using Scan Context"
+        if not DEFAULT_WEIGHTS.is_file():
+            raise ConfigError(f"no default MinkUNeXt-SI weights at {DEFAULT_WEIGHTS}; pass --weights PATH")
+        return "minkunext-si", None
+    return "scancontext", None
 
 
 # ---------------------------------------------------------------------------------------------- timing
@@ -379,8 +378,7 @@ def run_slam(
     """Run SLAM with loop closure on a sequence (object or URI) and write the outputs folder.
 
     Args:
-        descriptor: ``"minkunext-si"`` or ``"scancontext"``; None picks MinkUNeXt-SI when default weights exist,
-            else Scan Context (see `resolve_descriptor`).
+        descriptor: ``"minkunext-si"`` or ``"scancontext"``; None picks Scan Context (see `resolve_descriptor`).
         weights: a MinkUNeXt-SI checkpoint.
         max_frames: process only the first N frames.
     """
