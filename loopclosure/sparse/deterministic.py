@@ -12,8 +12,9 @@ from __future__ import annotations
 import torch
 
 # Input-channel blocks of a product stay at most this wide (the tests check 1 vs 2 threads up to it); wider
-# products are summed block by block in a fixed order.
-MAX_REDUCTION = 1024
+# products are summed block by block in a fixed order. MKL split 1024-wide reductions between 2 threads (the
+# full-width block4 pwconv2, 142 rows x 1024 -> 256, differed in the last bit), 768 it kept whole.
+MAX_REDUCTION = 768
 # Row block of ``outer_sum``: BLAS keeps a block's reduction in one thread (the tests check 1 vs 2 threads;
 # 512-row blocks of a 1-channel input were already split between threads, so longer blocks are not safe).
 ROW_BLOCK = 256
@@ -23,7 +24,14 @@ NARROW_RESULT = 256
 
 
 def mm(a: torch.Tensor, w: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-    """``a @ w`` (written into ``out`` if given, outside autograd) with a thread-count independent sum order."""
+    """``a @ w`` (written into ``out`` if given, outside autograd) with a thread-count independent sum order.
+
+    A single row runs as two: MKL's matrix-vector kernel splits reductions from 256 channels on between threads
+    (kernel offsets with one pair hit this).
+    """
+    if a.shape[0] == 1:
+        result = mm(torch.cat([a, a]), w)[:1]
+        return result if out is None else out.copy_(result)
     if a.shape[1] <= MAX_REDUCTION:
         return a @ w if out is None else torch.mm(a, w, out=out)
     result = a[:, :MAX_REDUCTION] @ w[:MAX_REDUCTION]

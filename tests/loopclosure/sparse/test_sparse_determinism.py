@@ -58,7 +58,17 @@ def test_network_bit_identical_across_runs_and_thread_counts():
 
 @pytest.mark.parametrize(
     ("rows", "c_in", "c_out"),
-    [(5000, 1, 32), (303, 1, 8), (300, 1, 512), (3000, 1024, 256), (2000, 320, 192), (900, 2048, 8), (6000, 2, 200)],
+    [
+        (5000, 1, 32),
+        (303, 1, 8),
+        (300, 1, 512),
+        (3000, 1024, 256),
+        (2000, 320, 192),
+        (900, 2048, 8),
+        (6000, 2, 200),
+        (142, 1024, 256),  # MKL split this 1024-wide reduction between 2 threads
+        (1, 512, 256),  # and single rows (matrix-vector) from 256 channels on
+    ],
 )
 def test_products_and_row_sums_do_not_depend_on_threads(rows, c_in, c_out):
     g = torch.Generator().manual_seed(rows)
