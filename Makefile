@@ -4,6 +4,11 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 PIP    := $(BIN)/pip install -q -c constraints.txt
 
+# OpenMP's default busy-waiting makes every parallel torch op spin when the cores are shared with other jobs
+# (a 2-thread MinkUNeXt forward cost 5-20x the CPU of 1 thread); passive waiting removes that.
+OMP_WAIT_POLICY ?= PASSIVE
+export OMP_WAIT_POLICY
+
 .PHONY: install demo test lint format bench clean
 
 $(BIN)/activate:

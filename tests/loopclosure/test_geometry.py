@@ -101,6 +101,22 @@ def test_atomic_write_keeps_the_old_file_when_the_block_raises(tmp_path: Path):
     assert path.read_text() == "new\n"
 
 
+def test_atomic_write_gives_the_permissions_of_a_plain_open(tmp_path: Path):
+    import os
+    import stat
+
+    umask = os.umask(0o022)
+    try:
+        with atomic_write(tmp_path / "poses.txt") as handle:
+            handle.write("x\n")
+        with open(tmp_path / "plain.txt", "w") as handle:
+            handle.write("x\n")
+    finally:
+        os.umask(umask)
+    mode = stat.S_IMODE((tmp_path / "poses.txt").stat().st_mode)
+    assert mode == stat.S_IMODE((tmp_path / "plain.txt").stat().st_mode) == 0o644
+
+
 def test_invert_and_relative():
     poses = _random_poses(5, seed=2)
     np.testing.assert_allclose(invert(poses) @ poses, np.repeat(np.eye(4)[None], 5, axis=0), atol=1e-12)
