@@ -18,19 +18,8 @@ import numpy as np
 
 from loopclosure.errors import FileFormatError
 from loopclosure.geometry import read_kitti_poses, read_tum_poses
+from loopclosure.outputs import LOOP_COLUMNS
 
-LOOP_COLUMNS: tuple[str, ...] = (
-    "query_keyframe",
-    "match_keyframe",
-    "query_frame",
-    "match_frame",
-    "descriptor_distance",
-    "fitness",
-    "inlier_ratio",
-    "accepted",
-    "reason",
-    *(f"t{r}{c}" for r in range(3) for c in range(4)),
-)
 _INT_COLUMNS = ("query_keyframe", "match_keyframe", "query_frame", "match_frame")
 _FLOAT_COLUMNS = ("descriptor_distance", "fitness", "inlier_ratio")
 _TRUE = {"1", "true", "True", "yes"}

@@ -15,12 +15,11 @@ import dataclasses
 import json
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
 
+from loopclosure.config import YamlConfig
 from loopclosure.detector import DetectorConfig, LoopDetector
 from loopclosure.errors import ConfigError, DataError, EmptyScanError, MapFileError, NonFiniteError
 from loopclosure.geometry import invert
@@ -30,10 +29,10 @@ from loopclosure.types import Keyframe, LoopConstraint
 from loopclosure.verifier import PreparedCloud, Verifier, VerifierConfig
 
 
-class LoopCloserConfig(BaseModel):
+class LoopCloserConfig(YamlConfig):
     """Everything the loop closer does, one nested config (YAML: ``from_yaml`` / ``to_yaml``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    kind = "loop-closer config"
 
     detector: DetectorConfig = Field(default_factory=DetectorConfig, description="loop candidate selection")
     verifier: VerifierConfig = Field(default_factory=VerifierConfig, description="ICP verification")
@@ -44,21 +43,6 @@ class LoopCloserConfig(BaseModel):
     )
     keep_scans: bool = Field(False, description="keep each keyframe's full scan (memory) besides its ICP cloud")
     localization_candidates: int = Field(5, ge=1, description="map keyframes ICP tries when relocalising a scan")
-
-    @classmethod
-    def from_yaml(cls, path: str | os.PathLike[str]) -> LoopCloserConfig:
-        path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except (OSError, yaml.YAMLError) as err:
-            raise ConfigError(f"cannot read the config: {err}", path=path) from None
-        try:
-            return cls.model_validate(data)
-        except ValidationError as err:
-            raise ConfigError(f"invalid loop-closer config: {err}", path=path) from None
-
-    def to_yaml(self) -> str:
-        return yaml.safe_dump(self.model_dump(), sort_keys=False)
 
 
 @dataclass

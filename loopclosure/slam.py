@@ -30,9 +30,10 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from loopclosure.closer import LocalizationResult, LoopCloser, LoopCloserConfig
+from loopclosure.config import YamlConfig
 from loopclosure.errors import ConfigError, DataError
 from loopclosure.geometry import invert
 from loopclosure.types import LoopConstraint
@@ -55,10 +56,10 @@ class OutputConfig(BaseModel):
     )
 
 
-class SlamConfig(BaseModel):
+class SlamConfig(YamlConfig):
     """The whole pipeline: front end, loop closer, outputs (``loopclosure dump-config`` writes the defaults)."""
 
-    model_config = ConfigDict(extra="forbid")
+    kind = "SLAM config"
 
     frontend: FrontendConfig = Field(default_factory=FrontendConfig, description="KISS-ICP odometry, keyframes")
     loop_closer: LoopCloserConfig = Field(default_factory=LoopCloserConfig, description="loop detection and PGO")
@@ -67,18 +68,6 @@ class SlamConfig(BaseModel):
         1, ge=0, description="processes reading (or rendering) frames ahead of the pipeline; 0 reads inline"
     )
     final_iterations: int = Field(10, ge=1, description="iSAM2 iterations of the final optimisation")
-
-    @classmethod
-    def from_yaml(cls, path: str | os.PathLike[str]) -> SlamConfig:
-        path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except (OSError, yaml.YAMLError) as err:
-            raise ConfigError(f"cannot read the config: {err}", path=path) from None
-        try:
-            return cls.model_validate(data)
-        except ValidationError as err:
-            raise ConfigError(f"invalid SLAM config: {err}", path=path) from None
 
     def to_yaml(self) -> str:
         """Every option with its value, each under a comment saying what it does."""

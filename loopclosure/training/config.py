@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 from typing import Literal
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
-from loopclosure.errors import ConfigError
+from loopclosure.config import YamlConfig
 from loopclosure.training.augment import AugmentConfig
 
 
@@ -80,8 +77,10 @@ class OptimConfig(_Strict):
     gamma: float = 0.1
 
 
-class TrainConfig(_Strict):
+class TrainConfig(YamlConfig):
     """Everything a training run needs; `loopclosure train CONFIG` reads it from YAML."""
+
+    kind = "training config"
 
     seed: int = 42
     epochs: int = 400
@@ -100,18 +99,3 @@ class TrainConfig(_Strict):
     augment: AugmentConfig = Field(default_factory=AugmentConfig)
     loss: LossConfig = Field(default_factory=LossConfig)
     optim: OptimConfig = Field(default_factory=OptimConfig)
-
-    @classmethod
-    def from_yaml(cls, path: str | os.PathLike) -> TrainConfig:
-        path = Path(path)
-        try:
-            values = yaml.safe_load(path.read_text()) or {}
-        except (OSError, yaml.YAMLError) as err:
-            raise ConfigError(f"cannot read the training config: {err}", path=path) from err
-        try:
-            return cls.model_validate(values)
-        except ValidationError as err:
-            raise ConfigError(f"invalid training config: {err}", path=path) from err
-
-    def to_yaml(self) -> str:
-        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
