@@ -121,6 +121,24 @@ class _ConvolutionBase(nn.Module):
         self.bias = nn.Parameter(torch.empty(1, out_channels)) if bias else None
         self.reset_parameters()
 
+    def _strided_output(self, manager, key):
+        """The output coordinate key of a strided call: floor-parents (regular) or the finer set (transposed)."""
+        raise NotImplementedError
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        _check_input(x, self.in_channels, self.dimension, type(self).__name__)
+        manager = x.coordinate_manager
+        if all(s == 1 for s in self.stride):
+            out_key = x.coordinate_key
+        else:
+            out_key = self._strided_output(manager, x.coordinate_key)
+        kernel_map = None
+        if not self.use_mm:
+            kernel_map = manager.kernel_map(
+                x.coordinate_key, out_key, self.kernel_size, self.dilation, transpose=self.is_transpose
+            )
+        return self._convolve(x, kernel_map, out_key)
+
     def reset_parameters(self) -> None:
         # ME's reset_parameters: uniform +-1/sqrt(n), n = in*kv (regular) or out*kv (transposed).
         volume = math.prod(self.kernel_size)
@@ -157,17 +175,8 @@ class MinkowskiConvolution(_ConvolutionBase):
     def __init__(self, in_channels, out_channels, kernel_size, stride=1, dilation=1, bias=False, dimension=3):
         super().__init__(in_channels, out_channels, kernel_size, stride, dilation, bias, dimension, False)
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        _check_input(x, self.in_channels, self.dimension, type(self).__name__)
-        manager = x.coordinate_manager
-        if all(s == 1 for s in self.stride):
-            out_key = x.coordinate_key
-        else:
-            out_key = manager.stride(x.coordinate_key, self.stride)
-        kernel_map = None
-        if not self.use_mm:
-            kernel_map = manager.kernel_map(x.coordinate_key, out_key, self.kernel_size, self.dilation)
-        return self._convolve(x, kernel_map, out_key)
+    def _strided_output(self, manager, key):
+        return manager.stride(key, self.stride)
 
 
 class MinkowskiConvolutionTranspose(_ConvolutionBase):
@@ -181,14 +190,5 @@ class MinkowskiConvolutionTranspose(_ConvolutionBase):
     def __init__(self, in_channels, out_channels, kernel_size, stride=1, dilation=1, bias=False, dimension=3):
         super().__init__(in_channels, out_channels, kernel_size, stride, dilation, bias, dimension, True)
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        _check_input(x, self.in_channels, self.dimension, type(self).__name__)
-        manager = x.coordinate_manager
-        if all(s == 1 for s in self.stride):
-            out_key = x.coordinate_key
-        else:
-            out_key = manager.finer(x.coordinate_key, self.stride)
-        kernel_map = None
-        if not self.use_mm:
-            kernel_map = manager.kernel_map(x.coordinate_key, out_key, self.kernel_size, self.dilation, transpose=True)
-        return self._convolve(x, kernel_map, out_key)
+    def _strided_output(self, manager, key):
+        return manager.finer(key, self.stride)
