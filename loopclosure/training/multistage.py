@@ -6,6 +6,9 @@
 3. Forward each chunk again with autograd, in the same order (same BatchNorm statistics, no dropout in
    these models), and back-propagate the cached rows of dL/dE. Gradients accumulate; one optimiser step.
 
+A batch of one chunk skips stage 1: a single forward with autograd gives the same gradient for about two
+thirds of the cost (BatchNorm running statistics are then updated once per step instead of twice).
+
 The model may be anything taking a chunk object and returning (n, d) embeddings or a dict with ``"global"``.
 """
 
@@ -47,6 +50,8 @@ def multistaged_step(
     there) and no step is taken.
     """
     model.train()
+    if len(chunks) == 1:
+        return _single_chunk_step(model, chunks[0], loss_fn, optimizer)
     with torch.no_grad():
         local = torch.cat([embed(model, chunk) for chunk in chunks], dim=0)
     _free_cache(local.device)
@@ -72,6 +77,19 @@ def multistaged_step(
         start += len(emb)
     if start != len(cached):
         raise RuntimeError(f"stage 3 produced {start} embeddings, stage 1 produced {len(cached)}")
+    if optimizer is not None:
+        optimizer.step()
+    return float(loss.detach()), stats
+
+
+def _single_chunk_step(
+    model: torch.nn.Module, chunk: Any, loss_fn: LossFn, optimizer: torch.optim.Optimizer | None
+) -> tuple[float, dict[str, float]]:
+    if optimizer is not None:
+        optimizer.zero_grad(set_to_none=True)
+    loss, stats = loss_fn(gather_embeddings(embed(model, chunk)))
+    # The same world-size scaling as the staged path: DDP averages what is a sum over the ranks' rows.
+    (loss * current().world_size).backward()
     if optimizer is not None:
         optimizer.step()
     return float(loss.detach()), stats

@@ -66,3 +66,27 @@ def test_optimizer_step_changes_parameters():
     )
     assert not torch.equal(before["lin1.weight"], model.lin1.weight)
     assert torch.equal(before["spare.weight"], model.spare.weight)
+
+
+def test_single_chunk_batch_gives_the_staged_gradient():
+    torch.manual_seed(3)
+    model = ToyPointNet().double()
+    staged = copy.deepcopy(model)
+    clouds = random_clouds(8, seed=4)
+    pos, neg = pair_masks(8)
+    loss_fn = TruncatedSmoothAP(tau=0.1)
+
+    loss, _ = multistaged_step(model, [make_chunk(clouds)], lambda e: loss_fn(e, pos, neg))
+    # Reference: the three stages run by hand on the same chunk.
+    staged.train()
+    with torch.no_grad():
+        emb = embed(staged, make_chunk(clouds))
+    emb.requires_grad_(True)
+    staged_loss, _ = loss_fn(emb, pos, neg)
+    staged_loss.backward()
+    embed(staged, make_chunk(clouds)).backward(gradient=emb.grad)
+
+    assert loss == pytest.approx(staged_loss.item(), abs=1e-12)
+    for name, want in grads(staged).items():
+        torch.testing.assert_close(grads(model)[name], want, rtol=1e-9, atol=1e-12)
+    assert model.bn.num_batches_tracked.item() == 1
