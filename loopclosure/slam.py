@@ -4,11 +4,11 @@ This module is the composition root: it is the one place (with the CLI) where ``
 core meet, and it may use ``eval.metrics`` for the summary figures.
 
 ``run_slam(sequence, config, out_dir)`` reads every frame (rendered or read ahead in worker processes), runs the
-front end, hands each keyframe to ``LoopCloser.add_keyframe`` (describe, retrieve, verify, pose graph), runs a
-final optimisation, gives non-keyframes their poses by the pose graph's SE(3) interpolation of keyframe
-corrections, and writes the outputs folder (see `loopclosure.outputs`). A run that is interrupted (Ctrl-C or an
-exception mid-sequence) still writes the outputs of the frames it finished, each file atomically, and then
-re-raises.
+front end (in its own process, a few frames ahead, so that odometry and loop closure use two cores), hands each
+keyframe to ``LoopCloser.add_keyframe`` (describe, retrieve, verify, pose graph), runs a final optimisation, gives
+non-keyframes their poses by the pose graph's SE(3) interpolation of keyframe corrections, and writes the outputs
+folder (see `loopclosure.outputs`). A run that is interrupted (Ctrl-C or an exception mid-sequence) still writes
+the outputs of the frames it finished, each file atomically, and then re-raises.
 
 ``run_localize(map_path, sequence, ...)`` relocalises a new sequence against a saved map: odometry per frame, a
 localisation attempt per keyframe, and per-frame map poses from the latest successful one.
@@ -18,12 +18,15 @@ from __future__ import annotations
 
 import math
 import os
+import pickle
+import queue
+import signal
 import time
 import warnings
 from collections import defaultdict
 from collections.abc import Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from multiprocessing import get_all_start_methods, get_context
 from pathlib import Path
@@ -38,7 +41,7 @@ from loopclosure.errors import ConfigError, DataError
 from loopclosure.geometry import invert
 from loopclosure.types import LoopConstraint
 from odometry.frame import Frame, Sequence
-from odometry.frontend import Frontend, FrontendConfig
+from odometry.frontend import Frontend, FrontendConfig, OdometryStep, SkippedFrameWarning, warn_skipped
 
 DESCRIPTOR_NAMES = ("minkunext-si", "scancontext")
 
@@ -67,6 +70,12 @@ class SlamConfig(YamlConfig):
     read_workers: int = Field(
         1, ge=0, description="processes reading (or rendering) frames ahead of the pipeline; 0 reads inline"
     )
+    odometry_process: bool = Field(
+        True,
+        description="run KISS-ICP in its own process beside the loop closer (same results, both cores busy); "
+        "false runs it in this process",
+    )
+    odometry_backlog: int = Field(16, ge=1, description="frames the odometry process may run ahead of the loop closer")
     final_iterations: int = Field(10, ge=1, description="iSAM2 iterations of the final optimisation")
 
     def to_yaml(self) -> str:
@@ -153,6 +162,16 @@ class StageTimer:
         self.seconds: dict[str, float] = defaultdict(float)
         self.calls: dict[str, int] = defaultdict(int)
 
+    def state(self) -> tuple[dict[str, float], dict[str, int]]:
+        return dict(self.seconds), dict(self.calls)
+
+    def merge(self, state: tuple[dict[str, float], dict[str, int]]) -> None:
+        """Add the stages timed by another timer (another process's)."""
+        seconds, calls = state
+        for stage, value in seconds.items():
+            self.seconds[stage] += value
+            self.calls[stage] += calls[stage]
+
     @contextmanager
     def __call__(self, stage: str) -> Iterator[None]:
         start = time.perf_counter()
@@ -233,6 +252,118 @@ def iter_frames(sequence: Sequence, count: int, workers: int = 0) -> Iterator[tu
                 future.cancel()
 
 
+# ---------------------------------------------------------------------------------------------- odometry
+def odometry_steps(sequence: Sequence, count: int, config: SlamConfig, timer: StageTimer) -> Iterator[OdometryStep]:
+    """The front end's step of each of the first ``count`` frames, in order, with KISS-ICP in this process."""
+    frontend = Frontend(sequence.sensor, config.frontend)
+    with closing(iter_frames(sequence, count, config.read_workers)) as frames:
+        while True:
+            with timer("read"):
+                item = next(frames, None)
+            if item is None:
+                return
+            index, frame = item
+            with timer("odometry"):
+                if isinstance(frame, DataError):
+                    step = frontend.skip(index, float(sequence.stamps[index]), str(frame))
+                else:
+                    step = frontend.register(frame)
+            yield step
+
+
+def odometry_steps_in_process(
+    sequence: Sequence, count: int, config: SlamConfig, timer: StageTimer
+) -> Iterator[OdometryStep]:
+    """`odometry_steps` from a child process that runs up to ``config.odometry_backlog`` frames ahead.
+
+    KISS-ICP holds the GIL while it registers a scan, so a thread would not overlap it with the loop closer; a
+    process does. The steps are the same as in-process ones (the front end never hears from the back end).
+    Skipped-frame warnings are re-issued here, and the child's read / odometry times are merged into ``timer``.
+    """
+    context = get_context("fork" if "fork" in get_all_start_methods() else "spawn")
+    messages = context.Queue(maxsize=config.odometry_backlog)
+    stop = context.Event()
+    child = context.Process(
+        target=_odometry_child, args=(sequence, count, config, messages, stop), name="odometry", daemon=False
+    )
+    child.start()
+    try:
+        while True:
+            with timer("odometry_wait"):
+                kind, payload = _next_message(messages, child)
+            if kind == "done":
+                timer.merge(payload)
+                return
+            if kind == "error":
+                raise payload
+            if payload.skipped:
+                warn_skipped(payload.frame_index, payload.reason)
+            yield payload
+    finally:
+        _stop_child(child, messages, stop)
+
+
+def _odometry_child(sequence: Sequence, count: int, config: SlamConfig, messages, stop) -> None:
+    # Ctrl-C reaches the whole process group: the parent handles it and sets ``stop``.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    warnings.simplefilter("ignore", SkippedFrameWarning)
+    timer = StageTimer()
+    try:
+        for step in odometry_steps(sequence, count, config, timer):
+            if not _put(messages, ("step", step), stop):
+                return
+        _put(messages, ("done", timer.state()), stop)
+    except BaseException as err:
+        _put(messages, ("error", _picklable(err)), stop)
+
+
+def _put(messages, item, stop) -> bool:
+    while not stop.is_set():
+        try:
+            messages.put(item, timeout=0.2)
+            return True
+        except queue.Full:
+            continue
+    return False
+
+
+def _picklable(err: BaseException) -> BaseException:
+    try:
+        pickle.loads(pickle.dumps(err))
+        return err
+    except Exception:
+        return RuntimeError(f"{type(err).__name__}: {err}")
+
+
+def _next_message(messages, child):
+    while True:
+        try:
+            return messages.get(timeout=1.0)
+        except queue.Empty:
+            if not child.is_alive():
+                try:  # what it sent just before it ended may still be in the pipe
+                    return messages.get(timeout=1.0)
+                except queue.Empty:
+                    raise RuntimeError(
+                        f"the odometry process ended without a result (exit code {child.exitcode})"
+                    ) from None
+
+
+def _stop_child(child, messages, stop, timeout_s: float = 30.0) -> None:
+    """Tell the child to stop and wait for it, reading what it still sends (a child blocked on a full queue
+    could not exit otherwise); a child still busy after ``timeout_s`` (a long render) is terminated."""
+    stop.set()
+    deadline = time.monotonic() + timeout_s
+    while child.is_alive() and time.monotonic() < deadline:
+        try:
+            messages.get(timeout=0.1)
+        except queue.Empty:
+            pass
+    if child.is_alive():
+        child.terminate()
+    child.join()
+
+
 # ---------------------------------------------------------------------------------------------- the run
 @dataclass
 class SlamRun:
@@ -246,10 +377,11 @@ class SlamRun:
     stamps: list[float] = field(default_factory=list)
     keyframe_frames: list[int] = field(default_factory=list)
     map_clouds: list[tuple[np.ndarray, np.ndarray | None]] = field(default_factory=list)
+    odometry_poses: list[np.ndarray] = field(default_factory=list)
+    skipped: list[tuple[int, str]] = field(default_factory=list)
     interrupted: str | None = None
 
     def __post_init__(self) -> None:
-        self.frontend = Frontend(self.sequence.sensor, self.config.frontend)
         self.closer = LoopCloser(
             TimedDescriptor(self.descriptor, self.timer), self.config.loop_closer, sensor=self.sequence.sensor
         )
@@ -259,28 +391,32 @@ class SlamRun:
         self.timer.wrap(self.closer.graph, "add_loop", "pose_graph")
         self.started = time.perf_counter()
 
-    def step(self, index: int, frame: Frame | DataError) -> None:
-        with self.timer("odometry"):
-            if isinstance(frame, DataError):
-                step = self.frontend.skip(index, float(self.sequence.stamps[index]), str(frame))
-            else:
-                step = self.frontend.register(frame)
+    def step(self, step: OdometryStep) -> None:
+        """Take the front end's step of the next frame; a keyframe goes to the loop closer."""
         self.stamps.append(step.stamp)
+        self.odometry_poses.append(step.pose)
+        if step.skipped:
+            self.skipped.append((step.frame_index, step.reason))
         key = step.keyframe
         if key is None:
             return
         with self.timer("loop_closure"):
             self.closer.add_keyframe(
-                len(self.keyframe_frames), key.points, key.intensity, key.pose, stamp=key.stamp, frame_index=index
+                len(self.keyframe_frames),
+                key.points,
+                key.intensity,
+                key.pose,
+                stamp=key.stamp,
+                frame_index=step.frame_index,
             )
-        self.keyframe_frames.append(index)
+        self.keyframe_frames.append(step.frame_index)
         intensity = None if key.cloud_ds_intensity is None else key.cloud_ds_intensity.astype(np.float32)
         self.map_clouds.append((key.cloud_ds.astype(np.float32), intensity))
 
     def finish(self) -> SlamResult:
         from loopclosure.outputs import write_outputs
 
-        odometry = np.stack(self.frontend.poses) if self.frontend.poses else np.zeros((0, 4, 4))
+        odometry = np.stack(self.odometry_poses) if self.odometry_poses else np.zeros((0, 4, 4))
         stamps = np.asarray(self.stamps, dtype=np.float64)
         with self.timer("final_optimisation"):
             if self.keyframe_frames:
@@ -327,8 +463,8 @@ class SlamRun:
             "descriptor": self.descriptor.name,
             "frames": frames,
             "frames_in_sequence": len(self.sequence),
-            "frames_skipped": len(self.frontend.skipped),
-            "skipped": [{"frame": i, "reason": r} for i, r in self.frontend.skipped],
+            "frames_skipped": len(self.skipped),
+            "skipped": [{"frame": i, "reason": r} for i, r in self.skipped],
             "keyframes": len(self.keyframe_frames),
             "candidates": len(result.constraints),
             "loops_accepted": len(accepted),
@@ -384,15 +520,13 @@ def run_slam(
     run = SlamRun(sequence, config, load_descriptor(name, sensor=sequence.sensor), Path(out_dir))
     count = len(sequence) if max_frames is None else min(max_frames, len(sequence))
     try:
-        with progress_bar(transient=not progress) as bar:
+        with (
+            progress_bar(transient=not progress) as bar,
+            closing(_odometry(sequence, count, config, run.timer)) as steps,
+        ):
             task = bar.add_task("slam", total=count, unit="frames", visible=progress)
-            frames = iter_frames(sequence, count, config.read_workers)
-            while True:
-                with run.timer("read"):
-                    item = next(frames, None)
-                if item is None:
-                    break
-                run.step(*item)
+            for step in steps:
+                run.step(step)
                 bar.advance(task)
     except BaseException as err:
         run.interrupted = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
@@ -442,30 +576,34 @@ def run_localize(
     if isinstance(sequence, str):
         sequence = open_sequence(sequence)
     closer = LoopCloser.load(map_path, sensor=sequence.sensor)
-    frontend = Frontend(sequence.sensor, config.frontend)
     count = len(sequence) if max_frames is None else min(max_frames, len(sequence))
     attempts: list[tuple[int, LocalizationResult | None]] = []
-    stamps, map_from_odom = [], []
+    stamps, odometry, map_from_odom = [], [], []
     T_map_odom = None
-    with progress_bar(transient=not progress) as bar:
+    with (
+        progress_bar(transient=not progress) as bar,
+        closing(_odometry(sequence, count, config, StageTimer())) as steps,
+    ):
         task = bar.add_task("localize", total=count, unit="frames", visible=progress)
-        for index, frame in iter_frames(sequence, count, config.read_workers):
-            if isinstance(frame, DataError):
-                step = frontend.skip(index, float(sequence.stamps[index]), str(frame))
-            else:
-                step = frontend.register(frame)
+        for step in steps:
             if step.keyframe is not None:
                 found = closer.localize(step.keyframe.points, step.keyframe.intensity)
-                attempts.append((index, found))
+                attempts.append((step.frame_index, found))
                 if found is not None:
                     T_map_odom = found.pose @ invert(step.pose)
             stamps.append(step.stamp)
+            odometry.append(step.pose)
             map_from_odom.append(T_map_odom)
             bar.advance(task)
-    poses = _map_poses(np.stack(frontend.poses), map_from_odom)
+    poses = _map_poses(np.stack(odometry), map_from_odom)
     result = LocalizeResult(attempts, poses, np.asarray(stamps))
     write_localization(Path(out_dir), result)
     return result
+
+
+def _odometry(sequence: Sequence, count: int, config: SlamConfig, timer: StageTimer) -> Iterator[OdometryStep]:
+    stream = odometry_steps_in_process if config.odometry_process else odometry_steps
+    return stream(sequence, count, config, timer)
 
 
 def _map_poses(odometry: np.ndarray, map_from_odom: list[np.ndarray | None]) -> np.ndarray:

@@ -51,6 +51,8 @@ class CachedSequence(Sequence):
 @pytest.fixture(scope="module")
 def tiny():
     inner = open_sequence(TINY)
+    # Rendered here once: the runs read frames in a forked odometry process, whose cache would be lost.
+    tiny.cache.update({i: inner[i] for i in range(len(inner))})
     return lambda **kw: CachedSequence(inner, tiny.cache, **kw)
 
 
@@ -204,3 +206,31 @@ def test_localize_against_the_saved_map(finished, tiny, tmp_path):
     assert len(poses) == np.isfinite(result.poses).all(axis=(1, 2)).sum()
     with open(tmp_path / "localize.csv") as handle:
         assert len(list(csv.reader(handle))) == len(result.attempts) + 1
+
+
+def test_odometry_process_gives_the_in_process_result(finished, tiny, tmp_path):
+    _, in_child, _ = finished
+    in_process = run_slam(tiny(), SlamConfig(read_workers=0, odometry_process=False), tmp_path, progress=False)
+    assert in_child.keyframe_frames == in_process.keyframe_frames
+    np.testing.assert_array_equal(in_child.odometry_poses, in_process.odometry_poses)
+    np.testing.assert_array_equal(in_child.poses, in_process.poses)
+    # The child's stage times reach the summary.
+    assert in_child.summary["timings"]["odometry"]["calls"] == len(in_child.poses)
+    assert "odometry_wait" in in_child.summary["timings"] and "odometry_wait" not in in_process.summary["timings"]
+
+
+class DiesAt(CachedSequence):
+    def _load(self, index: int):
+        if index == 9:
+            os._exit(3)
+        return super()._load(index)
+
+
+def test_a_dying_odometry_process_is_a_clear_error_and_keeps_the_outputs(tiny, tmp_path):
+    sequence = tiny()
+    with pytest.raises(RuntimeError, match="odometry process ended without a result"):
+        run_slam(DiesAt(sequence.inner, sequence.cache), _config(), tmp_path, progress=False)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    # A hard exit may lose the steps still buffered in the child's queue feeder: at most the 9 frames before.
+    assert 0 < summary["frames"] <= 9 and "exit code 3" in summary["interrupted"]
+    assert len(read_kitti_poses(tmp_path / "poses_kitti.txt")) == summary["frames"]
