@@ -10,12 +10,12 @@ sequence is rendered already deskewed (``deskewed=1``): neither system could und
 Figures: ``ate_odometry_m`` (KISS-ICP front end alone), ``ate_scancontext_m``, ``ate_minkunext_m``,
 ``ate_kiss_slam_m`` (SE(3)-aligned ATE RMSE), KITTI segment errors, accepted and ``false_loops_*`` (accepted
 loops whose relative pose is off the ground truth by more than 2 m), ``fps_ours`` (Scan Context run, end to
-end), ``fps_kiss_slam`` (its frame loop), ``peak_rss_mb`` (this process: our runs; the frame-reading worker
-and kiss-slam's own memory are not in it). Targets (issue 6): ATE
-after loop closure <= 0.3x odometry ATE, zero false loops, >= 10 frames/s on 2 cores, ATE and speed at least
-as good as kiss-slam. ``--quick`` runs the first 300 frames (no revisit yet: a smoke test of the wiring).
-A figure that could not be measured (no default MinkUNeXt-SI weights, no kiss-slam environment) is null,
-with the reason under ``skipped``.
+end), ``fps_kiss_slam`` (its frame loop), ``peak_rss_mb`` (this process: our loop closers),
+``peak_rss_odometry_process_mb`` (the largest of our child processes: KISS-ICP's; kiss-slam is in neither).
+Targets (issue 6): ATE after loop closure <= 0.3x odometry ATE, zero false loops, >= 10 frames/s on 2 cores,
+ATE and speed at least as good as kiss-slam. ``--quick`` runs the first 300 frames (no revisit yet: a smoke
+test of the wiring). A figure that could not be measured (no default MinkUNeXt-SI weights, no kiss-slam
+environment) is null, with the reason under ``skipped``.
 """
 
 from __future__ import annotations
@@ -137,6 +137,8 @@ def main() -> None:
         skipped["minkunext-si"] = f"no default weights at {DEFAULT_WEIGHTS}"
         rows.append(["ours + MinkUNeXt-SI", "missing weights", "", "", "", ""])
     figures["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    # Before kiss-slam runs: the largest of our finished children, i.e. the odometry process (or a reader).
+    figures["peak_rss_odometry_process_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
 
     if args.no_baseline:
         figures.update(ate_kiss_slam_m=None, fps_kiss_slam=None)
