@@ -164,3 +164,31 @@ class Sequence(ABC):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, frames={len(self)}, sensor={self.sensor.name})"
+
+
+class FileSequence(Sequence):
+    """The common part of the readers with one scan file per frame and everything else known up front.
+
+    Subclasses set ``files``, ``_stamps`` and, where the dataset has them, ``_gt`` (M, 4, 4) or ``_positions``
+    (M, 3), and implement `_load`.
+    """
+
+    files: list
+    _stamps: np.ndarray
+    _gt: np.ndarray | None = None
+    _positions: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    @property
+    def stamps(self) -> np.ndarray:
+        return self._stamps
+
+    @property
+    def gt_poses(self) -> np.ndarray | None:
+        return self._gt
+
+    @property
+    def positions(self) -> np.ndarray | None:
+        return super().positions if self._positions is None else self._positions

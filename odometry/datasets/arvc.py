@@ -48,7 +48,7 @@ from odometry.datasets.common import (
     stamp_from_name,
     time_unit_option,
 )
-from odometry.frame import Frame, NonFinitePolicy, Sequence
+from odometry.frame import FileSequence, Frame, NonFinitePolicy
 
 EARTH_RADIUS_M = 6_378_137.0
 _TIME_NAMES = ("timestamp", "time", "stamp", "utime")
@@ -126,7 +126,7 @@ def read_scan_csv(path: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
     return {name: table[:, k] for k, name in enumerate(names) if name != "_"}
 
 
-class ArvcSequence(Sequence):
+class ArvcSequence(FileSequence):
     def __init__(
         self,
         files: list[Path],
@@ -146,13 +146,6 @@ class ArvcSequence(Sequence):
         self.fields = fields
         self.nonfinite = nonfinite
         self.time_unit = time_unit
-
-    def __len__(self) -> int:
-        return len(self.files)
-
-    @property
-    def stamps(self) -> np.ndarray:
-        return self._stamps
 
     @property
     def positions(self) -> np.ndarray | None:

@@ -43,7 +43,7 @@ from odometry.datasets.common import (
 )
 from odometry.datasets.pcd import read_pcd
 from odometry.datasets.ply import read_ply
-from odometry.frame import Frame, NonFinitePolicy, Sequence
+from odometry.frame import FileSequence, Frame, NonFinitePolicy
 
 _DTYPES = {"float32": np.float32, "float64": np.float64}
 
@@ -161,7 +161,7 @@ def read_stamp_file(path: Path) -> np.ndarray:
     return (nanoseconds // 10**9).astype(np.float64) + (nanoseconds % 10**9) * 1e-9
 
 
-class FolderSequence(Sequence):
+class FolderSequence(FileSequence):
     def __init__(
         self,
         folder: Path,
@@ -182,17 +182,6 @@ class FolderSequence(Sequence):
         self._gt = gt_poses
         self.nonfinite = nonfinite
         self.time_unit = time_unit
-
-    def __len__(self) -> int:
-        return len(self.files)
-
-    @property
-    def stamps(self) -> np.ndarray:
-        return self._stamps
-
-    @property
-    def gt_poses(self) -> np.ndarray | None:
-        return self._gt
 
     def _load(self, index: int) -> Frame:
         path = self.files[index]

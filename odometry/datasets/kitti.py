@@ -17,7 +17,7 @@ from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.binary import read_float_records
 from odometry.datasets.common import nonfinite_option, sensor_option
-from odometry.frame import Frame, NonFinitePolicy, Sequence, make_frame
+from odometry.frame import FileSequence, Frame, NonFinitePolicy, make_frame
 
 
 def read_calib_tr(path: Path) -> np.ndarray:
@@ -45,7 +45,7 @@ def lidar_to_cam0_poses(lidar_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
     return tr @ lidar_poses @ invert(tr)
 
 
-class KittiSequence(Sequence):
+class KittiSequence(FileSequence):
     def __init__(
         self,
         seq_dir: Path,
@@ -61,39 +61,28 @@ class KittiSequence(Sequence):
         velodyne = seq_dir / "velodyne"
         if not velodyne.is_dir():
             raise DataError("no velodyne/ folder in KITTI sequence", path=seq_dir)
-        self.scan_files = sorted(velodyne.glob("*.bin"))
-        if not self.scan_files:
+        self.files = sorted(velodyne.glob("*.bin"))
+        if not self.files:
             raise DataError("velodyne/ holds no .bin scan", path=velodyne)
 
         times_file = seq_dir / "times.txt"
         if times_file.is_file():
             self._stamps = np.loadtxt(times_file, dtype=np.float64, ndmin=1)
-            if len(self._stamps) < len(self.scan_files):
-                raise PoseMismatchError(f"{len(self._stamps)} stamps for {len(self.scan_files)} scans", path=times_file)
-            self._stamps = self._stamps[: len(self.scan_files)]
+            if len(self._stamps) < len(self.files):
+                raise PoseMismatchError(f"{len(self._stamps)} stamps for {len(self.files)} scans", path=times_file)
+            self._stamps = self._stamps[: len(self.files)]
         else:
-            self._stamps = np.arange(len(self.scan_files)) / sensor.rate_hz
+            self._stamps = np.arange(len(self.files)) / sensor.rate_hz
 
         self._gt = None
         if poses_file is not None and poses_file.is_file():
             cam_poses = read_kitti_poses(poses_file)
-            if len(cam_poses) != len(self.scan_files):
-                raise PoseMismatchError(f"{len(cam_poses)} poses for {len(self.scan_files)} scans", path=poses_file)
+            if len(cam_poses) != len(self.files):
+                raise PoseMismatchError(f"{len(cam_poses)} poses for {len(self.files)} scans", path=poses_file)
             self._gt = cam0_to_lidar_poses(cam_poses, read_calib_tr(seq_dir / "calib.txt"))
 
-    def __len__(self) -> int:
-        return len(self.scan_files)
-
-    @property
-    def stamps(self) -> np.ndarray:
-        return self._stamps
-
-    @property
-    def gt_poses(self) -> np.ndarray | None:
-        return self._gt
-
     def _load(self, index: int) -> Frame:
-        path = self.scan_files[index]
+        path = self.files[index]
         records = read_float_records(path, np.float32, 4)
         return make_frame(
             records[:, :3],

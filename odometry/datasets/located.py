@@ -17,7 +17,7 @@ from loopclosure.errors import DataError, FileFormatError
 from loopclosure.sensors import SensorProfile
 from odometry.datasets.binary import read_float_records
 from odometry.datasets.common import column_index, is_number, numeric_columns, parse_stamp, read_csv_table
-from odometry.frame import Frame, NonFinitePolicy, Sequence, make_frame
+from odometry.frame import FileSequence, Frame, NonFinitePolicy, make_frame
 
 
 def read_locations(csv_path: Path, scan_dir: Path) -> tuple[list[Path], np.ndarray, np.ndarray]:
@@ -43,7 +43,7 @@ def read_locations(csv_path: Path, scan_dir: Path) -> tuple[list[Path], np.ndarr
     return files, np.asarray(stamps, dtype=np.float64), positions
 
 
-class LocatedScanSequence(Sequence):
+class LocatedScanSequence(FileSequence):
     """Flat binary float records (x, y, z[, intensity]) with a position per scan and no ground-truth pose."""
 
     def __init__(
@@ -67,17 +67,6 @@ class LocatedScanSequence(Sequence):
         self.dtype = dtype
         self.columns = columns
         self.nonfinite = nonfinite
-
-    def __len__(self) -> int:
-        return len(self.files)
-
-    @property
-    def stamps(self) -> np.ndarray:
-        return self._stamps
-
-    @property
-    def positions(self) -> np.ndarray:
-        return self._positions
 
     def _load(self, index: int) -> Frame:
         path = self.files[index]

@@ -41,7 +41,7 @@ from loopclosure.geometry import interpolate_poses
 from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.common import nonfinite_option, sensor_option
-from odometry.frame import Frame, NonFinitePolicy, Sequence, make_frame
+from odometry.frame import FileSequence, Frame, NonFinitePolicy, make_frame
 
 RECORD = np.dtype([("x", "<u2"), ("y", "<u2"), ("z", "<u2"), ("intensity", "u1"), ("laser", "u1")])
 SCALE, OFFSET = 0.005, -100.0
@@ -121,7 +121,7 @@ def calib_option(uri: SequenceURI) -> np.ndarray:
     return body_to_velodyne(values)
 
 
-class NcltSequence(Sequence):
+class NcltSequence(FileSequence):
     def __init__(
         self,
         scan_files: list[Path],
@@ -131,20 +131,13 @@ class NcltSequence(Sequence):
         gt_valid: np.ndarray | None = None,
         nonfinite: NonFinitePolicy = "drop",
     ):
-        self.scan_files = scan_files
+        self.files = scan_files
         self.sensor = sensor
         self.name = name
         self._stamps = np.asarray([int(p.stem) * 1e-6 for p in scan_files], dtype=np.float64)
         self._gt = gt
         self.gt_valid = np.ones(len(scan_files), bool) if gt_valid is None else gt_valid
         self.nonfinite = nonfinite
-
-    def __len__(self) -> int:
-        return len(self.scan_files)
-
-    @property
-    def stamps(self) -> np.ndarray:
-        return self._stamps
 
     @property
     def gt_poses(self) -> np.ndarray | None:
@@ -153,7 +146,7 @@ class NcltSequence(Sequence):
         return self._gt
 
     def _load(self, index: int) -> Frame:
-        path = self.scan_files[index]
+        path = self.files[index]
         points, intensity, laser = read_nclt_scan(path)
         has_gt = self._gt is not None and self.gt_valid[index]
         return make_frame(

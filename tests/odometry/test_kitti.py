@@ -18,7 +18,7 @@ def test_real_clips_load(test_data: Path, seq: str):
         assert 100_000 < len(frame) < 140_000
         assert frame.intensity.min() >= 0.0 and frame.intensity.max() <= 1.0
         assert frame.intensity.max() > 0.5  # reflectance, not all zeros
-        raw = np.fromfile(sequence.scan_files[frame.index], dtype=np.float32).reshape(-1, 4)
+        raw = np.fromfile(sequence.files[frame.index], dtype=np.float32).reshape(-1, 4)
         np.testing.assert_array_equal(frame.points, raw[:, :3])
 
 
