@@ -33,6 +33,12 @@ class DataConfig(_Strict):
     take_every: int = Field(1, ge=1, description="then keep every k-th of those scans (a quick smaller set)")
     positive_radius_m: float = Field(10.0, description="positives lie within this distance (USyd/Oxford: 10)")
     non_negative_radius_m: float = Field(25.0, description="negatives lie beyond this (USyd 25, Oxford 50)")
+    positives_same_sensor: bool = Field(
+        False,
+        description="positives only between scans of one LiDAR model (another model's scans of the place are "
+        "neither positives nor negatives), and validation pairs only sessions of one model: the per-sensor "
+        "protocol of eval.bench.recall. False: the paper's single-sensor setting, every near scan a positive",
+    )
     test_regions: list[TestRegionConfig] = Field(default_factory=list, description="held-out places")
     test_buffer_m: float = Field(10.0, description="elements this close to a test region are dropped")
     cache_dir: str | None = Field(

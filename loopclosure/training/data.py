@@ -55,6 +55,11 @@ class ScanSet:
     def sensor(self, i: int) -> SensorProfile:
         return self.sequences[int(self.source[i])].sensor
 
+    def sensor_labels(self) -> np.ndarray:
+        """(M,) index of every element's LiDAR model among the sorted model names of the set."""
+        names = np.array([seq.sensor.name for seq in self.sequences])[self.source]
+        return np.unique(names, return_inverse=True)[1]
+
     def session(self) -> np.ndarray:
         """(M,) source index of every element (the session id in multi-session worlds)."""
         return self.source.copy()

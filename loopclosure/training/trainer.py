@@ -143,7 +143,10 @@ class Trainer:
 
         self.train_set, self.val_set = self._scan_sets(sequences, val_sequences)
         self.tuples = build_tuples(
-            self.train_set.place_positions(), config.data.positive_radius_m, config.data.non_negative_radius_m
+            self.train_set.place_positions(),
+            config.data.positive_radius_m,
+            config.data.non_negative_radius_m,
+            self.train_set.sensor_labels() if config.data.positives_same_sensor else None,
         )
         self.sampler = PositivePairBatchSampler(
             self.tuples, config.batch_size, seed=config.seed, multiple_of=2 * self.dist.world_size
@@ -271,8 +274,13 @@ class Trainer:
         if self.val_batcher is None or not self.dist.is_main:
             return {}
         embeddings = self.embed_set(self.val_batcher)
+        groups = self.val_set.sensor_labels() if self.config.data.positives_same_sensor else None
         return cross_session_recall(
-            embeddings, self.val_set.place_positions(), self.val_set.session(), self.config.data.positive_radius_m
+            embeddings,
+            self.val_set.place_positions(),
+            self.val_set.session(),
+            self.config.data.positive_radius_m,
+            groups,
         )
 
     def run(self, max_epochs: int | None = None) -> list[EpochResult]:

@@ -2,8 +2,10 @@
 
 A positive of element i is any other element within ``positive_radius`` metres (2-D, northing/easting like
 the authors' KD-tree); its non-negatives are every element within ``non_negative_radius`` (itself included),
-and all the others are negatives. Elements in the held-out test regions are removed, and so are those in a
-buffer around each region, so training never sees (or comes close to) a test place.
+and all the others are negatives. With ``groups`` (e.g. the LiDAR model of each scan), positives are only
+pairs of one group; near pairs of different groups are neither positives nor negatives. Elements in the
+held-out test regions are removed, and so are those in a buffer around each region, so training never sees
+(or comes close to) a test place.
 """
 
 from __future__ import annotations
@@ -109,6 +111,7 @@ class TrainingTuples:
     non_negative_radius: float
     positives: list[np.ndarray] = field(repr=False)
     non_negatives: list[np.ndarray] = field(repr=False)
+    groups: np.ndarray | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -120,14 +123,20 @@ class TrainingTuples:
         distance = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
         same = batch[:, None] == batch[None, :]
         positives = (distance <= self.positive_radius) & ~same
+        if self.groups is not None:
+            positives &= self.groups[batch][:, None] == self.groups[batch][None, :]
         negatives = distance > self.non_negative_radius
         return torch.from_numpy(positives), torch.from_numpy(negatives)
 
 
 def build_tuples(
-    positions: np.ndarray, positive_radius: float = 10.0, non_negative_radius: float = 25.0
+    positions: np.ndarray,
+    positive_radius: float = 10.0,
+    non_negative_radius: float = 25.0,
+    groups: np.ndarray | None = None,
 ) -> TrainingTuples:
-    """Positives (within ``positive_radius``) and non-negatives (within ``non_negative_radius``) by KD-tree."""
+    """Positives (within ``positive_radius``, of the same group when ``groups`` is given) and non-negatives
+    (within ``non_negative_radius``, any group) by KD-tree."""
     if not 0 < positive_radius <= non_negative_radius:
         raise ConfigError(
             f"need 0 < positive_radius <= non_negative_radius, got {positive_radius} and {non_negative_radius}"
@@ -137,5 +146,10 @@ def build_tuples(
     near = tree.query_ball_point(xy, r=positive_radius)
     far = tree.query_ball_point(xy, r=non_negative_radius)
     positives = [np.setdiff1d(np.asarray(ids, dtype=np.int64), [i]) for i, ids in enumerate(near)]
+    if groups is not None:
+        groups = np.asarray(groups)
+        if groups.shape != (len(xy),):
+            raise ConfigError(f"groups must have one label per element: {groups.shape} for {len(xy)} elements")
+        positives = [ids[groups[ids] == groups[i]] for i, ids in enumerate(positives)]
     non_negatives = [np.sort(np.asarray(ids, dtype=np.int64)) for ids in far]
-    return TrainingTuples(xy, float(positive_radius), float(non_negative_radius), positives, non_negatives)
+    return TrainingTuples(xy, float(positive_radius), float(non_negative_radius), positives, non_negatives, groups)

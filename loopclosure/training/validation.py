@@ -13,9 +13,17 @@ from scipy.spatial import cKDTree
 
 
 def cross_session_recall(
-    embeddings: np.ndarray, positions: np.ndarray, sessions: np.ndarray, radius: float
+    embeddings: np.ndarray,
+    positions: np.ndarray,
+    sessions: np.ndarray,
+    radius: float,
+    groups: np.ndarray | None = None,
 ) -> dict[str, float]:
-    """Mean Recall@1 and Recall@1% (percent) over ordered session pairs; NaN when no pair has a query."""
+    """Mean Recall@1 and Recall@1% (percent) over ordered session pairs; NaN when no pair has a query.
+
+    With ``groups`` (a label per element, one per session, e.g. its LiDAR model) only sessions of one group are
+    paired.
+    """
     r1, r1pct = [], []
     for db in np.unique(sessions):
         db_ids = np.flatnonzero(sessions == db)
@@ -25,6 +33,8 @@ def cross_session_recall(
             if query == db:
                 continue
             q_ids = np.flatnonzero(sessions == query)
+            if groups is not None and groups[q_ids[0]] != groups[db_ids[0]]:
+                continue
             truth = pos_tree.query_ball_point(positions[q_ids], r=radius)
             evaluated = [i for i, t in enumerate(truth) if t]
             if not evaluated:

@@ -23,6 +23,54 @@ def test_tuples_match_brute_force_distances():
             assert bool(neg[a, b]) == (j not in tuples.non_negatives[i])
 
 
+def test_grouped_tuples_pair_only_one_group_and_keep_the_others_out_of_the_negatives():
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0, 80, size=(200, 2))
+    groups = rng.integers(0, 3, size=200)
+    tuples = build_tuples(xy, 10.0, 25.0, groups=groups)
+    for i in range(len(xy)):
+        d = np.sqrt(((xy - xy[i]) ** 2).sum(axis=1))
+        want = (d <= 10.0) & (np.arange(len(xy)) != i) & (groups == groups[i])
+        np.testing.assert_array_equal(tuples.positives[i], np.flatnonzero(want))
+        np.testing.assert_array_equal(tuples.non_negatives[i], np.flatnonzero(d <= 25.0))
+    batch = rng.choice(len(xy), size=50, replace=False)
+    pos, neg = tuples.masks(batch)
+    d = np.linalg.norm(xy[batch][:, None] - xy[batch][None], axis=2)
+    other_group_near = (d <= 10.0) & (groups[batch][:, None] != groups[batch][None, :])
+    assert other_group_near.any()
+    assert not pos.numpy()[other_group_near].any() and not neg.numpy()[other_group_near].any()
+    for a, i in enumerate(batch):
+        for b, j in enumerate(batch):
+            assert bool(pos[a, b]) == (j in tuples.positives[i])
+    with pytest.raises(ConfigError, match="one label per element"):
+        build_tuples(xy, 10.0, 25.0, groups=groups[:-1])
+
+
+def test_validation_recall_with_groups_is_the_protocol_over_same_group_pairs():
+    from eval.protocols.pnv import Run, evaluate_runs
+    from loopclosure.training.validation import cross_session_recall
+
+    rng = np.random.default_rng(5)
+    route = np.cumsum(rng.uniform(2, 6, size=(40, 2)), axis=0)
+    sessions, groups, positions, embeddings = [], [], [], []
+    for session, group in enumerate([0, 1, 0, 1]):
+        xy = route + rng.normal(0, 2.0, size=route.shape)
+        sessions += [session] * len(xy)
+        groups += [group] * len(xy)
+        positions.append(xy)
+        embeddings.append(np.column_stack([xy + rng.normal(0, 4.0, size=xy.shape), np.full(len(xy), group)]))
+    sessions, groups = np.array(sessions), np.array(groups)
+    positions, embeddings = np.concatenate(positions), np.concatenate(embeddings)
+    got = cross_session_recall(embeddings, positions, sessions, 10.0, groups)
+    r1 = []
+    for members in ([0, 2], [1, 3]):
+        runs = [Run(f"s{k}", embeddings[sessions == k], positions[sessions == k]) for k in members]
+        r1 += [pair.result.recall[0] for pair in evaluate_runs(runs, radius=10.0).pairs]
+    assert got["recall1"] == pytest.approx(np.mean(r1))
+    assert 0 < got["recall1"] < 100
+    assert cross_session_recall(embeddings, positions, sessions, 10.0)["recall1"] != pytest.approx(got["recall1"])
+
+
 def test_test_region_split_keeps_training_out_of_the_buffer():
     rng = np.random.default_rng(1)
     xy = rng.uniform(0, 400, size=(3000, 2))
