@@ -83,8 +83,12 @@ class MinkUNeXtDescriptor(Descriptor):
         trained_sensors: Sequence[str] = (),
         device: str = "cpu",
         name: str = "minkunext-si",
+        loop_threshold: float | None = None,
     ):
         self.model = model.to(device).eval()
+        # The scale of the unnormalised output depends on the weights, so the detector's pre-ICP distance
+        # threshold comes with them (the checkpoint header's, calibrated in training).
+        self.loop_threshold = loop_threshold
         self.preprocess = preprocess or PreprocessConfig()
         self.sensor = None if sensor is None else get_sensor(sensor)
         self.trained_sensors = tuple(get_sensor(s).name for s in trained_sensors)
@@ -219,7 +223,9 @@ def load_minkunext_si(
             )
         checkpoint = load_checkpoint(path, device)
         model, header = checkpoint.model, checkpoint.header
-    return MinkUNeXtDescriptor(model, preprocess or header.preprocess, sensor, header.sensors, device)
+    return MinkUNeXtDescriptor(
+        model, preprocess or header.preprocess, sensor, header.sensors, device, loop_threshold=header.loop_threshold
+    )
 
 
 def load_scancontext(

@@ -39,6 +39,8 @@ class CheckpointHeader:
         preprocess_config: ``PreprocessConfig.to_dict()`` the weights expect.
         sensors: sensor profile names the weights were trained on (empty: unknown, no warning).
         training_data: free text: datasets, protocol, epochs.
+        loop_threshold: descriptor distance under which a loop candidate goes on to ICP verification, calibrated
+            on the training run's validation matches (None: the loop detector's default).
         library_version: the version that wrote the file.
         authors_layout: True for a bare MinkowskiEngine state_dict (no header on disk).
     """
@@ -48,6 +50,7 @@ class CheckpointHeader:
     preprocess_config: dict = field(default_factory=lambda: PreprocessConfig().to_dict())
     sensors: list[str] = field(default_factory=list)
     training_data: str = ""
+    loop_threshold: float | None = None
     library_version: str = __version__
     authors_layout: bool = False
 
@@ -73,6 +76,7 @@ def save_checkpoint(
     preprocess: PreprocessConfig | None = None,
     sensors: list[str] | tuple[str, ...] = (),
     training_data: str = "",
+    loop_threshold: float | None = None,
 ) -> None:
     """Write ``model`` with a header, atomically (an interrupted save leaves the old file whole)."""
     header = CheckpointHeader(
@@ -80,6 +84,7 @@ def save_checkpoint(
         preprocess_config=(preprocess or PreprocessConfig()).to_dict(),
         sensors=[str(s) for s in sensors],
         training_data=training_data,
+        loop_threshold=None if loop_threshold is None else float(loop_threshold),
     )
     payload = {
         "format": FORMAT,

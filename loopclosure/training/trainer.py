@@ -34,13 +34,16 @@ from loopclosure.training.loss import TruncatedSmoothAP
 from loopclosure.training.multistage import embed, multistaged_step
 from loopclosure.training.sampler import PositivePairBatchSampler
 from loopclosure.training.tuples import RegionSplit, TestRegion, build_tuples, split_test_regions
-from loopclosure.training.validation import cross_session_recall
+from loopclosure.training.validation import cross_session_recall, true_match_distances
 
 LOG_FIELDS = [
     "epoch", "steps", "samples", "loss", "ap", "batch_recall1", "val_recall1", "val_recall1pct", "lr",
     "epoch_s", "samples_per_s",
 ]  # fmt: skip
 console = Console()
+
+#: The share of the validation set's true matches that the shipped loop threshold lets through to ICP.
+LOOP_THRESHOLD_QUANTILE = 0.95
 
 
 def open_sources(uris: list[str]) -> list:
@@ -270,18 +273,28 @@ class Trainer:
             out.append(embed(self.model, collate(batcher.batch(part), self.device)).float().cpu().numpy())
         return np.concatenate(out)
 
-    def validate(self) -> dict[str, float]:
-        if self.val_batcher is None or not self.dist.is_main:
-            return {}
-        embeddings = self.embed_set(self.val_batcher)
+    def _validation_inputs(self) -> tuple:
+        """(embeddings, positions, sessions, radius, groups) of the validation set, for `validation` functions."""
         groups = self.val_set.sensor_labels() if self.config.data.positives_same_sensor else None
-        return cross_session_recall(
-            embeddings,
+        return (
+            self.embed_set(self.val_batcher),
             self.val_set.place_positions(),
             self.val_set.session(),
             self.config.data.positive_radius_m,
             groups,
         )
+
+    def validate(self) -> dict[str, float]:
+        if self.val_batcher is None or not self.dist.is_main:
+            return {}
+        return cross_session_recall(*self._validation_inputs())
+
+    def loop_threshold(self) -> float | None:
+        """The LOOP_THRESHOLD_QUANTILE of the validation true-match descriptor distances (None without them)."""
+        if self.val_batcher is None:
+            return None
+        distances = true_match_distances(*self._validation_inputs())
+        return float(np.quantile(distances, LOOP_THRESHOLD_QUANTILE)) if len(distances) else None
 
     def run(self, max_epochs: int | None = None) -> list[EpochResult]:
         """Train until ``config.epochs`` (or ``max_epochs`` more epochs); returns the epochs run here."""
@@ -378,12 +391,18 @@ class Trainer:
         sensors = sorted(
             {self.train_set.sensor(i).name for i in np.unique(self.train_set.source, return_index=True)[1]}
         )
+        threshold = self.loop_threshold() if isinstance(self.model, MinkUNeXt) else None
         for target in targets:
             if isinstance(self.model, MinkUNeXt):
                 from loopclosure.models.checkpoint import save_checkpoint
 
                 save_checkpoint(
-                    target, self.model, preprocess_config(self.config, shuffle=False), sensors, self.describe_data()
+                    target,
+                    self.model,
+                    preprocess_config(self.config, shuffle=False),
+                    sensors,
+                    self.describe_data(),
+                    threshold,
                 )
             else:
                 with atomic_write(target, "wb") as handle:

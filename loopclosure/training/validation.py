@@ -48,3 +48,26 @@ def cross_session_recall(
     if not r1:
         return {"recall1": float("nan"), "recall1pct": float("nan")}
     return {"recall1": float(np.mean(r1)), "recall1pct": float(np.mean(r1pct))}
+
+
+def true_match_distances(
+    embeddings: np.ndarray,
+    positions: np.ndarray,
+    sessions: np.ndarray,
+    radius: float,
+    groups: np.ndarray | None = None,
+) -> np.ndarray:
+    """Descriptor distance from every query to its closest true neighbour (within ``radius``) in each other
+    session (of the same group, with ``groups``): what a loop detector's threshold has to let through."""
+    out = []
+    for db in np.unique(sessions):
+        db_ids = np.flatnonzero(sessions == db)
+        pos_tree = cKDTree(positions[db_ids])
+        for query in np.unique(sessions):
+            q_ids = np.flatnonzero(sessions == query)
+            if query == db or (groups is not None and groups[q_ids[0]] != groups[db_ids[0]]):
+                continue
+            for i, truth in zip(q_ids, pos_tree.query_ball_point(positions[q_ids], r=radius), strict=True):
+                if truth:
+                    out.append(np.linalg.norm(embeddings[db_ids[truth]] - embeddings[i], axis=1).min())
+    return np.asarray(out, dtype=np.float64)

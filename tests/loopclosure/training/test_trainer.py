@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 from _training_toy import FakeSession, ToyPointNet
 
@@ -83,6 +84,22 @@ def test_smoke_training_with_compact_minkunext_decreases_the_loss(tmp_path):
 
     loaded = load_checkpoint(tmp_path / "run" / "final.pt")
     assert loaded.header.model.width == 0.125 and loaded.header.sensors == ["vlp16"]
+    # The loop threshold in the header: the 95 % quantile of the validation true-match distances, brute force.
+    emb = trainer.embed_set(trainer.val_batcher)
+    xy, session = trainer.val_set.place_positions(), trainer.val_set.session()
+    nearest = []
+    for i in range(len(emb)):
+        for other in set(session) - {session[i]}:
+            truth = (session == other) & (np.linalg.norm(xy - xy[i], axis=1) <= config.data.positive_radius_m)
+            if truth.any():
+                nearest.append(np.linalg.norm(emb[truth] - emb[i], axis=1).min())
+    assert len(nearest) > 0
+    assert loaded.header.loop_threshold == pytest.approx(np.quantile(nearest, 0.95), rel=1e-6)
+    from loopclosure.descriptor import load_descriptor
+    from loopclosure.detector import LoopDetector
+
+    descriptor = load_descriptor("minkunext-si", weights=tmp_path / "run" / "final.pt")
+    assert LoopDetector(descriptor).threshold == pytest.approx(loaded.header.loop_threshold)
 
 
 def test_train_command_reports_a_bad_config(tmp_path):
