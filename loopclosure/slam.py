@@ -67,8 +67,12 @@ class SlamConfig(YamlConfig):
     frontend: FrontendConfig = Field(default_factory=FrontendConfig, description="KISS-ICP odometry, keyframes")
     loop_closer: LoopCloserConfig = Field(default_factory=LoopCloserConfig, description="loop detection and PGO")
     output: OutputConfig = Field(default_factory=OutputConfig, description="outputs folder")
-    read_workers: int = Field(
-        1, ge=0, description="processes reading (or rendering) frames ahead of the pipeline; 0 reads inline"
+    read_workers: int | None = Field(
+        None,
+        ge=0,
+        description="processes reading frames ahead of the odometry; 0 reads inline. None: 1 for sequences that are "
+        "slow to produce (the simulator renders), else 0 (another process only adds copies: 10.4 vs 8.6 frames/s "
+        "on 400 KITTI-layout HDL-64E scans)",
     )
     odometry_process: bool = Field(
         True,
@@ -256,7 +260,10 @@ def iter_frames(sequence: Sequence, count: int, workers: int = 0) -> Iterator[tu
 def odometry_steps(sequence: Sequence, count: int, config: SlamConfig, timer: StageTimer) -> Iterator[OdometryStep]:
     """The front end's step of each of the first ``count`` frames, in order, with KISS-ICP in this process."""
     frontend = Frontend(sequence.sensor, config.frontend)
-    with closing(iter_frames(sequence, count, config.read_workers)) as frames:
+    workers = config.read_workers
+    if workers is None:
+        workers = 1 if getattr(sequence, "slow_reads", False) else 0
+    with closing(iter_frames(sequence, count, workers)) as frames:
         while True:
             with timer("read"):
                 item = next(frames, None)

@@ -122,6 +122,9 @@ class Sequence(ABC):
     uri: str = ""
     #: The reader's URI scheme (``kitti``, ``folder``...), set by `open_sequence` (also for bare paths).
     scheme: str = ""
+    #: Producing a frame costs far more than copying it between processes (the simulator renders it), so
+    #: pipelines read it in a worker process ahead of time.
+    slow_reads: bool = False
 
     @abstractmethod
     def __len__(self) -> int: ...

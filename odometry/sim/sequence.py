@@ -45,6 +45,8 @@ def scene_for(plan: Plan) -> WorldScene:
 class SimSequence(Sequence):
     """A simulated drive. Besides the `Sequence` API: ``plan`` (route, layout, agents), ``sim_sensor``."""
 
+    slow_reads = True
+
     def __init__(self, plan: Plan, sensor: SimSensor, opts: SimOptions):
         self.plan = plan
         self.sim_sensor = sensor

@@ -156,7 +156,8 @@ def test_cli_slam_and_dump_config_round_trip(tmp_path):
     dumped = runner.invoke(app, ["dump-config", str(config)])
     assert dumped.exit_code == 0, dumped.output
     assert SlamConfig.from_yaml(config) == SlamConfig()
-    text = config.read_text().replace("read_workers: 1", "read_workers: 0")
+    text = config.read_text().replace("read_workers: null", "read_workers: 0")
+    assert "read_workers: 0" in text
     config.write_text(text)
     out = tmp_path / "run"
     result = runner.invoke(
