@@ -224,12 +224,16 @@ class TimedDescriptor:
 
 
 # ---------------------------------------------------------------------------------------------- reading
+def _process_context():
+    # Fork where the platform can: spawning would re-run a caller's unguarded script.
+    return get_context("fork" if "fork" in get_all_start_methods() else "spawn")
+
+
 def iter_frames(sequence: Sequence, count: int, workers: int = 0) -> Iterator[tuple[int, Frame | DataError]]:
     """(index, frame) in order, or (index, error) for a frame the reader cannot produce.
 
     With ``workers`` > 0, frames are read in that many worker processes a few frames ahead (a simulator
-    renders there while the pipeline works on the previous frame). Workers are forked where the platform can
-    (spawning would re-run a caller's unguarded script), else spawned.
+    renders there while the pipeline works on the previous frame).
     """
     if workers == 0:
         for index in range(count):
@@ -239,8 +243,7 @@ def iter_frames(sequence: Sequence, count: int, workers: int = 0) -> Iterator[tu
                 yield index, err
         return
     ahead = 3 * workers
-    method = "fork" if "fork" in get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context(method)) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=_process_context()) as pool:
         pending: dict[int, Future] = {}
         try:
             for index in range(count):
@@ -287,7 +290,7 @@ def odometry_steps_in_process(
     process does. The steps are the same as in-process ones (the front end never hears from the back end).
     Skipped-frame warnings are re-issued here, and the child's read / odometry times are merged into ``timer``.
     """
-    context = get_context("fork" if "fork" in get_all_start_methods() else "spawn")
+    context = _process_context()
     messages = context.Queue(maxsize=config.odometry_backlog)
     stop = context.Event()
     child = context.Process(

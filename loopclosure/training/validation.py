@@ -8,6 +8,8 @@ holds the full benchmark version; this one lives here because training (layer 1)
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -25,26 +27,18 @@ def cross_session_recall(
     paired.
     """
     r1, r1pct = [], []
-    for db in np.unique(sessions):
-        db_ids = np.flatnonzero(sessions == db)
+    for db_ids, q_ids in _session_pairs(sessions, groups):
         k = max(int(round(len(db_ids) / 100.0)), 1)
-        emb_tree, pos_tree = cKDTree(embeddings[db_ids]), cKDTree(positions[db_ids])
-        for query in np.unique(sessions):
-            if query == db:
-                continue
-            q_ids = np.flatnonzero(sessions == query)
-            if groups is not None and groups[q_ids[0]] != groups[db_ids[0]]:
-                continue
-            truth = pos_tree.query_ball_point(positions[q_ids], r=radius)
-            evaluated = [i for i, t in enumerate(truth) if t]
-            if not evaluated:
-                continue
-            _, ranked = emb_tree.query(embeddings[q_ids[evaluated]], k=k)
-            ranked = ranked.reshape(len(evaluated), k)
-            hits1 = [ranked[j, 0] in truth[i] for j, i in enumerate(evaluated)]
-            hitsk = [bool(set(ranked[j]) & set(truth[i])) for j, i in enumerate(evaluated)]
-            r1.append(100.0 * np.mean(hits1))
-            r1pct.append(100.0 * np.mean(hitsk))
+        truth = cKDTree(positions[db_ids]).query_ball_point(positions[q_ids], r=radius)
+        evaluated = [i for i, t in enumerate(truth) if t]
+        if not evaluated:
+            continue
+        _, ranked = cKDTree(embeddings[db_ids]).query(embeddings[q_ids[evaluated]], k=k)
+        ranked = ranked.reshape(len(evaluated), k)
+        hits1 = [ranked[j, 0] in truth[i] for j, i in enumerate(evaluated)]
+        hitsk = [bool(set(ranked[j]) & set(truth[i])) for j, i in enumerate(evaluated)]
+        r1.append(100.0 * np.mean(hits1))
+        r1pct.append(100.0 * np.mean(hitsk))
     if not r1:
         return {"recall1": float("nan"), "recall1pct": float("nan")}
     return {"recall1": float(np.mean(r1)), "recall1pct": float(np.mean(r1pct))}
@@ -60,14 +54,19 @@ def true_match_distances(
     """Descriptor distance from every query to its closest true neighbour (within ``radius``) in each other
     session (of the same group, with ``groups``): what a loop detector's threshold has to let through."""
     out = []
+    for db_ids, q_ids in _session_pairs(sessions, groups):
+        truths = cKDTree(positions[db_ids]).query_ball_point(positions[q_ids], r=radius)
+        for i, truth in zip(q_ids, truths, strict=True):
+            if truth:
+                out.append(np.linalg.norm(embeddings[db_ids[truth]] - embeddings[i], axis=1).min())
+    return np.asarray(out, dtype=np.float64)
+
+
+def _session_pairs(sessions: np.ndarray, groups: np.ndarray | None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """(database ids, query ids) of every ordered pair of different sessions (of one group, with ``groups``)."""
     for db in np.unique(sessions):
         db_ids = np.flatnonzero(sessions == db)
-        pos_tree = cKDTree(positions[db_ids])
         for query in np.unique(sessions):
             q_ids = np.flatnonzero(sessions == query)
-            if query == db or (groups is not None and groups[q_ids[0]] != groups[db_ids[0]]):
-                continue
-            for i, truth in zip(q_ids, pos_tree.query_ball_point(positions[q_ids], r=radius), strict=True):
-                if truth:
-                    out.append(np.linalg.norm(embeddings[db_ids[truth]] - embeddings[i], axis=1).min())
-    return np.asarray(out, dtype=np.float64)
+            if query != db and (groups is None or groups[q_ids[0]] == groups[db_ids[0]]):
+                yield db_ids, q_ids
