@@ -114,7 +114,7 @@ class LoopCloser:
             0.0 if previous is None else previous.travelled + float(np.linalg.norm(pose[:3, 3] - previous.pose[:3, 3]))
         )
         stamp = float("nan") if stamp is None else float(stamp)
-        prepared = self.verifier.downsample(points)
+        cloud_ds = self.verifier.voxelize(points)
         keyframe = Keyframe(
             id=id,
             frame_index=id if frame_index is None else int(frame_index),
@@ -122,13 +122,13 @@ class LoopCloser:
             pose=pose,
             points=points if self.config.keep_scans else None,
             intensity=intensity if self.config.keep_scans else None,
-            cloud_ds=prepared.points.astype(np.float32),
+            cloud_ds=cloud_ds,
             descriptor=self._describe_or_none(points, intensity, id),
             travelled=travelled,
             session=self._session,
         )
         self.graph.add_keyframe(id, pose, stamp)
-        self.verifier.add(id, prepared)
+        self.verifier.add(id, cloud_ds)
         self.keyframes[id] = keyframe
         self._last = keyframe
         accepted = self._close_loops(keyframe)
@@ -333,7 +333,7 @@ class LoopCloser:
                 self.graph.add_odometry(previous.id, kf.id, invert(previous.pose) @ kf.pose)
             previous = kf
             self.keyframes[kf.id] = kf
-            self.verifier.add(kf.id, other.verifier.get(old_id))
+            self.verifier.add(kf.id, kf.cloud_ds)
             self.detector.add(kf)
         self._session, self._last = previous.session, previous
         for con in other.constraints:
@@ -368,7 +368,7 @@ class LoopCloser:
                 self.graph.add_odometry(previous.id, id, invert(previous.pose) @ kf.pose)
             previous = kf
             self.keyframes[id] = kf
-            self.verifier.add(id, self.verifier.prepare(kf.cloud_ds))
+            self.verifier.add(id, kf.cloud_ds)
             self.detector.add(kf)
         self._session, self._last = (previous.session, previous) if previous is not None else (0, None)
         for row, reason in enumerate(reasons):

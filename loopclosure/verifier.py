@@ -17,12 +17,15 @@ so ``H`` needs no reordering. It is scaled by ``information_scale``: GICP treats
 independent with plane-normalised covariances, which on a few thousand points claims millimetre accuracy; the
 default scale brings a typical keyframe to a few centimetres and about half a degree.
 
-Each keyframe cloud is preprocessed once (voxel downsampling, covariances, normals, KdTree, and the same for
-the coarse copy) and cached by id.
+Each keyframe keeps only its voxel-downsampled cloud. The GICP preparation (covariances, normals, KdTree, and
+the same for the coarse copy) is made when a verification first needs the cloud and kept in a cache of the
+``prepared_cache_size`` most recently used ones: most keyframes never take part in a verification, and a
+prepared HDL-64E keyframe holds about 3.5 MB (4 GB over the 1,200 keyframes of a KITTI 00 length run).
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,6 +79,9 @@ class VerifierConfig(BaseModel):
         1e-6, gt=0, description="eigenvalue floor keeping the information positive definite in degenerate scenes"
     )
     num_threads: int = Field(1, ge=1, description="threads small_gicp may use")
+    prepared_cache_size: int = Field(
+        64, ge=2, description="prepared clouds (covariances, KdTree) kept; others are prepared again when needed"
+    )
 
 
 @dataclass
@@ -115,38 +121,44 @@ class Verifier:
 
     def __init__(self, config: VerifierConfig | None = None):
         self.config = config or VerifierConfig()
-        self._cache: dict[int, PreparedCloud] = {}
+        self._clouds: dict[int, np.ndarray] = {}
+        self._prepared: OrderedDict[int, PreparedCloud] = OrderedDict()
+
+    def voxelize(self, points: np.ndarray) -> np.ndarray:
+        """The (M, 3) voxel-downsampled finite points of a raw scan (float32: what a keyframe keeps and saves)."""
+        points = _finite_xyz(points)
+        if len(points) < self.config.min_points:
+            return points.astype(np.float32)
+        cloud = small_gicp.voxelgrid_sampling(points, self.config.voxel_size, self.config.num_threads)
+        return np.asarray(cloud.points())[:, :3].astype(np.float32)
 
     def downsample(self, points: np.ndarray) -> PreparedCloud:
         """Voxel-downsample a raw scan and prepare it (covariances, normals, KdTree, coarse copy)."""
-        points = _finite_xyz(points)
-        if len(points) < self.config.min_points:
-            return PreparedCloud(points, None, None)
-        cloud = small_gicp.voxelgrid_sampling(points, self.config.voxel_size, self.config.num_threads)
-        return self.prepare(np.asarray(cloud.points())[:, :3])
+        return self.prepare(self.voxelize(points))
 
     def prepare(self, cloud_ds: np.ndarray) -> PreparedCloud:
         """Prepare an already downsampled cloud (a keyframe's ``cloud_ds``, e.g. from a saved map)."""
-        fine = self._prepared(_finite_xyz(cloud_ds))
+        fine = _prepare_one(_finite_xyz(cloud_ds), self.config)
         if fine.usable:
             coarse = small_gicp.voxelgrid_sampling(fine.points, self.config.coarse_voxel_size, self.config.num_threads)
-            fine.coarse = self._prepared(np.asarray(coarse.points())[:, :3])
+            fine.coarse = _prepare_one(np.asarray(coarse.points())[:, :3], self.config)
         return fine
 
-    def _prepared(self, points: np.ndarray) -> PreparedCloud:
-        points = np.ascontiguousarray(points, dtype=np.float64)
-        if len(points) < self.config.min_points:
-            return PreparedCloud(points, None, None)
-        cloud = small_gicp.PointCloud(points)
-        tree = small_gicp.KdTree(cloud, self.config.num_threads)
-        small_gicp.estimate_normals_covariances(cloud, tree, self.config.num_neighbors, self.config.num_threads)
-        return PreparedCloud(points, cloud, tree, np.asarray(cloud.normals())[:, :3].copy())
-
-    def add(self, id: int, prepared: PreparedCloud) -> None:
-        self._cache[id] = prepared
+    def add(self, id: int, cloud_ds: np.ndarray) -> None:
+        """Keep keyframe ``id``'s downsampled cloud (from `voxelize`); it is prepared when first verified."""
+        self._clouds[id] = cloud_ds
+        self._prepared.pop(id, None)
 
     def get(self, id: int) -> PreparedCloud:
-        return self._cache[id]
+        """Keyframe ``id``'s prepared cloud, from the cache or prepared now."""
+        prepared = self._prepared.get(id)
+        if prepared is None:
+            prepared = self._prepared[id] = self.prepare(self._clouds[id])
+            if len(self._prepared) > self.config.prepared_cache_size:
+                self._prepared.popitem(last=False)
+        else:
+            self._prepared.move_to_end(id)
+        return prepared
 
     def initial_guesses(
         self, yaw: float | None = None, guess: np.ndarray | None = None
@@ -206,7 +218,7 @@ class Verifier:
         guess: np.ndarray | None = None,
     ) -> LoopConstraint:
         """Register cached keyframe ``query_id`` to ``match_id`` and judge the result."""
-        reg = self.register(self._cache[query_id], self._cache[match_id], self.initial_guesses(yaw, guess))
+        reg = self.register(self.get(query_id), self.get(match_id), self.initial_guesses(yaw, guess))
         if reg is None:
             return _rejected(query_id, match_id, descriptor_distance, "too few points")
         reason = self.judge(reg)
@@ -299,6 +311,16 @@ def translation_conditioning(H: np.ndarray) -> float:
         return 0.0
     values = np.linalg.eigvalsh(marginal)
     return float(values[0] / values[-1]) if values[-1] > 0 else 0.0
+
+
+def _prepare_one(points: np.ndarray, config: VerifierConfig) -> PreparedCloud:
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if len(points) < config.min_points:
+        return PreparedCloud(points, None, None)
+    cloud = small_gicp.PointCloud(points)
+    tree = small_gicp.KdTree(cloud, config.num_threads)
+    small_gicp.estimate_normals_covariances(cloud, tree, config.num_neighbors, config.num_threads)
+    return PreparedCloud(points, cloud, tree, np.asarray(cloud.normals())[:, :3].copy())
 
 
 def _finite_xyz(points: np.ndarray) -> np.ndarray:

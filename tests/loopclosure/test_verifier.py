@@ -117,8 +117,8 @@ def synthetic_pair():
 def test_synthetic_reversed_revisit_and_information(synthetic_pair):
     query, match, T_true = synthetic_pair
     verifier = Verifier()
-    verifier.add(1, verifier.downsample(query))
-    verifier.add(0, verifier.downsample(match))
+    verifier.add(1, verifier.voxelize(query))
+    verifier.add(0, verifier.voxelize(match))
     con = verifier.verify(1, 0, descriptor_distance=0.1)
     assert con.accepted and con.reason == "accepted"
     t_err, r_err = pose_error(con.relative_pose, T_true)
@@ -129,20 +129,38 @@ def test_synthetic_reversed_revisit_and_information(synthetic_pair):
     assert not np.allclose(info, np.eye(6))
     # a query with a third of the points: fewer inliers, less information in every direction
     sparse = Verifier()
-    sparse.add(1, sparse.prepare(verifier.get(1).points[::3]))
-    sparse.add(0, verifier.get(0))
+    sparse.add(1, verifier.get(1).points[::3])
+    sparse.add(0, verifier.get(0).points)
     weak = sparse.verify(1, 0)
     assert weak.num_inliers < con.num_inliers
     assert np.linalg.eigvalsh(info - weak.information).min() > -1e-6 * np.abs(info).max()
     assert np.trace(weak.information) < 0.6 * np.trace(info)
 
 
+def test_bounded_cache_of_prepared_clouds_gives_the_same_verifications(synthetic_pair):
+    query, match, _ = synthetic_pair
+    rng = np.random.default_rng(4)
+    clouds = [query, match] + [match + rng.normal(0.0, 0.02, match.shape) for _ in range(3)]
+    unbounded, bounded = Verifier(), Verifier(VerifierConfig(prepared_cache_size=2))
+    for verifier in (unbounded, bounded):
+        for id, cloud in enumerate(clouds):
+            verifier.add(id, verifier.voxelize(cloud))
+    pairs = [(0, 1), (0, 2), (3, 4), (0, 1), (2, 3)]
+    for query_id, match_id in pairs:  # each pair after the first needs at least one cloud prepared again
+        a, b = unbounded.verify(query_id, match_id), bounded.verify(query_id, match_id)
+        assert a.accepted == b.accepted and a.num_inliers == b.num_inliers
+        np.testing.assert_array_equal(a.relative_pose, b.relative_pose)
+        np.testing.assert_array_equal(a.information, b.information)
+    assert len(bounded._prepared) == 2 and list(bounded._prepared) == [2, 3]  # the two used last
+    assert len(unbounded._prepared) == len(clouds)
+
+
 def test_empty_and_degenerate_clouds_are_rejected_with_a_reason(synthetic_pair):
     query, match, _ = synthetic_pair
     verifier = Verifier()
-    verifier.add(0, verifier.downsample(match))
-    verifier.add(1, verifier.downsample(np.zeros((0, 3))))
-    verifier.add(2, verifier.downsample(np.repeat([[50.0, 0.0, 0.0]], 500, axis=0)))  # all returns in one voxel
+    verifier.add(0, verifier.voxelize(match))
+    verifier.add(1, verifier.voxelize(np.zeros((0, 3))))
+    verifier.add(2, verifier.voxelize(np.repeat([[50.0, 0.0, 0.0]], 500, axis=0)))  # all returns in one voxel
     for query_id in (1, 2):
         con = verifier.verify(query_id, 0)
         assert not con.accepted
