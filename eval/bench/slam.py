@@ -12,6 +12,9 @@ Figures: ``ate_odometry_m`` (KISS-ICP front end alone), ``ate_scancontext_m``, `
 loops whose relative pose is off the ground truth by more than 2 m), ``fps_ours`` (Scan Context run, end to
 end), ``fps_kiss_slam`` (its frame loop), ``peak_rss_mb`` (this process: our loop closers),
 ``peak_rss_odometry_process_mb`` (the largest of our child processes: KISS-ICP's; kiss-slam is in neither).
+``ate_perfect_loops_m`` is the floor the route sets (`eval.metrics.loop_bound`): the Scan Context run's own
+keyframes and pose graph given the ground-truth loop at every true revisit; ``ate_ratio_*`` divide by the
+odometry ATE.
 Targets (issue 6): ATE after loop closure <= 0.3x odometry ATE, zero false loops, >= 10 frames/s on 2 cores,
 ATE and speed at least as good as kiss-slam. ``--quick`` runs the first 300 frames (no revisit yet: a smoke
 test of the wiring). A figure that could not be measured (no default MinkUNeXt-SI weights, no kiss-slam
@@ -30,7 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from eval.bench.common import machine_info, print_table, write_json
+from eval.metrics.loop_bound import perfect_loop_poses
+from eval.metrics.trajectory import ate, kitti_segment_error
 from loopclosure.descriptor import DEFAULT_WEIGHTS
+from loopclosure.geometry import read_kitti_poses
 from loopclosure.slam import SlamConfig, SlamResult, run_slam
 
 URI = "sim:town?seed=1&sensor=hdl64&deskewed=1"
@@ -47,10 +53,28 @@ def _metrics(result: SlamResult, which: str) -> dict:
     return result.summary.get("metrics", {}).get(which, {})
 
 
+def _perfect_loops(result: SlamResult, config: SlamConfig) -> dict:
+    gt = read_kitti_poses(result.out_dir / "gt_poses_kitti.txt")
+    bound = perfect_loop_poses(
+        gt,
+        result.odometry_poses,
+        result.stamps,
+        result.keyframe_frames,
+        config.loop_closer.posegraph,
+        exclude_recent_m=config.loop_closer.detector.exclude_recent_m,
+        final_iterations=config.final_iterations,
+    )
+    return {
+        "ate_m": ate(gt, bound.poses, align="se3")["rmse"],
+        "kitti_t_pct": kitti_segment_error(gt, bound.poses)["t_pct"],
+        "loops": len(bound.loops),
+        "rejected": len(bound.rejected),
+    }
+
+
 def _kiss_slam(root: Path, seq: str, work: Path):
     from eval.baselines.export import kitti_ground_truth
     from eval.baselines.runners import run_baseline
-    from eval.metrics.trajectory import ate, kitti_segment_error
 
     result = run_baseline("kiss-slam", root, seq, work / "kiss-slam")
     if not result.ok:
@@ -111,6 +135,14 @@ def main() -> None:
             figures["fps_ours"],
         ]
     )
+    bound = _perfect_loops(sc, SlamConfig())
+    figures.update(
+        ate_perfect_loops_m=bound["ate_m"],
+        kitti_t_perfect_loops_pct=bound["kitti_t_pct"],
+        perfect_loops=bound["loops"],
+        perfect_loops_rejected=bound["rejected"],
+    )
+    rows.append(["ours, perfect loop at every revisit", bound["ate_m"], bound["kitti_t_pct"], bound["loops"], 0, "-"])
 
     if DEFAULT_WEIGHTS.is_file():
         mk, mk_wall = _ours(kitti_uri, "minkunext-si", work / "ours-minkunext")
@@ -159,8 +191,9 @@ def main() -> None:
             rows.append(["kiss-slam 0.0.2", kiss["ate_m"], kiss["kitti_t_pct"], kiss["closures"], "n/a", kiss["fps"]])
 
     odometry_ate = figures["ate_odometry_m"]
-    if odometry_ate and figures["ate_scancontext_m"] is not None:
-        figures["ate_ratio_scancontext"] = figures["ate_scancontext_m"] / odometry_ate
+    for system in ("scancontext", "minkunext", "perfect_loops", "kiss_slam"):
+        if odometry_ate and figures.get(f"ate_{system}_m") is not None:
+            figures[f"ate_ratio_{system}"] = figures[f"ate_{system}_m"] / odometry_ate
     if figures.get("fps_kiss_slam"):
         figures["fps_ratio_ours_kiss_slam"] = figures["fps_ours"] / figures["fps_kiss_slam"]
     print_table(
