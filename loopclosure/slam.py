@@ -21,6 +21,7 @@ import os
 import pickle
 import queue
 import signal
+import sys
 import time
 import warnings
 from collections import defaultdict
@@ -81,6 +82,13 @@ class SlamConfig(YamlConfig):
     )
     odometry_backlog: int = Field(16, ge=1, description="frames the odometry process may run ahead of the loop closer")
     final_iterations: int = Field(10, ge=1, description="iSAM2 iterations of the final optimisation")
+    descriptor_threads: int | None = Field(
+        1,
+        ge=1,
+        description="torch threads of a descriptor network in this process during a run; the odometry process "
+        "keeps a core busy (on 2 cores, MinkUNeXt-SI took 105 ms per scan with 2 threads beside it, 67 with 1). "
+        "None: leave torch's setting",
+    )
 
     def to_yaml(self) -> str:
         """Every option with its value, each under a comment saying what it does."""
@@ -395,7 +403,7 @@ class SlamRun:
         self.closer = LoopCloser(
             TimedDescriptor(self.descriptor, self.timer), self.config.loop_closer, sensor=self.sequence.sensor
         )
-        self.timer.wrap(self.closer.verifier, "downsample", "icp_preparation")
+        self.timer.wrap(self.closer.verifier, "voxelize", "icp_preparation")
         self.timer.wrap(self.closer.verifier, "verify", "verification")
         self.timer.wrap(self.closer.graph, "add_keyframe", "pose_graph")
         self.timer.wrap(self.closer.graph, "add_loop", "pose_graph")
@@ -533,6 +541,7 @@ def run_slam(
         with (
             progress_bar(transient=not progress) as bar,
             closing(_odometry(sequence, count, config, run.timer)) as steps,
+            torch_threads(config.descriptor_threads),
         ):
             task = bar.add_task("slam", total=count, unit="frames", visible=progress)
             for step in steps:
@@ -593,6 +602,7 @@ def run_localize(
     with (
         progress_bar(transient=not progress) as bar,
         closing(_odometry(sequence, count, config, StageTimer())) as steps,
+        torch_threads(config.descriptor_threads),
     ):
         task = bar.add_task("localize", total=count, unit="frames", visible=progress)
         for step in steps:
@@ -609,6 +619,22 @@ def run_localize(
     result = LocalizeResult(attempts, poses, np.asarray(stamps))
     write_localization(Path(out_dir), result)
     return result
+
+
+@contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """torch's intra-op threads set to ``threads`` for the block, then restored. Nothing to do when torch was
+    never imported (a descriptor without a network) or ``threads`` is None."""
+    torch = sys.modules.get("torch")
+    if threads is None or torch is None:
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def _odometry(sequence: Sequence, count: int, config: SlamConfig, timer: StageTimer) -> Iterator[OdometryStep]:

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from loopclosure.errors import ConfigError, EmptyScanError
 from loopclosure.geometry import read_kitti_poses, read_tum_poses
 from loopclosure.outputs import LOOP_COLUMNS
-from loopclosure.slam import SlamConfig, run_slam
+from loopclosure.slam import SlamConfig, run_slam, torch_threads
 from odometry.datasets import open_sequence
 from odometry.frame import Sequence
 
@@ -235,3 +235,19 @@ def test_a_dying_odometry_process_is_a_clear_error_and_keeps_the_outputs(tiny, t
     # A hard exit may lose the steps still buffered in the child's queue feeder: at most the 9 frames before.
     assert 0 < summary["frames"] <= 9 and "exit code 3" in summary["interrupted"]
     assert len(read_kitti_poses(tmp_path / "poses_kitti.txt")) == summary["frames"]
+
+
+def test_torch_threads_are_limited_for_the_run_and_restored_after_an_error():
+    torch = pytest.importorskip("torch")
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with pytest.raises(RuntimeError, match="inside"):
+            with torch_threads(1):
+                assert torch.get_num_threads() == 1
+                raise RuntimeError("inside")
+        assert torch.get_num_threads() == 2
+        with torch_threads(None):
+            assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
