@@ -134,6 +134,8 @@ def world_key(sequence) -> str:
 def _sequence_key(sequence) -> str:
     # The cache folder of a sequence: its URI (which fixes seed, sensor, session...) when it has one.
     ident = getattr(sequence, "uri", "") or f"{getattr(sequence, 'name', 'sequence')}-{len(sequence)}"
+    if getattr(sequence, "render_version", None) is not None:  # a simulator's scans change with its version
+        ident += f"#render{sequence.render_version}"
     digest = hashlib.sha1(ident.encode()).hexdigest()[:12]
     safe = "".join(c if c.isalnum() else "_" for c in getattr(sequence, "name", "seq"))[:40]
     return f"{safe}-{digest}"

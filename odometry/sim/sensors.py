@@ -31,8 +31,9 @@ COLUMN_OPTIONS: dict[str, tuple[int, ...]] = {
 RANGE_NOISE_M: dict[str, float] = {"vlp16": 0.03, "hdl32": 0.02, "hdl64": 0.02, "os1_128": 0.03}
 
 #: Systematic elevation error of a unit (degrees, all beams alike). KITTI's HDL-64E scans are known to be
-#: bent by an intrinsic calibration error of about 0.22 deg (corrected in IMLS-SLAM and CT-ICP); the others
-#: get a smaller default.
+#: bent by an intrinsic calibration error of about 0.22 deg: the real beams point higher than the driver's
+#: angles, so the points of a flat road sink with range (IMLS-SLAM and CT-ICP raise them back; KISS-ICP's
+#: KITTI reader does by 0.205 deg, and so does ``kitti:`` here). The others get a smaller default.
 ELEVATION_BIAS_DEG: dict[str, float] = {"vlp16": 0.1, "hdl32": 0.1, "hdl64": 0.22, "os1_128": 0.1}
 
 #: Mounting height of the sensor above the road (KITTI's HDL-64E sits 1.73 m up).
@@ -143,7 +144,7 @@ def make_sim_sensor(
         calibration_seed: the unit's "serial number": draws its beam errors.
         elevation_error_deg: one-sigma per-beam elevation error (0 for an ideal sensor).
         range_offset_m: one-sigma per-beam range bias.
-        elevation_bias_deg: error shared by all beams (the real beams point lower than the nominal ones);
+        elevation_bias_deg: error shared by all beams (the real beams point higher than the nominal ones);
             None takes `ELEVATION_BIAS_DEG` of the sensor, 0 for an ideal sensor.
         range_noise_m: one-sigma range noise; None takes the data-sheet value.
     """
@@ -164,7 +165,7 @@ def make_sim_sensor(
         profile=profile.with_overrides(columns=columns),
         columns=columns,
         elevations_deg=elevations,
-        elevation_errors_deg=rng.normal(0.0, elevation_error_deg, len(elevations)) - bias,
+        elevation_errors_deg=rng.normal(0.0, elevation_error_deg, len(elevations)) + bias,
         range_offsets_m=rng.normal(0.0, range_offset_m, len(elevations)),
         range_noise_m=noise,
     )

@@ -46,6 +46,8 @@ class SimSequence(Sequence):
     """A simulated drive. Besides the `Sequence` API: ``plan`` (route, layout, agents), ``sim_sensor``."""
 
     slow_reads = True
+    #: Changes whenever the same URI renders differently, so that scan caches keyed by URI are not reused.
+    render_version = "2"
 
     def __init__(self, plan: Plan, sensor: SimSensor, opts: SimOptions):
         self.plan = plan

@@ -133,3 +133,15 @@ def test_export_weights_from_a_training_checkpoint(tmp_path):
     assert loaded.header.preprocess.quantization == (1.0, 6.0, 4.0)
     for key, value in model.state_dict().items():
         assert torch.equal(loaded.model.state_dict()[key], value)
+
+
+def test_scan_cache_key_follows_the_simulator_render_version(monkeypatch):
+    from loopclosure.training.data import _sequence_key
+    from odometry.datasets import open_sequence
+    from odometry.sim.sequence import SimSequence
+
+    sequence = open_sequence("sim:town?frames=2")
+    key = _sequence_key(sequence)
+    assert _sequence_key(open_sequence("sim:town?frames=2")) == key  # same URI, same renders: same cache
+    monkeypatch.setattr(SimSequence, "render_version", "changed")
+    assert _sequence_key(sequence) != key  # old renders are not reused once the simulator changes

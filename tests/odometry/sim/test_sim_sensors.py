@@ -5,6 +5,7 @@ import pytest
 
 from loopclosure.errors import ConfigError
 from loopclosure.sensors import get_sensor
+from odometry.datasets.kitti import KITTI_VERTICAL_CORRECTION_DEG, correct_kitti_scan
 from odometry.sim.materials import Material
 from odometry.sim.raycast import WorldScene, render_sweep
 from odometry.sim.sensors import SIM_SENSORS, make_sim_sensor
@@ -84,6 +85,25 @@ def test_calibration_error_bends_the_scan_but_not_the_reported_angles():
     # Same nominal directions reported, different ranges because the light went elsewhere.
     np.testing.assert_allclose(a.points / ra[:, None], b.points / rb[:, None], atol=1e-9)
     assert np.abs(ra - rb).max() > 0.01
+
+
+def test_hdl64_bends_a_flat_road_like_kitti_and_the_kitti_correction_flattens_it():
+    mesh = MeshBuilder()
+    mesh.add(boxes([[0.0, 0.0]], -1.83, [[400.0, 400.0, 0.1]]), Material.ASPHALT)  # road surface at z = -1.73
+    scene = WorldScene(mesh.build(None, (-200.0, -200.0, 200.0, 200.0)))
+    sensor = make_sim_sensor("hdl64", elevation_error_deg=0.0, range_offset_m=0.0, range_noise_m=0.0)
+    poses = np.repeat(np.eye(4)[None], sensor.columns, axis=0)
+    points = render_sweep(scene, sensor, poses, np.eye(4), np.random.default_rng(0), dropouts=False).points
+
+    def bend_deg(cloud):  # slope of height against horizontal range: 0 for a flat road seen right
+        horizontal = np.linalg.norm(cloud[:, :2], axis=1)
+        near = (horizontal > 5.0) & (horizontal < 40.0)
+        return np.degrees(np.arctan(np.polyfit(horizontal[near], cloud[near, 2], 1)[0]))
+
+    # KITTI's HDL-64E: the road sinks with range, by about the 0.22 deg the real beams point higher
+    assert -0.3 < bend_deg(points) < -0.15
+    residual = abs(bend_deg(correct_kitti_scan(points)))
+    assert residual < 0.22 - KITTI_VERTICAL_CORRECTION_DEG + 0.01
 
 
 def test_ranges_inside_sensor_limits(short_vlp16):
