@@ -1,8 +1,14 @@
 """KITTI odometry layout: ``sequences/XX/velodyne/*.bin``, ``calib.txt``, ``times.txt``, ``poses/XX.txt``.
 
 URI: ``kitti:ROOT?seq=00`` where ROOT holds ``sequences/`` (and optionally ``poses/``), or
-``kitti:ROOT/sequences/00`` directly. Options: ``poses=FILE``, ``sensor=hdl64``, ``nonfinite=drop|raise``.
-Ground truth is given in the cam0 frame; it is converted to the LiDAR frame as ``inv(Tr) @ P @ Tr``.
+``kitti:ROOT/sequences/00`` directly. Options: ``poses=FILE``, ``sensor=hdl64``, ``nonfinite=drop|raise``,
+``correct=1|0``. Ground truth is given in the cam0 frame; it is converted to the LiDAR frame as
+``inv(Tr) @ P @ Tr``.
+
+KITTI's HDL-64E scans are bent by an intrinsic calibration error: the points of a flat road sink with range.
+With ``correct=1`` (the default for the ``hdl64`` sensor, the KITTI unit) every point is raised by
+`KITTI_VERTICAL_CORRECTION_DEG`, as KISS-ICP's own KITTI reader does (the value IMLS-SLAM found), so both run
+on the same scans. ``correct=0`` reads the files as they are; other sensors are never corrected by default.
 """
 
 from __future__ import annotations
@@ -11,13 +17,28 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import DataError, FileFormatError, PoseMismatchError
+from loopclosure.errors import ConfigError, DataError, FileFormatError, PoseMismatchError
 from loopclosure.geometry import invert, read_kitti_poses
 from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.binary import read_float_records
-from odometry.datasets.common import nonfinite_option, sensor_option
+from odometry.datasets.common import int_option, nonfinite_option, sensor_option
 from odometry.frame import FileSequence, Frame, NonFinitePolicy, make_frame
+
+#: Elevation (degrees) every point of a KITTI HDL-64E scan is raised by (KISS-ICP's ``VERTICAL_ANGLE_OFFSET``).
+KITTI_VERTICAL_CORRECTION_DEG = 0.205
+
+
+def correct_kitti_scan(points: np.ndarray, degrees: float = KITTI_VERTICAL_CORRECTION_DEG) -> np.ndarray:
+    """Rotate each point by ``degrees`` about ``point x z``, i.e. raise its elevation (KISS-ICP's
+    ``CorrectKITTIScan``). The axis is perpendicular to the point, so Rodrigues' formula reduces to
+    ``p cos a + (u x p) sin a``."""
+    points = np.asarray(points, dtype=np.float64)
+    axis = np.cross(points, [0.0, 0.0, 1.0])
+    norm = np.linalg.norm(axis, axis=1, keepdims=True)
+    axis = np.divide(axis, norm, out=np.zeros_like(axis), where=norm > 0)
+    angle = np.radians(degrees)
+    return points * np.cos(angle) + np.cross(axis, points) * np.sin(angle)
 
 
 def read_calib_tr(path: Path) -> np.ndarray:
@@ -53,9 +74,11 @@ class KittiSequence(FileSequence):
         sensor: SensorProfile,
         name: str,
         nonfinite: NonFinitePolicy = "drop",
+        correct: bool = False,
     ):
         self.seq_dir = seq_dir
         self.nonfinite = nonfinite
+        self.correct = correct
         self.name = name
         self.sensor = sensor
         velodyne = seq_dir / "velodyne"
@@ -85,7 +108,7 @@ class KittiSequence(FileSequence):
         path = self.files[index]
         records = read_float_records(path, np.float32, 4)
         return make_frame(
-            records[:, :3],
+            correct_kitti_scan(records[:, :3]) if self.correct else records[:, :3],
             records[:, 3],
             stamp=self._stamps[index],
             gt_pose=None if self._gt is None else self._gt[index],
@@ -122,4 +145,9 @@ def open_kitti(uri: SequenceURI) -> KittiSequence:
     if poses_file and found is None:
         raise FileFormatError("poses file does not exist", path=poses_file)
     sensor = sensor_option(uri, "hdl64")
-    return KittiSequence(seq_dir, found, sensor, name=f"kitti-{seq}", nonfinite=nonfinite_option(uri))
+    correct = int_option(uri, "correct", 1 if sensor.name == "hdl64" else 0)
+    if correct not in (0, 1):
+        raise ConfigError(f"correct={correct} in {uri.text!r}: expected 0 or 1")
+    return KittiSequence(
+        seq_dir, found, sensor, name=f"kitti-{seq}", nonfinite=nonfinite_option(uri), correct=bool(correct)
+    )

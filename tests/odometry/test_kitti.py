@@ -3,9 +3,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from loopclosure.errors import ConfigError
 from loopclosure.geometry import invert, read_kitti_poses
 from odometry.datasets import open_sequence
-from odometry.datasets.kitti import read_calib_tr
+from odometry.datasets.kitti import correct_kitti_scan, read_calib_tr
 
 
 @pytest.mark.parametrize("seq", ["00", "05"])
@@ -19,7 +20,7 @@ def test_real_clips_load(test_data: Path, seq: str):
         assert frame.intensity.min() >= 0.0 and frame.intensity.max() <= 1.0
         assert frame.intensity.max() > 0.5  # reflectance, not all zeros
         raw = np.fromfile(sequence.files[frame.index], dtype=np.float32).reshape(-1, 4)
-        np.testing.assert_array_equal(frame.points, raw[:, :3])
+        np.testing.assert_array_equal(frame.points, correct_kitti_scan(raw[:, :3]))  # the HDL-64E's correction
 
 
 # The seq 00 clip in the shared data does not match its ground truth: GICP sees 0.69 -> 0.81 m steps (the
@@ -62,3 +63,32 @@ def test_lidar_ground_truth_matches_scan_to_scan_icp(test_data: Path, seq: str):
     # A wrong frame convention (the cam0 poses taken as LiDAR poses) fails the same check.
     cam_relative = invert(cam[0]) @ cam
     assert np.linalg.norm(np.stack(estimate)[:, :3, 3] - cam_relative[:, :3, 3], axis=1).max() > 1.0
+
+
+def test_vertical_correction_is_kiss_icps():
+    from kiss_icp.pybind import kiss_icp_pybind
+
+    points = np.random.default_rng(0).normal(0.0, 20.0, (2000, 3))
+    points[0] = [0.0, 0.0, 5.0]  # on the rotation axis' singularity
+    reference = np.asarray(kiss_icp_pybind._correct_kitti_scan(kiss_icp_pybind._Vector3dVector(points)))
+    np.testing.assert_allclose(correct_kitti_scan(points), reference, atol=1e-9)
+    # it raises every point and keeps its range and azimuth
+    corrected = correct_kitti_scan(points[1:])
+    np.testing.assert_allclose(np.linalg.norm(corrected, axis=1), np.linalg.norm(points[1:], axis=1))
+    elevation = np.arcsin(corrected[:, 2] / np.linalg.norm(corrected, axis=1))
+    before = np.arcsin(points[1:, 2] / np.linalg.norm(points[1:], axis=1))
+    np.testing.assert_allclose(np.degrees(elevation - before), 0.205, atol=1e-9)
+
+
+def test_reader_corrects_hdl64_scans_unless_told_not_to(tmp_path: Path):
+    velodyne = tmp_path / "sequences" / "00" / "velodyne"
+    velodyne.mkdir(parents=True)
+    records = np.random.default_rng(1).normal(0.0, 10.0, (500, 4)).astype(np.float32)
+    records.tofile(velodyne / "000000.bin")
+    raw = records[:, :3].astype(np.float64)
+    root = tmp_path
+    np.testing.assert_allclose(open_sequence(f"kitti:{root}?seq=00")[0].points, correct_kitti_scan(raw), atol=1e-6)
+    for uri in (f"kitti:{root}?seq=00&correct=0", f"kitti:{root}?seq=00&sensor=vlp16"):
+        np.testing.assert_allclose(open_sequence(uri)[0].points, raw, atol=1e-6)
+    with pytest.raises(ConfigError, match="correct=2"):
+        open_sequence(f"kitti:{root}?seq=00&correct=2")
