@@ -12,9 +12,9 @@ Figures: ``ate_odometry_m`` (KISS-ICP front end alone), ``ate_scancontext_m``, `
 loops whose relative pose is off the ground truth by more than 2 m), ``fps_ours`` (Scan Context run, end to
 end), ``fps_kiss_slam`` (its frame loop), ``peak_rss_mb`` (this process: our loop closers),
 ``peak_rss_odometry_process_mb`` (the largest of our child processes: KISS-ICP's; kiss-slam is in neither).
-``ate_perfect_loops_m`` is the floor the route sets (`eval.metrics.loop_bound`): the Scan Context run's own
-keyframes and pose graph given the ground-truth loop at every true revisit; ``ate_ratio_*`` divide by the
-odometry ATE.
+``ate_perfect_loops_m`` is what the route lets loops correct (`eval.metrics.loop_bound`): the Scan Context
+run's own keyframes and pose graph given the ground-truth loop at every true revisit; ``ate_ratio_*`` divide
+by the odometry ATE.
 Targets (issue 6): ATE after loop closure <= 0.3x odometry ATE, zero false loops, >= 10 frames/s on 2 cores,
 ATE and speed at least as good as kiss-slam. ``--quick`` runs the first 300 frames (no revisit yet: a smoke
 test of the wiring). A figure that could not be measured (no default MinkUNeXt-SI weights, no kiss-slam

@@ -6,8 +6,9 @@ stays, whatever the loop closer does). `perfect_loop_poses` measures the second 
 pose graph from its own keyframes and odometry (same noise models, same incremental insertion and consistency
 test), and at every keyframe that revisits a place adds the loop a perfect detector and verifier would give:
 to the nearest earlier keyframe within ``revisit_radius_m`` by the ground truth, outside the recent window,
-with the ground-truth relative pose. The ATE of those poses is the floor for the run's loop closer on that
-route; a run close to it leaves little to gain from better loops.
+with the ground-truth relative pose. The ATE of those poses is what the route lets loops correct: a run close
+to it has little to gain from better loops. It is a reference, not a strict bound: a run's own loops carry the
+verifier's (looser) information and may sit elsewhere, which can place it a little above or below.
 """
 
 from __future__ import annotations
