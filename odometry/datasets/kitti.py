@@ -31,14 +31,20 @@ KITTI_VERTICAL_CORRECTION_DEG = 0.205
 
 def correct_kitti_scan(points: np.ndarray, degrees: float = KITTI_VERTICAL_CORRECTION_DEG) -> np.ndarray:
     """Rotate each point by ``degrees`` about ``point x z``, i.e. raise its elevation (KISS-ICP's
-    ``CorrectKITTIScan``). The axis is perpendicular to the point, so Rodrigues' formula reduces to
-    ``p cos a + (u x p) sin a``."""
+    ``CorrectKITTIScan``). In closed form, with h the point's horizontal range: x and y scale by
+    ``cos a - z sin a / h`` and z becomes ``z cos a + h sin a`` (range and azimuth are kept). A point on the z
+    axis has no such rotation; KISS-ICP's zero axis leaves it scaled by ``cos a``, and so does this."""
     points = np.asarray(points, dtype=np.float64)
-    axis = np.cross(points, [0.0, 0.0, 1.0])
-    norm = np.linalg.norm(axis, axis=1, keepdims=True)
-    axis = np.divide(axis, norm, out=np.zeros_like(axis), where=norm > 0)
     angle = np.radians(degrees)
-    return points * np.cos(angle) + np.cross(axis, points) * np.sin(angle)
+    cos, sin = np.cos(angle), np.sin(angle)
+    horizontal = np.hypot(points[:, 0], points[:, 1])
+    safe = np.where(horizontal > 0.0, horizontal, 1.0)
+    scale = np.where(horizontal > 0.0, cos - points[:, 2] * sin / safe, cos)
+    out = np.empty_like(points)
+    out[:, 0] = points[:, 0] * scale
+    out[:, 1] = points[:, 1] * scale
+    out[:, 2] = points[:, 2] * cos + horizontal * sin
+    return out
 
 
 def read_calib_tr(path: Path) -> np.ndarray:
