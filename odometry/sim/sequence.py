@@ -8,7 +8,8 @@ Time convention: sweep ``k`` starts at ``k / rate`` and ends at ``stamp_k = (k +
 ``stamp`` are the sensor pose and time at the sweep END, where KISS-ICP puts a deskewed scan.
 ``Frame.times`` are seconds since the sweep start (column firing times, increasing through the sweep).
 Points are in the sensor frame of their own firing time (``deskewed=0``, like a real driver: the scan is
-motion-distorted) or all in the sweep-end frame (``deskewed=1``).
+motion-distorted) or all in the sweep-end frame (``deskewed=1``, which then has no per-point times, as
+KITTI's scans have none).
 """
 
 from __future__ import annotations
@@ -110,7 +111,8 @@ class SimSequence(Sequence):
         return make_frame(
             sweep.points,
             sweep.intensity,
-            sweep.times,
+            # A deskewed scan carries no per-point times: a pipeline that has them would compensate it twice.
+            None if self.options.deskewed else sweep.times,
             stamp=self._stamps[index],
             gt_pose=self._gt[index],
             index=index,

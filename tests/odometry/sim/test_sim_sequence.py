@@ -46,6 +46,7 @@ def test_motion_distortion_is_the_sensor_motion_during_the_sweep(short_uri):
     desk_seq = open_sequence(short_uri + "&frames=40&deskewed=1")
     index = 30  # well under way
     raw, desk = raw_seq[index], desk_seq[index]
+    assert desk.times is None  # nothing left to compensate, so nothing to compensate with
     sensor = raw_seq.sim_sensor
     start = raw_seq.stamps[index] - sensor.sweep_s
     column = np.rint(raw.times / (sensor.sweep_s / sensor.columns)).astype(int)
