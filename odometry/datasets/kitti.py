@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import ConfigError, DataError, FileFormatError, PoseMismatchError
+from loopclosure.errors import DataError, FileFormatError, PoseMismatchError
 from loopclosure.geometry import invert, read_kitti_poses
 from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.binary import read_float_records
-from odometry.datasets.common import int_option, nonfinite_option, sensor_option
+from odometry.datasets.common import bool_option, nonfinite_option, sensor_option
 from odometry.frame import FileSequence, Frame, NonFinitePolicy, make_frame
 
 #: Elevation (degrees) every point of a KITTI HDL-64E scan is raised by (KISS-ICP's ``VERTICAL_ANGLE_OFFSET``).
@@ -151,9 +151,5 @@ def open_kitti(uri: SequenceURI) -> KittiSequence:
     if poses_file and found is None:
         raise FileFormatError("poses file does not exist", path=poses_file)
     sensor = sensor_option(uri, "hdl64")
-    correct = int_option(uri, "correct", 1 if sensor.name == "hdl64" else 0)
-    if correct not in (0, 1):
-        raise ConfigError(f"correct={correct} in {uri.text!r}: expected 0 or 1")
-    return KittiSequence(
-        seq_dir, found, sensor, name=f"kitti-{seq}", nonfinite=nonfinite_option(uri), correct=bool(correct)
-    )
+    correct = bool_option(uri, "correct", sensor.name == "hdl64")
+    return KittiSequence(seq_dir, found, sensor, name=f"kitti-{seq}", nonfinite=nonfinite_option(uri), correct=correct)

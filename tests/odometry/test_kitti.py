@@ -90,5 +90,5 @@ def test_reader_corrects_hdl64_scans_unless_told_not_to(tmp_path: Path):
     np.testing.assert_allclose(open_sequence(f"kitti:{root}?seq=00")[0].points, correct_kitti_scan(raw), atol=1e-6)
     for uri in (f"kitti:{root}?seq=00&correct=0", f"kitti:{root}?seq=00&sensor=vlp16"):
         np.testing.assert_allclose(open_sequence(uri)[0].points, raw, atol=1e-6)
-    with pytest.raises(ConfigError, match="correct=2"):
+    with pytest.raises(ConfigError, match="correct='2'"):
         open_sequence(f"kitti:{root}?seq=00&correct=2")
