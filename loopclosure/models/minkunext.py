@@ -165,6 +165,10 @@ class MinkUNeXt(nn.Module):
             initialize_weights(self, seed)
 
     def forward(self, x: ME.SparseTensor) -> torch.Tensor:
+        with ME.engine_threads():  # one scope for the whole pass: no OpenMP region between the layers
+            return self._forward(x)
+
+    def _forward(self, x: ME.SparseTensor) -> torch.Tensor:
         out = self.relu(self.bn0(self.conv0p1s1(x)))
         out = self.relu(self.bn1(self.conv1p1s2(out)))
         skips = []

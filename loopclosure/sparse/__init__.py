@@ -4,7 +4,7 @@
 MinkowskiEngine: the weight layout (kernel (kv, in, out), first spatial axis fastest, 1x1 stride-1 kernels
 (in, out), bias (1, out)) and the sparsity rules (submanifold stride 1, floor-parents for strided convs,
 transposed convs onto the existing finer set) are ME's, so ME checkpoints load unchanged. Deterministic:
-bit-identical run to run and for any thread count.
+bit-identical run to run and for any thread count (``parallel`` says how the engine uses threads).
 """
 
 from loopclosure.sparse.conv import (
@@ -28,6 +28,7 @@ from loopclosure.sparse.modules import (
     cat,
     global_pool,
 )
+from loopclosure.sparse.parallel import engine_threads
 from loopclosure.sparse.quantization import batched_coordinates, sparse_quantize
 from loopclosure.sparse.tensor import SparseTensor
 
@@ -50,6 +51,7 @@ __all__ = [
     "SparseTensor",
     "batched_coordinates",
     "cat",
+    "engine_threads",
     "from_dense",
     "gather_mm_scatter",
     "global_pool",

@@ -24,6 +24,7 @@ from torch.autograd.function import once_differentiable
 from loopclosure.errors import ConfigError, DataError
 from loopclosure.sparse.coordinates import KernelMap, as_tuple
 from loopclosure.sparse.deterministic import linear, mm, outer_sum, scale_shift
+from loopclosure.sparse.parallel import engine_threads
 from loopclosure.sparse.tensor import SparseTensor
 
 
@@ -65,11 +66,17 @@ class SparseConvolutionFunction(torch.autograd.Function):
     def forward(ctx, features: torch.Tensor, kernel: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
         ctx.save_for_backward(features, kernel)
         ctx.kernel_map = kernel_map
-        return gather_mm_scatter(features, kernel, kernel_map)
+        with engine_threads():
+            return gather_mm_scatter(features, kernel, kernel_map)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out: torch.Tensor):
+        with engine_threads():
+            return SparseConvolutionFunction._gradients(ctx, grad_out)
+
+    @staticmethod
+    def _gradients(ctx, grad_out: torch.Tensor):
         features, kernel = ctx.saved_tensors
         m: KernelMap = ctx.kernel_map
         grad_out = grad_out.contiguous()

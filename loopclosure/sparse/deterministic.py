@@ -1,43 +1,29 @@
-"""Reductions whose summation order does not depend on the thread count (or the device's scheduling).
+"""Products and reductions whose summation order does not depend on the thread count (or the device's scheduling).
 
-BLAS keeps the sum order of ``a @ w`` fixed across thread counts while the reduced dimension (columns of
-``a``) is moderate, because it parallelises over rows and columns of the result; but it splits long
-reductions across threads. So does torch's ``sum`` over rows of a narrow matrix, and with it the gradients of
-``mm`` and of a bias (sums over the N rows). The helpers here keep such long sums in fixed blocks:
-``torch.segment_reduce`` reduces each segment serially, which the tests check for 1 vs 2 threads.
+On CPU every BLAS call runs single-threaded on a row block whose size depends only on the product's shape
+(``parallel``), so no thread count or CPU dispatch can split a reduction differently; the blocks are shared
+between the engine's workers. Long sums over rows (the gradients of a kernel and of a bias, batch-norm
+statistics) add per-block partial sums in block order with ``torch.segment_reduce``, which reduces each
+segment serially. The tests check 1 vs 2 and more threads.
 """
 
 from __future__ import annotations
 
 import torch
 
-# Input-channel blocks of a product stay at most this wide (the tests check 1 vs 2 threads up to it); wider
-# products are summed block by block in a fixed order. MKL split 1024-wide reductions between 2 threads (the
-# full-width block4 pwconv2, 142 rows x 1024 -> 256, differed in the last bit), 768 it kept whole.
-MAX_REDUCTION = 768
-# Row block of ``outer_sum``: BLAS keeps a block's reduction in one thread (the tests check 1 vs 2 threads;
-# 512-row blocks of a 1-channel input were already split between threads, so longer blocks are not safe).
-ROW_BLOCK = 256
-# Results of ``outer_sum`` with at most this many entries are summed elementwise (a 1 x 8 kernel gradient in
-# 256-row blocks was split between 2 threads).
-NARROW_RESULT = 256
+from loopclosure.sparse.parallel import block_rows, blocks, run_blocks
 
 
 def mm(a: torch.Tensor, w: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-    """``a @ w`` (written into ``out`` if given, outside autograd) with a thread-count independent sum order.
-
-    A single row runs as two: MKL's matrix-vector kernel splits reductions from 256 channels on between threads
-    (kernel offsets with one pair hit this).
-    """
-    if a.shape[0] == 1:
-        result = mm(torch.cat([a, a]), w)[:1]
-        return result if out is None else out.copy_(result)
-    if a.shape[1] <= MAX_REDUCTION:
+    """``a @ w`` (written into ``out`` if given, outside autograd) with a thread-count independent sum order."""
+    if a.device.type != "cpu":
         return a @ w if out is None else torch.mm(a, w, out=out)
-    result = a[:, :MAX_REDUCTION] @ w[:MAX_REDUCTION]
-    for start in range(MAX_REDUCTION, a.shape[1], MAX_REDUCTION):
-        result = result + a[:, start : start + MAX_REDUCTION] @ w[start : start + MAX_REDUCTION]
-    return result if out is None else out.copy_(result)
+    if out is None:
+        out = a.new_empty(a.shape[0], w.shape[1])
+    a, w = a.contiguous(), w.contiguous()
+    spans = blocks(a.shape[0], block_rows(a.shape[0], a.shape[1] * w.shape[1]))
+    run_blocks(spans, lambda start, stop: torch.mm(a[start:stop], w, out=out[start:stop]))
+    return out
 
 
 def row_sum(x: torch.Tensor) -> torch.Tensor:
@@ -48,23 +34,18 @@ def row_sum(x: torch.Tensor) -> torch.Tensor:
 
 
 def outer_sum(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``a.T @ b`` summed over rows in fixed blocks of ``ROW_BLOCK`` rows, independent of the thread count.
-
-    Products with a tiny or single-row result (the stem's 1 -> C kernel) are formed elementwise and summed
-    serially, since BLAS splits even short reductions between threads for such shapes.
-    """
-    n = a.shape[0]
-    if a.shape[1] * b.shape[1] <= NARROW_RESULT or min(a.shape[1], b.shape[1]) == 1:
-        return row_sum((a[:, :, None] * b[:, None, :]).flatten(1)).view(a.shape[1], b.shape[1])
-    if n <= ROW_BLOCK:
+    """``a.T @ b``: per row block one product, the blocks' results added in block order."""
+    if a.device.type != "cpu":
         return a.t() @ b
-    blocks = n // ROW_BLOCK
-    full = blocks * ROW_BLOCK
-    partial = torch.bmm(
-        a[:full].view(blocks, ROW_BLOCK, -1).transpose(1, 2), b[:full].view(blocks, ROW_BLOCK, -1)
-    ).flatten(1)
-    if full < n:
-        partial = torch.cat([partial, (a[full:].t() @ b[full:]).view(1, -1)])
+    a, b = a.contiguous(), b.contiguous()
+    spans = blocks(a.shape[0], block_rows(a.shape[0], a.shape[1] * b.shape[1]))
+    partial = a.new_empty(len(spans), a.shape[1] * b.shape[1])
+
+    def block_product(start: int, stop: int) -> None:
+        out = partial[start // spans[0][1]].view(a.shape[1], b.shape[1])
+        torch.mm(a[start:stop].t(), b[start:stop], out=out)
+
+    run_blocks(spans, block_product)
     return row_sum(partial).view(a.shape[1], b.shape[1])
 
 

@@ -68,6 +68,9 @@ def test_network_bit_identical_across_runs_and_thread_counts():
         (6000, 2, 200),
         (142, 1024, 256),  # MKL split this 1024-wide reduction between 2 threads
         (1, 512, 256),  # and single rows (matrix-vector) from 256 channels on
+        (5, 16, 64),  # an AMD EPYC's MKL computed 5-7 row products differently with 2 threads
+        (7, 64, 16),
+        (40000, 64, 256),  # several row blocks, shared between the workers
     ],
 )
 def test_products_and_row_sums_do_not_depend_on_threads(rows, c_in, c_out):
@@ -75,15 +78,16 @@ def test_products_and_row_sums_do_not_depend_on_threads(rows, c_in, c_out):
     a, b = torch.randn(rows, c_in, generator=g), torch.randn(rows, c_out, generator=g)
     w = torch.randn(c_in, c_out, generator=g)
     results = []
-    for threads in (1, 2):
+    for threads in (1, 2, 3):
         previous = torch.get_num_threads()
         torch.set_num_threads(threads)
         try:
             results.append((mm(a, w), outer_sum(a, b), row_sum(b)))
         finally:
             torch.set_num_threads(previous)
-    for x, y in zip(*results, strict=True):
-        assert torch.equal(x, y)
+    for other in results[1:]:
+        for x, y in zip(results[0], other, strict=True):
+            assert torch.equal(x, y)
     assert torch.allclose(results[0][1].double(), a.t().double() @ b.double(), rtol=1e-4, atol=1e-3)
 
 
@@ -95,3 +99,21 @@ def test_cuda_matches_cpu_and_is_bit_identical_run_to_run():
     for a, b, c in zip(cpu, gpu, gpu_again, strict=True):
         assert torch.equal(b, c)
         assert torch.allclose(a, b.cpu(), rtol=1e-4, atol=1e-5)
+
+
+def test_engine_scope_restores_the_callers_threads_and_uses_them_as_workers():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        assert ME.parallel.workers() == 3
+        with ME.engine_threads():
+            assert torch.get_num_threads() == 1 and ME.parallel.workers() == 3
+            with ME.engine_threads():
+                assert torch.get_num_threads() == 1
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 3
+        with pytest.raises(RuntimeError), ME.engine_threads():
+            raise RuntimeError("a failing forward")
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(previous)
