@@ -22,10 +22,12 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 
 from loopclosure.errors import DataError, EmptyScanError, NonFiniteError
 from loopclosure.sensors import SensorProfile, get_sensor
+from loopclosure.sparse import kernels
 
 SPHERICAL_QUANTIZATION: tuple[float, float, float] = (0.1, 2.0, 1.875)
 """[r m, theta deg, phi deg]: the paper's USyd spherical grid, the authors' single global setting."""
@@ -111,12 +113,33 @@ class PreprocessConfig:
         return cls(**values)
 
 
-@dataclass
 class PreparedPoints:
-    """Points after filtering and conversion, before quantisation: (N, 3) float64 and (N,) float32."""
+    """Points after filtering and conversion, before quantisation: (N, 3) float64 coordinates, (N,) float32
+    features.
 
-    coordinates: np.ndarray
-    features: np.ndarray
+    Equalised features are computed when first read, so that quantisation to first points interpolates the
+    equalisation curve at the voxels' first points only (the same values, for a fraction of the work).
+    """
+
+    def __init__(self, coordinates: np.ndarray, features: np.ndarray | None = None, intensity=None, curve=None):
+        self.coordinates = coordinates
+        self._features = features
+        self._intensity, self._curve = intensity, curve
+
+    @property
+    def features(self) -> np.ndarray:
+        if self._features is None:
+            self._features = self.features_at(slice(None))
+        return self._features
+
+    @features.setter
+    def features(self, values: np.ndarray) -> None:
+        self._features, self._intensity, self._curve = values, None, None
+
+    def features_at(self, rows) -> np.ndarray:
+        if self._features is not None:
+            return self._features[rows]
+        return np.interp(self._intensity[rows], *self._curve).astype(np.float32)
 
 
 @dataclass
@@ -132,12 +155,12 @@ def validate_scan(points: np.ndarray, intensity: np.ndarray | None, frame: int |
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3:
         raise DataError(f"points must be an (N, 3) array, got shape {points.shape}", frame=frame)
-    points = points[:, :3].astype(np.float64, copy=False)
+    points = np.ascontiguousarray(points[:, :3], dtype=np.float64)
     if len(points) == 0:
         raise EmptyScanError("the scan has no points", frame=frame)
-    bad = ~np.isfinite(points).all(axis=1)
-    if bad.any():
-        raise NonFiniteError(f"{int(bad.sum())} of {len(points)} points hold NaN or inf coordinates", frame=frame)
+    bad = _nonfinite_rows(points)
+    if bad:
+        raise NonFiniteError(f"{bad} of {len(points)} points hold NaN or inf coordinates", frame=frame)
     if intensity is not None:
         intensity = np.asarray(intensity, dtype=np.float64).reshape(-1)
         if len(intensity) != len(points):
@@ -153,20 +176,34 @@ def range_mask(points: np.ndarray, min_range: float, max_range: float) -> np.nda
 
 
 def to_spherical(points: np.ndarray, phi_offset_deg: float = 0.0) -> np.ndarray:
-    """(N, 3) Cartesian -> (N, 3) [r m, theta deg in [0, 360), arccos(z / r) deg - phi_offset_deg]."""
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    r = np.sqrt(x * x + y * y + z * z)
-    theta = np.degrees(np.arctan2(y, x))
-    theta = np.where(theta < 0.0, theta + 360.0, theta)
-    phi = np.degrees(np.arccos(np.clip(z / r, -1.0, 1.0))) - phi_offset_deg
-    return np.stack([r, theta, phi], axis=1)
+    """(N, 3) Cartesian -> (N, 3) [r m, theta deg in [0, 360), arccos(z / r) deg - phi_offset_deg].
+
+    numpy's own ``arctan2`` / ``arccos`` (whatever SIMD code they use on this CPU); the rest compiled, with
+    the same operations in the same order as ``r = sqrt(x*x + y*y + z*z)``, ``degrees``, ``clip``.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    r, cosine = _range_and_cosine(points)
+    azimuth = np.arctan2(points[:, 1], points[:, 0])
+    return _spherical_rows(r, azimuth, np.arccos(cosine), phi_offset_deg)
 
 
 def equalize_intensity(intensity: np.ndarray) -> np.ndarray:
-    """Per-scan histogram equalisation (skimage, 256 bins on float64): values in (0, 1], monotone in the input."""
-    from skimage.exposure import equalize_hist
+    """Per-scan histogram equalisation, exactly skimage's ``equalize_hist(x, nbins=256)`` on float64 input:
+    values in (0, 1], monotone in the input. The 256-bin histogram is numpy's uniform-bin algorithm, compiled."""
+    values = np.ascontiguousarray(intensity, dtype=np.float64).reshape(-1)
+    centres, cdf = _equalization_curve(values)
+    return np.interp(values, centres, cdf)
 
-    return equalize_hist(np.asarray(intensity, dtype=np.float64), nbins=EQUALIZE_BINS)
+
+def _equalization_curve(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bin centres and cumulative distribution of ``values`` (skimage's ``cumulative_distribution``)."""
+    first, last = (float(values.min()), float(values.max())) if len(values) else (0.0, 1.0)
+    if first == last:  # np.histogram widens an empty range
+        first, last = first - 0.5, last + 0.5
+    edges = np.linspace(first, last, EQUALIZE_BINS + 1, endpoint=True)
+    counts = _uniform_histogram(values, first, last, edges)
+    cdf = counts.cumsum()
+    return (edges[:-1] + edges[1:]) / 2.0, cdf / float(cdf[-1])
 
 
 def needs_equalization(intensity: np.ndarray, sensor: SensorProfile, mode: str) -> bool:
@@ -193,61 +230,122 @@ def prepare_points(
             frame=frame,
         )
     points, intensity = validate_scan(points, intensity if config.uses_intensity else None, frame)
-    keep = ~(np.abs(points) < ORIGIN_EPS).all(axis=1)
-    if config.range_filter:
-        lo = sensor.min_range if config.min_range is None else config.min_range
-        hi = sensor.max_range if config.max_range is None else config.max_range
-        keep &= range_mask(points, lo, hi)
-        if not keep.any():
-            ranges = np.linalg.norm(points, axis=1)
-            raise EmptyScanError(
-                f"no point left within the range limits [{lo:g}, {hi:g}] m of sensor {sensor.name!r} "
-                f"({len(points)} points, ranges {ranges.min():.3g}-{ranges.max():.3g} m)",
-                frame=frame,
-            )
-    elif not keep.any():
-        raise EmptyScanError("every point lies at the origin", frame=frame)
+    lo = sensor.min_range if config.min_range is None else config.min_range
+    hi = sensor.max_range if config.max_range is None else config.max_range
+    keep = _kept_rows(points, config.range_filter, float(lo), float(hi))
+    if len(keep) == 0:
+        if not config.range_filter:
+            raise EmptyScanError("every point lies at the origin", frame=frame)
+        ranges = np.linalg.norm(points, axis=1)
+        raise EmptyScanError(
+            f"no point left within the range limits [{lo:g}, {hi:g}] m of sensor {sensor.name!r} "
+            f"({len(points)} points, ranges {ranges.min():.3g}-{ranges.max():.3g} m)",
+            frame=frame,
+        )
     if config.shuffle_seed is not None:
-        keep = np.flatnonzero(keep)
         keep = keep[np.random.default_rng(config.shuffle_seed).permutation(len(keep))]
     points = points[keep]
     intensity = None if intensity is None else intensity[keep]
     coords = to_spherical(points, sensor.phi_offset_deg) if config.coordinates == "spherical" else points
     if intensity is None:
-        features = np.ones(len(points), dtype=np.float32)
-    elif needs_equalization(intensity, sensor, config.equalize):
-        features = equalize_intensity(intensity).astype(np.float32)
-    else:
-        features = intensity.astype(np.float32)
-    return PreparedPoints(coords, features)
-
-
-def linear_keys(cells: np.ndarray) -> np.ndarray:
-    """One int64 per cell (row-major over the bounding box): a 1-D unique is far faster than a row-wise one."""
-    low = cells.min(axis=0)
-    span = cells.max(axis=0) - low + 1
-    shifted = cells - low
-    return (shifted[:, 0] * span[1] + shifted[:, 1]) * span[2] + shifted[:, 2]
+        return PreparedPoints(coords, np.ones(len(points), dtype=np.float32))
+    if needs_equalization(intensity, sensor, config.equalize):
+        return PreparedPoints(coords, intensity=intensity, curve=_equalization_curve(intensity))
+    return PreparedPoints(coords, intensity.astype(np.float32))
 
 
 def quantize(prepared: PreparedPoints, sizes: np.ndarray, voxel_feature: str = "first") -> Voxels:
     """Floor-quantise (negatives included) to unique voxels in order of first occurrence, like ME."""
-    cells = np.floor(prepared.coordinates / sizes).astype(np.int64)
-    _, first, inverse = np.unique(linear_keys(cells), return_index=True, return_inverse=True)
-    order = np.argsort(first, kind="stable")
-    coordinates = cells[first[order]].astype(np.int32)
-    if voxel_feature == "first":
-        features = prepared.features[first[order]]
-    elif voxel_feature == "mean":
-        rank = np.empty_like(order)
-        rank[order] = np.arange(len(order))
-        voxel_of_point = rank[inverse.reshape(-1)]
-        sums = np.bincount(voxel_of_point, weights=prepared.features, minlength=len(order))
-        counts = np.bincount(voxel_of_point, minlength=len(order))
-        features = (sums / counts).astype(np.float32)
-    else:
+    if voxel_feature not in ("first", "mean"):
         raise DataError(f"unknown voxel_feature {voxel_feature!r}; use 'first' or 'mean'")
-    return Voxels(coordinates, features.reshape(-1, 1).astype(np.float32))
+    cells = _cells(prepared.coordinates, np.asarray(sizes, dtype=np.float64))
+    first, voxel = kernels.first_occurrence(cells)
+    if voxel_feature == "first":
+        features = prepared.features_at(first)
+    else:
+        features = kernels.voxel_means(prepared.features, voxel, len(first)).astype(np.float32)
+    return Voxels(cells[first].astype(np.int32), features.reshape(-1, 1).astype(np.float32))
+
+
+@numba.njit(cache=True, nogil=True)
+def _nonfinite_rows(points):
+    bad = 0
+    for i in range(points.shape[0]):
+        if not (np.isfinite(points[i, 0]) and np.isfinite(points[i, 1]) and np.isfinite(points[i, 2])):
+            bad += 1
+    return bad
+
+
+@numba.njit(cache=True, nogil=True)
+def _kept_rows(points, range_filter, lo, hi):
+    """Rows not at the origin (every |coordinate| below ORIGIN_EPS) and, with ``range_filter``, with
+    ``lo <= |p| <= hi`` (|p| as ``np.linalg.norm``: ``sqrt((x*x + y*y) + z*z)``)."""
+    keep = np.empty(points.shape[0], dtype=np.int64)
+    count = 0
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        if abs(x) < ORIGIN_EPS and abs(y) < ORIGIN_EPS and abs(z) < ORIGIN_EPS:
+            continue
+        if range_filter:
+            r = np.sqrt(x * x + y * y + z * z)
+            if not (r >= lo and r <= hi):
+                continue
+        keep[count] = i
+        count += 1
+    return keep[:count].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def _range_and_cosine(points):
+    n = points.shape[0]
+    r = np.empty(n)
+    cosine = np.empty(n)
+    for i in range(n):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        r[i] = np.sqrt(x * x + y * y + z * z)
+        cosine[i] = min(max(z / r[i], -1.0), 1.0)
+    return r, cosine
+
+
+@numba.njit(cache=True, nogil=True)
+def _spherical_rows(r, azimuth, polar, phi_offset_deg):
+    out = np.empty((r.shape[0], 3))
+    for i in range(r.shape[0]):
+        theta = azimuth[i] * (180.0 / np.pi)
+        out[i, 0] = r[i]
+        out[i, 1] = theta + 360.0 if theta < 0.0 else theta
+        out[i, 2] = polar[i] * (180.0 / np.pi) - phi_offset_deg
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _cells(coordinates, sizes):
+    """``np.floor(coordinates / sizes).astype(np.int64)``."""
+    out = np.empty(coordinates.shape, dtype=np.int64)
+    for i in range(coordinates.shape[0]):
+        for d in range(coordinates.shape[1]):
+            out[i, d] = np.int64(np.floor(coordinates[i, d] / sizes[d]))
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _uniform_histogram(values, first, last, edges):
+    """``np.histogram(values, len(edges) - 1, (first, last))[0]``: numpy's index computation and its corrections."""
+    bins = edges.shape[0] - 1
+    counts = np.zeros(bins, dtype=np.int64)
+    width = last - first
+    for v in values:
+        if not (v >= first and v <= last):
+            continue
+        index = np.intp(((v - first) / width) * bins)
+        if index == bins:
+            index -= 1
+        if v < edges[index]:
+            index -= 1
+        elif index != bins - 1 and v >= edges[index + 1]:
+            index += 1
+        counts[index] += 1
+    return counts
 
 
 def preprocess(

@@ -11,6 +11,7 @@ from loopclosure.sparse.conv import (
     MinkowskiConvolution,
     MinkowskiConvolutionTranspose,
     SparseConvolutionFunction,
+    convolve,
     gather_mm_scatter,
 )
 from loopclosure.sparse.coordinates import CoordinateKey, CoordinateManager, KernelMap, kernel_offsets
@@ -53,6 +54,7 @@ __all__ = [
     "cat",
     "engine_threads",
     "from_dense",
+    "convolve",
     "gather_mm_scatter",
     "global_pool",
     "kernel_offsets",

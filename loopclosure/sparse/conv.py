@@ -1,16 +1,16 @@
-"""Sparse convolution: gather, GEMM, scatter per kernel offset, with ME's weight layout and sparsity rules.
+"""Sparse convolution with ME's weight layout and sparsity rules: per output row, the sum over kernel offsets.
 
-Per kernel offset: gather the source rows of its pairs, multiply by the offset's kernel slice, add the
-products onto the target rows (``add_rows``). The identity offset of a submanifold map starts the sum as a plain
-matmul.
-Measured alternatives on 25k LiDAR voxels: one im2col GEMM is 3-4x slower (it multiplies the missing
-neighbours too; ``eval.bench.sparse`` keeps timing it), and batching several offsets' pairs into big buffers
-with one CSR scatter was slower as well (it loses the cache locality of a single offset's products).
+On CPU the output rows are cut into blocks (sizes set by the layer's shape and pair count) shared between the
+engine's workers (``parallel``); a block of a narrow layer runs one compiled kernel over its rows
+(``kernels.convolve_rows``), a block of a wider one gathers the input rows of all its pairs at once, multiplies
+each offset's slice of them by that offset's kernel (BLAS), and adds the products onto its output rows in
+offset order. Measured alternatives on 25k LiDAR voxels: one im2col GEMM is 3-4x slower (it multiplies the
+missing neighbours too; ``eval.bench.sparse`` keeps timing it). On CUDA each offset is a gather, a product
+and a collision-free scatter (``gather_mm_scatter``).
 
-Determinism: within an offset every target row appears at most once, so the scatter has no colliding writes
-(no atomics race on CUDA) and offsets are added in a fixed order; the products reduce over input channels only
-(BLAS keeps that order for any thread count) and the kernel gradient's reduction over rows is summed in fixed
-row blocks (see ``deterministic``). Results are bit-identical run to run and for any thread count.
+Determinism: every output row is summed by one thread in a fixed order (offsets ascending), and the kernel
+gradient sums each offset's pairs in fixed row blocks (``deterministic``), so results are bit-identical run
+to run and for any thread count.
 """
 
 from __future__ import annotations
@@ -22,82 +22,138 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from loopclosure.errors import ConfigError, DataError
+from loopclosure.sparse import kernels
 from loopclosure.sparse.coordinates import KernelMap, as_tuple
-from loopclosure.sparse.deterministic import linear, mm, outer_sum, scale_shift
-from loopclosure.sparse.parallel import engine_threads
+from loopclosure.sparse.deterministic import linear, mm, outer_sum, row_sum, scale_shift
+from loopclosure.sparse.parallel import block_rows, blocks, engine_threads, run_blocks
 from loopclosure.sparse.tensor import SparseTensor
 
-
-def add_rows(out: torch.Tensor, rows: torch.Tensor, values: torch.Tensor) -> None:
-    """``out[rows] += values`` for unique ``rows``; the same sums, hence the same bits, on either path.
-
-    On CPU with several threads ``index_add_`` (a ``scatter_add_``) enters an OpenMP region on every call, which
-    on a loaded machine cost 10-70 ms of spinning per call of a few hundred rows (vs 0.05 ms for gather, add,
-    ``index_copy_``); with one thread, or on other devices, ``index_add_`` is 2-3x faster than the gather.
-    """
-    if out.device.type == "cpu" and torch.get_num_threads() > 1:
-        out.index_copy_(0, rows, out.index_select(0, rows).add_(values))
-    else:
-        out.index_add_(0, rows, values)
+# Layers with at most this many multiply-adds per pair, or this many in all, run the compiled row kernel: it
+# matched BLAS up to 64 -> 64 channels on 25k LiDAR voxels, and below this much work handing each offset's
+# product to BLAS (~40 us a call) costs more than the product.
+DIRECT_MACS_PER_PAIR = 64 * 64
+DIRECT_MACS = 16_000_000
 
 
-def gather_mm_scatter(source: torch.Tensor, kernel: torch.Tensor, kernel_map: KernelMap, reverse: bool = False):
-    """``out[t] += source[s] @ W[k]`` over the pairs (s, t) of every offset k; ``reverse`` runs the transposed
-    map with ``W[k].T`` (the feature gradient). The identity offset first, then the others in offset order."""
-    weights = kernel.transpose(1, 2) if reverse else kernel
-    sources, targets = (
-        (kernel_map.out_maps, kernel_map.in_maps) if reverse else (kernel_map.in_maps, kernel_map.out_maps)
-    )
-    n_target = kernel_map.n_in if reverse else kernel_map.n_out
-    identity = kernel_map.identity
-    # The identity offset covers every row, so starting from its product saves a zero fill and one pass.
-    slices = weights.unbind(0)  # one call instead of a select per offset
-    out = mm(source, slices[identity]) if identity is not None else source.new_zeros(n_target, weights.shape[2])
-    for k, w in enumerate(slices):
-        if k != identity and sources[k].numel():
-            add_rows(out, targets[k], mm(source.index_select(0, sources[k]), w))
+def runs_direct(kernel_map: KernelMap, c_in: int, c_out: int) -> bool:
+    return c_in * c_out <= DIRECT_MACS_PER_PAIR or kernel_map.pair_count * c_in * c_out <= DIRECT_MACS
+
+
+def convolve(features: torch.Tensor, kernel: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    """``out[o] = sum_k features[in(o, k)] @ kernel[k]`` over the pairs of ``kernel_map`` (outside autograd)."""
+    if features.device.type != "cpu":
+        return gather_mm_scatter(features, kernel, kernel_map)
+    c_in, c_out = kernel.shape[1], kernel.shape[2]
+    out = features.new_empty(kernel_map.n_out, c_out)
+    if kernel_map.n_out == 0:
+        return out
+    features, kernel = features.detach().contiguous(), kernel.detach().contiguous()
+    spans = _row_blocks(kernel_map, c_in * c_out)
+    if runs_direct(kernel_map, c_in, c_out):
+        table, f, w, o = kernel_map.neighbors, features.numpy(), kernel.numpy(), out.numpy()
+        run_blocks(spans, lambda start, stop: kernels.convolve_rows(f, w, table, o, start, stop))
+        return out
+    slices = kernel.unbind(0)
+
+    def block(start: int, stop: int) -> None:
+        sources, targets, bounds = kernel_map.block_pairs(start, stop)
+        gathered = features.index_select(0, torch.from_numpy(sources))
+        products = features.new_empty(len(sources), c_out)
+        bounds = bounds.tolist()
+        for k, w in enumerate(slices):
+            if bounds[k + 1] > bounds[k]:
+                torch.mm(gathered[bounds[k] : bounds[k + 1]], w, out=products[bounds[k] : bounds[k + 1]])
+        rows = out[start:stop]
+        rows.zero_()
+        kernels.scatter_add_rows(rows.numpy(), targets, products.numpy())
+
+    run_blocks(spans, block)
     return out
 
 
+def kernel_gradient(features: torch.Tensor, grad_out: torch.Tensor, kernel_map: KernelMap, shape) -> torch.Tensor:
+    """``dL/dW[k] = sum over the pairs (i, o) of offset k of outer(features[i], grad_out[o])``."""
+    volume, c_in, c_out = shape
+    if features.device.type != "cpu":
+        return _kernel_gradient_by_offset(features, grad_out, kernel_map, shape)
+    grad = features.new_zeros(shape)
+    if kernel_map.n_out == 0:
+        return grad
+    features, grad_out = features.contiguous(), grad_out.contiguous()
+    table = kernel_map.neighbors
+    if runs_direct(kernel_map, c_in, c_out):
+        spans = _row_blocks(kernel_map, c_in * c_out)
+        partial = features.new_empty(len(spans), volume, c_in, c_out)
+        f, g, p = features.numpy(), grad_out.numpy(), partial.numpy()
+        size = spans[0][1]
+        run_blocks(spans, lambda start, stop: kernels.kernel_gradient_rows(f, g, table, p[start // size], start, stop))
+        return row_sum(partial.view(len(spans), -1)).view(shape)
+
+    def offsets(first: int, last: int) -> None:
+        for k in range(first, last):
+            sources, targets = kernels.offset_pairs(table, k)
+            if len(sources):
+                rows_in = features.index_select(0, torch.from_numpy(sources))
+                grad[k] = outer_sum(rows_in, grad_out.index_select(0, torch.from_numpy(targets)))
+
+    run_blocks(blocks(volume, 1), offsets)
+    return grad
+
+
+def _row_blocks(kernel_map: KernelMap, macs_per_pair: int) -> list[tuple[int, int]]:
+    pairs_per_row = max(1, round(kernel_map.pair_count / kernel_map.n_out))
+    return blocks(kernel_map.n_out, block_rows(kernel_map.n_out, pairs_per_row * macs_per_pair))
+
+
+def gather_mm_scatter(source: torch.Tensor, kernel: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    """The per-offset form (CUDA): ``out[t] += source[s] @ W[k]`` over the pairs (s, t) of every offset k, the
+    identity offset first, then the others in offset order."""
+    identity = kernel_map.identity
+    slices = kernel.unbind(0)  # one call instead of a select per offset
+    # The identity offset covers every row, so starting from its product saves a zero fill and one pass.
+    if identity is not None:
+        out = mm(source, slices[identity])
+    else:
+        out = source.new_zeros(kernel_map.n_out, kernel.shape[2])
+    for k, w in enumerate(slices):
+        if k != identity and kernel_map.in_maps[k].numel():
+            out.index_add_(0, kernel_map.out_maps[k], mm(source.index_select(0, kernel_map.in_maps[k]), w))
+    return out
+
+
+def _kernel_gradient_by_offset(features, grad_out, kernel_map: KernelMap, shape) -> torch.Tensor:
+    grad = features.new_zeros(shape)
+    if kernel_map.identity is not None:
+        grad[kernel_map.identity] = outer_sum(features, grad_out)
+    for k in range(shape[0]):
+        if k != kernel_map.identity and kernel_map.in_maps[k].numel():
+            rows_out = grad_out.index_select(0, kernel_map.out_maps[k])
+            grad[k] = outer_sum(features.index_select(0, kernel_map.in_maps[k]), rows_out)
+    return grad
+
+
 class SparseConvolutionFunction(torch.autograd.Function):
-    """Autograd of ``gather_mm_scatter`` with respect to the features and the (kv, in, out) kernel."""
+    """Autograd of ``convolve`` with respect to the features and the (kv, in, out) kernel."""
 
     @staticmethod
     def forward(ctx, features: torch.Tensor, kernel: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
         ctx.save_for_backward(features, kernel)
         ctx.kernel_map = kernel_map
         with engine_threads():
-            return gather_mm_scatter(features, kernel, kernel_map)
+            return convolve(features, kernel, kernel_map)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out: torch.Tensor):
-        with engine_threads():
-            return SparseConvolutionFunction._gradients(ctx, grad_out)
-
-    @staticmethod
-    def _gradients(ctx, grad_out: torch.Tensor):
         features, kernel = ctx.saved_tensors
-        m: KernelMap = ctx.kernel_map
+        kernel_map: KernelMap = ctx.kernel_map
         grad_out = grad_out.contiguous()
-        want_features, want_kernel = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        if want_features and not want_kernel:
-            return gather_mm_scatter(grad_out, kernel, m, reverse=True), None, None
-        grad_features = None
-        if want_features:
-            grad_features = (
-                mm(grad_out, kernel[m.identity].t()) if m.identity is not None else features.new_zeros(features.shape)
-            )
-        grad_kernel = torch.zeros_like(kernel)
-        if m.identity is not None:
-            grad_kernel[m.identity] = outer_sum(features, grad_out)
-        for k in range(kernel.shape[0]):
-            if k == m.identity or not m.in_maps[k].numel():
-                continue
-            rows_out = grad_out.index_select(0, m.out_maps[k])  # gathered once for both gradients
-            if want_features:
-                add_rows(grad_features, m.in_maps[k], mm(rows_out, kernel[k].t()))
-            grad_kernel[k] = outer_sum(features.index_select(0, m.in_maps[k]), rows_out)
+        grad_features = grad_kernel = None
+        with engine_threads():
+            if ctx.needs_input_grad[0]:  # the transposed convolution of the output gradient
+                grad_features = convolve(grad_out, kernel.transpose(1, 2), kernel_map.transposed())
+            if ctx.needs_input_grad[1]:
+                grad_kernel = kernel_gradient(features, grad_out, kernel_map, kernel.shape)
         return grad_features, grad_kernel, None
 
 

@@ -9,17 +9,20 @@ of a network share them.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from loopclosure.errors import ConfigError, DataError
+from loopclosure.sparse import kernels, parallel
 
 _INT64_KEY_LIMIT = 2**62  # headroom below 2**63 so that key + offset delta never overflows
 # Margin (in units of the tensor stride) around a set's box in its sorted index: kernels up to 2*8+1 wide and
 # the parents of strided convolutions fit without rebuilding the index.
 _DEFAULT_PAD = 8
+_MAP_BLOCK_ROWS = 8192  # rows of the neighbour search per task
 
 
 @dataclass(frozen=True)
@@ -124,33 +127,107 @@ class Linearizer:
         return torch.stack(columns, 1) + self.low
 
 
-@dataclass
 class KernelMap:
-    """Per kernel offset k, the pairs ``out[out_maps[k]] += in[in_maps[k]] @ W[k]``, by ascending input row.
+    """The pairs of a convolution: output row ``o`` takes input row ``neighbors[o, k]`` through kernel slice k.
 
-    For every offset an output row appears at most once (and an input row at most once), which makes the
-    per-offset scatter collision free, hence deterministic on every device. ``identity`` names the offset whose
-    pairs are (i, i) for all rows (the centre of a submanifold convolution); its maps are left empty and the
-    convolution uses a plain matmul for it.
+    Two equivalent forms, each built from the other when first asked for: the neighbour table (n_out, volume)
+    int32, -1 where the input site is missing (the CPU kernels' form), and per offset k the pairs
+    ``out[out_maps[k]] += in[in_maps[k]] @ W[k]`` (the form of the CUDA path and of pair counts). For every
+    offset an output row appears at most once (and an input row at most once), which makes the per-offset
+    scatter collision free, hence deterministic on every device. ``identity`` names the offset whose pairs are
+    (i, i) for all rows (the centre of a submanifold convolution); in the per-offset form its maps are left
+    empty and the convolution uses a plain matmul for it.
     """
 
-    in_maps: list[torch.Tensor]
-    out_maps: list[torch.Tensor]
-    n_in: int
-    n_out: int
-    identity: int | None = None
+    def __init__(
+        self,
+        n_in: int,
+        n_out: int,
+        volume: int,
+        identity: int | None = None,
+        neighbors: np.ndarray | None = None,
+        in_maps: list[torch.Tensor] | None = None,
+        out_maps: list[torch.Tensor] | None = None,
+        device: torch.device | str = "cpu",
+    ):
+        if neighbors is None and in_maps is None:
+            raise ConfigError("a kernel map needs its neighbour table or its per-offset pairs")
+        self.n_in, self.n_out, self.identity, self.device = n_in, n_out, identity, torch.device(device)
+        self._volume = volume
+        self._neighbors = neighbors
+        self._in_maps, self._out_maps = in_maps, out_maps
+        self._transposed: KernelMap | None = None
+        self._block_pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     @property
     def kernel_volume(self) -> int:
-        return len(self.in_maps)
+        return self._volume
+
+    @property
+    def neighbors(self) -> np.ndarray:
+        """(n_out, volume) int32 input rows, -1 where the neighbour is missing (identity column filled)."""
+        if self._neighbors is None:
+            table = np.full((self.n_out, self._volume), -1, dtype=np.int32)
+            for k, (sources, targets) in enumerate(zip(self._in_maps, self._out_maps, strict=True)):
+                table[targets.cpu().numpy(), k] = sources.cpu().numpy()
+            if self.identity is not None:
+                table[:, self.identity] = np.arange(self.n_out, dtype=np.int32)
+            self._neighbors = table
+        return self._neighbors
+
+    def _pairs(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        if self._in_maps is None:
+            in_maps, out_maps = [], []
+            empty = torch.zeros(0, dtype=torch.int64)
+            for k in range(self._volume):
+                if k == self.identity:
+                    in_maps.append(empty)
+                    out_maps.append(empty)
+                    continue
+                sources, targets = kernels.offset_pairs(self._neighbors, k)
+                in_maps.append(torch.from_numpy(sources).to(self.device))
+                out_maps.append(torch.from_numpy(targets).to(self.device))
+            self._in_maps, self._out_maps = in_maps, out_maps
+        return self._in_maps, self._out_maps
+
+    @property
+    def in_maps(self) -> list[torch.Tensor]:
+        return self._pairs()[0]
+
+    @property
+    def out_maps(self) -> list[torch.Tensor]:
+        return self._pairs()[1]
+
+    @functools.cached_property
+    def pair_count(self) -> int:
+        """Pairs of all offsets, the identity offset counting every row."""
+        return sum(self.pair_counts())
 
     def pair_counts(self) -> list[int]:
         """Number of (input, output) pairs per offset, the identity offset counting every row."""
+        if self._neighbors is not None:
+            return [int(c) for c in (self._neighbors >= 0).sum(0)]
         return [self.n_out if k == self.identity else int(m.numel()) for k, m in enumerate(self.in_maps)]
 
+    def block_pairs(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pairs of output rows [start, stop), by offset: (input rows, local output rows, offset bounds)."""
+        cached = self._block_pairs.get((start, stop))
+        if cached is None:
+            cached = self._block_pairs[(start, stop)] = kernels.block_pairs(self.neighbors, start, stop)
+        return cached
+
     def transposed(self) -> KernelMap:
-        """The map of the transposed operation (input and output swapped)."""
-        return KernelMap(self.out_maps, self.in_maps, self.n_out, self.n_in, self.identity)
+        """The map of the transposed operation (input and output swapped), built once."""
+        if self._transposed is None:
+            if self._neighbors is not None:
+                table = kernels.transpose_table(self._neighbors, self.n_in)
+                self._transposed = KernelMap(self.n_out, self.n_in, self._volume, self.identity, neighbors=table)
+            else:
+                self._transposed = KernelMap(
+                    self.n_out, self.n_in, self._volume, self.identity, None, self._out_maps, self._in_maps, self.device
+                )
+            self._transposed._transposed = self
+        return self._transposed
 
 
 @dataclass(frozen=True)
@@ -167,6 +244,11 @@ class SortedIndex:
         linearizer = Linearizer.covering([coordinates], pad=torch.tensor(pad))
         keys, order = torch.sort(linearizer.keys(coordinates))
         return SortedIndex(linearizer, keys, order, pad)
+
+    @functools.cached_property
+    def hash_table(self) -> tuple[np.ndarray, np.ndarray, np.uint64]:
+        """The keys in a hash table (CPU), for ``neighbor_table``."""
+        return kernels.hash_table(self.keys.numpy(), self.order.to(torch.int32).numpy())
 
     def contains_box(self, coordinates: torch.Tensor, reach: torch.Tensor) -> bool:
         """Whether every row of ``coordinates`` moved by up to ``reach`` per spatial axis stays inside the box."""
@@ -227,7 +309,7 @@ def build_kernel_map(
     if identity is not None:
         in_maps[identity] = out_maps[identity] = empty
     if n_in == 0 or n_out == 0:
-        return KernelMap([empty] * volume, [empty] * volume, n_in, n_out, identity)
+        return KernelMap(n_in, n_out, volume, identity, None, [empty] * volume, [empty] * volume, device)
     mirror = _mirror(offsets) if same_set else None
     deltas = index.linearizer.delta(offsets).tolist()
     last_components = offsets[:, -1].tolist()
@@ -253,7 +335,26 @@ def build_kernel_map(
             position = position + hit
             if mirror is not None and in_maps[mirror[k]] is None:
                 in_maps[mirror[k]], out_maps[mirror[k]] = _by_source_row(targets, sources, n_out)
-    return KernelMap(in_maps, out_maps, n_in, n_out, identity)
+    return KernelMap(n_in, n_out, volume, identity, None, in_maps, out_maps, device)
+
+
+def build_neighbor_map(index: SortedIndex, in_coordinates: torch.Tensor, out_coordinates: torch.Tensor | None, offsets):
+    """The CPU form of ``build_kernel_map``: every (output row, offset) looked up in the input set's hash table."""
+    same_set = out_coordinates is None
+    n_in = in_coordinates.shape[0]
+    query = index.linearizer.keys(in_coordinates if same_set else out_coordinates).numpy()
+    n_out, volume = query.shape[0], offsets.shape[0]
+    identity = None
+    if same_set:
+        zero = (offsets == 0).all(1).nonzero().flatten()
+        identity = int(zero[0]) if zero.numel() else None
+    table = np.full((n_out, volume), -1, dtype=np.int32)
+    if n_in and n_out:
+        keys, rows, shift = index.hash_table
+        deltas = index.linearizer.delta(offsets).numpy()
+        spans = parallel.blocks(n_out, _MAP_BLOCK_ROWS)
+        parallel.run_blocks(spans, lambda a, b: kernels.neighbor_table(keys, rows, shift, query, deltas, table, a, b))
+    return KernelMap(n_in, n_out, volume, identity, neighbors=table)
 
 
 def _by_source_row(sources: torch.Tensor, targets: torch.Tensor, n_sources: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -414,6 +515,9 @@ class CoordinateManager:
             out_coordinates = None if same_set else self.coordinates(out_key)
             reach = offsets.abs().max(0).values + torch.tensor(out_key.tensor_stride)
             index = self._index(in_key, reach, out_coordinates)
-            kernel_map = build_kernel_map(index, out_coordinates, offsets, in_key.tensor_stride[-1])
+            if index.keys.device.type == "cpu":
+                kernel_map = build_neighbor_map(index, self.coordinates(in_key), out_coordinates, offsets)
+            else:
+                kernel_map = build_kernel_map(index, out_coordinates, offsets, in_key.tensor_stride[-1])
         self._kernel_maps[cache_key] = kernel_map
         return kernel_map

@@ -28,6 +28,7 @@ ROW_ALIGN = 16
 BLOCK_MACS = 4_000_000
 MIN_BLOCK_ROWS = 256
 
+_CPUS = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 _lock = threading.Lock()
 _local = threading.local()
 _open_scopes = 0
@@ -64,7 +65,10 @@ def engine_threads() -> Iterator[None]:
 
 
 def workers() -> int:
-    """Threads the engine may use now: the caller's thread count inside a scope, else torch's."""
+    """Threads the engine may use now: the caller's thread count inside a scope, else torch's; 1 inside a task
+    (tasks do not fan out again: a worker waiting on the pool it belongs to would wait forever)."""
+    if getattr(_local, "in_task", False):
+        return 1
     return _caller_threads if getattr(_local, "depth", 0) else torch.get_num_threads()
 
 
@@ -84,7 +88,7 @@ def run_blocks(spans: list[tuple[int, int]], work: Callable[[int, int], None]) -
     Each span runs exactly as it would alone, so the results do not depend on how many workers there are.
     """
     with engine_threads(), torch.no_grad():
-        count = min(workers(), len(spans), os.cpu_count() or 1)
+        count = min(workers(), len(spans), _CPUS)
         if count <= 1:
             for start, stop in spans:
                 work(start, stop)
@@ -100,14 +104,18 @@ def run_blocks(spans: list[tuple[int, int]], work: Callable[[int, int], None]) -
 
 
 def _run_group(group: list[tuple[int, int]], work: Callable[[int, int], None], inference: bool) -> None:
-    with torch.inference_mode(inference), torch.no_grad():  # both modes are per thread: the caller's
-        for start, stop in group:
-            work(start, stop)
+    _local.in_task = True
+    try:
+        with engine_threads(), torch.inference_mode(inference), torch.no_grad():  # modes are per thread
+            for start, stop in group:
+                work(start, stop)
+    finally:
+        _local.in_task = False
 
 
 def _executor() -> ThreadPoolExecutor:
     global _pool
     with _lock:
         if _pool is None:
-            _pool = ThreadPoolExecutor(max_workers=max((os.cpu_count() or 1) - 1, 1), thread_name_prefix="sparse")
+            _pool = ThreadPoolExecutor(max_workers=max(_CPUS - 1, 1), thread_name_prefix="sparse")
         return _pool

@@ -1,3 +1,6 @@
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -193,3 +196,86 @@ def test_quantisation_agrees_with_the_sparse_engines_sparse_quantize():
         )
         np.testing.assert_array_equal(ours.coordinates, coords.numpy())
         np.testing.assert_allclose(ours.features, feats.numpy(), rtol=1e-6)
+
+
+def numpy_reference_voxels(points, intensity, sensor, config):
+    """The pipeline written with numpy and skimage alone (the implementation before the compiled kernels)."""
+    from skimage.exposure import equalize_hist
+
+    sensor = get_sensor(sensor)
+    points = np.asarray(points)[:, :3].astype(np.float64)
+    keep = ~(np.abs(points) < 1e-4).all(axis=1)
+    if config.range_filter:
+        lo = sensor.min_range if config.min_range is None else config.min_range
+        hi = sensor.max_range if config.max_range is None else config.max_range
+        ranges = np.linalg.norm(points, axis=1)
+        keep &= (ranges >= lo) & (ranges <= hi)
+    keep = np.flatnonzero(keep)
+    if config.shuffle_seed is not None:
+        keep = keep[np.random.default_rng(config.shuffle_seed).permutation(len(keep))]
+    points, intensity = points[keep], np.asarray(intensity, dtype=np.float64)[keep]
+    if config.coordinates == "spherical":
+        x, y, z = points.T
+        r = np.sqrt(x * x + y * y + z * z)
+        theta = np.degrees(np.arctan2(y, x))
+        theta = np.where(theta < 0.0, theta + 360.0, theta)
+        phi = np.degrees(np.arccos(np.clip(z / r, -1.0, 1.0))) - sensor.phi_offset_deg
+        coordinates = np.stack([r, theta, phi], axis=1)
+    else:
+        coordinates = points
+    equalise = config.equalize == "always" or (
+        config.equalize == "auto" and not (sensor.intensity_normalized and 0 <= intensity.min() <= intensity.max() <= 1)
+    )
+    features = (equalize_hist(intensity, nbins=256) if equalise else intensity).astype(np.float32)
+    cells = np.floor(coordinates / config.quantization_for(sensor)).astype(np.int64)
+    low, span = cells.min(0), np.ptp(cells, 0) + 1
+    keys = ((cells[:, 0] - low[0]) * span[1] + cells[:, 1] - low[1]) * span[2] + cells[:, 2] - low[2]
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    if config.voxel_feature == "first":
+        voxel_features = features[first[order]]
+    else:
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        of_point = rank[inverse.reshape(-1)]
+        voxel_features = (
+            np.bincount(of_point, weights=features, minlength=len(order)) / np.bincount(of_point, minlength=len(order))
+        ).astype(np.float32)
+    return coordinates, features, cells[first[order]].astype(np.int32), voxel_features.reshape(-1, 1)
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        PreprocessConfig(),
+        PreprocessConfig(equalize="always", voxel_feature="mean"),
+        PreprocessConfig(quantization=(1.0, 4.0, 3.75), shuffle_seed=7, max_range=60.0, equalize="always"),
+        PreprocessConfig(coordinates="cartesian", range_filter=False, equalize="never"),
+        PreprocessConfig(range_filter=False, equalize="always", quantization=(0.05, 0.5, 0.5)),
+    ],
+)
+def test_compiled_pipeline_is_bit_identical_to_the_numpy_reference(config):
+    scans = [random_scan(20000, seed=5, scale=25.0)]
+    root = os.environ.get("LOOPCLOSURE_TEST_DATA")
+    if root:  # a real HDL-64E scan: KITTI reflectance in [0, 1], ground rings, ~124k points
+        raw = np.fromfile(Path(root) / "kitti/sequences/00/velodyne/000000.bin", dtype=np.float32).reshape(-1, 4)
+        scans.append((raw[:, :3], raw[:, 3]))
+    points, intensity = scans[0]
+    points[:50] = 0.0  # origin padding rows
+    intensity[:10] = intensity[10]  # ties in the histogram
+    for points, intensity in scans:
+        prepared = prepare_points(points, intensity, "hdl64", config)
+        voxels = quantize(prepared, config.quantization_for(get_sensor("hdl64")), config.voxel_feature)
+        coordinates, features, cells, voxel_features = numpy_reference_voxels(points, intensity, "hdl64", config)
+        assert np.array_equal(prepared.coordinates, coordinates)
+        assert np.array_equal(prepared.features, features)
+        assert np.array_equal(voxels.coordinates, cells) and voxels.coordinates.dtype == np.int32
+        assert np.array_equal(voxels.features, voxel_features)
+
+
+def test_equalisation_equals_skimage_on_constant_and_tied_intensity():
+    from skimage.exposure import equalize_hist
+
+    rng = np.random.default_rng(1)
+    for values in (np.full(100, 7.0), rng.integers(0, 4, 1000).astype(float), rng.random(3), np.array([2.5])):
+        assert np.array_equal(equalize_intensity(values), equalize_hist(values, nbins=256))

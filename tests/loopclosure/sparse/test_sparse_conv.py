@@ -184,7 +184,12 @@ def test_kernel_maps_and_strided_sets_are_cached():
     # the transposed map of the same layer pair is the transpose of the cached downsampling map
     up_map = manager.kernel_map(down_a.coordinate_key, x.coordinate_key, (2, 2, 2), (1, 1, 1), transpose=True)
     down_map = manager.kernel_map(x.coordinate_key, down_a.coordinate_key, (2, 2, 2), (1, 1, 1))
-    assert up_map.in_maps[3] is down_map.out_maps[3]
+    assert up_map is down_map.transposed() and up_map.transposed() is down_map
+    parents, children = down_map.neighbors, up_map.neighbors
+    assert children.shape == (down_map.n_in, 8) and parents.shape == (down_map.n_out, 8)
+    for o, k in zip(*(parents >= 0).nonzero(), strict=True):
+        assert children[parents[o, k], k] == o
+    assert (children >= 0).sum() == (parents >= 0).sum() == down_map.n_in  # each child has one parent
 
 
 def test_negative_coordinates_floor_parents():

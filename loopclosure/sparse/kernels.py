@@ -1,0 +1,230 @@
+"""The engine's CPU kernels, compiled with numba: coordinate hashing, neighbour tables, gathers and scatters.
+
+Each kernel works on a range of rows ``[start, stop)`` and releases the GIL, so ``parallel.run_blocks`` can
+share the rows of one call between worker threads. No kernel reduces across rows of another block: a row's
+result is computed by one thread in a fixed order (offsets ascending, then input channels ascending), so it is
+the same whatever the number of threads. Sums over rows (kernel gradients) go into one partial result per
+block, added in block order by the caller.
+
+Float kernels allow fused multiply-adds (``fastmath={"contract"}``): the compiled code, hence the rounding, is
+fixed on a machine; another CPU may round the last bit differently, as its BLAS would.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_JIT = dict(cache=True, nogil=True)
+_JIT_FLOAT = dict(cache=True, nogil=True, fastmath={"contract"})
+
+EMPTY_KEY = np.int64(-(2**63))  # no linearised coordinate key is this small
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: keys of neighbouring voxels spread over the table
+
+
+@numba.njit(**_JIT)
+def _slot(key, shift):
+    return np.int64((np.uint64(key) * _GOLDEN) >> shift)
+
+
+@numba.njit(**_JIT)
+def hash_table(keys, rows):
+    """Open-addressing table of unique int64 ``keys`` -> ``rows``, at most half full: (keys, rows, shift)."""
+    bits = 4
+    while (1 << bits) < 2 * keys.shape[0]:
+        bits += 1
+    size = 1 << bits
+    shift = np.uint64(64 - bits)
+    mask = size - 1
+    table_keys = np.full(size, EMPTY_KEY, dtype=np.int64)
+    table_rows = np.full(size, -1, dtype=np.int32)
+    for p in range(keys.shape[0]):
+        key = keys[p]
+        slot = _slot(key, shift)
+        while table_keys[slot] != EMPTY_KEY and table_keys[slot] != key:
+            slot = (slot + 1) & mask
+        table_keys[slot] = key
+        table_rows[slot] = rows[p]
+    return table_keys, table_rows, shift
+
+
+@numba.njit(**_JIT)
+def _lookup(table_keys, table_rows, shift, key):
+    mask = table_keys.shape[0] - 1
+    slot = _slot(key, shift)
+    while True:
+        found = table_keys[slot]
+        if found == key:
+            return table_rows[slot]
+        if found == EMPTY_KEY:
+            return -1
+        slot = (slot + 1) & mask
+
+
+@numba.njit(**_JIT)
+def neighbor_table(table_keys, table_rows, shift, query_keys, deltas, out, start, stop):
+    """``out[i, k]`` = the row whose key is ``query_keys[i] + deltas[k]``, or -1, for rows i in [start, stop)."""
+    for i in range(start, stop):
+        query = query_keys[i]
+        for k in range(deltas.shape[0]):
+            out[i, k] = _lookup(table_keys, table_rows, shift, query + deltas[k])
+
+
+@numba.njit(**_JIT)
+def transpose_table(neighbors, n_in):
+    """The table of the transposed map: ``out[j, k] = i`` where ``neighbors[i, k] = j`` (unique per offset)."""
+    out = np.full((n_in, neighbors.shape[1]), -1, dtype=np.int32)
+    for i in range(neighbors.shape[0]):
+        for k in range(neighbors.shape[1]):
+            j = neighbors[i, k]
+            if j >= 0:
+                out[j, k] = i
+    return out
+
+
+@numba.njit(**_JIT)
+def block_pairs(neighbors, start, stop):
+    """The pairs of rows [start, stop) ordered by offset then row: (sources, local targets, offset bounds)."""
+    volume = neighbors.shape[1]
+    bounds = np.zeros(volume + 1, dtype=np.int64)
+    for k in range(volume):
+        count = 0
+        for i in range(start, stop):
+            if neighbors[i, k] >= 0:
+                count += 1
+        bounds[k + 1] = bounds[k] + count
+    sources = np.empty(bounds[volume], dtype=np.int64)
+    targets = np.empty(bounds[volume], dtype=np.int64)
+    for k in range(volume):
+        p = bounds[k]
+        for i in range(start, stop):
+            j = neighbors[i, k]
+            if j >= 0:
+                sources[p] = j
+                targets[p] = i - start
+                p += 1
+    return sources, targets, bounds
+
+
+@numba.njit(**_JIT)
+def offset_pairs(neighbors, k):
+    """Sources and targets of offset k, by ascending target row."""
+    targets = np.flatnonzero(neighbors[:, k] >= 0)
+    sources = np.empty(targets.shape[0], dtype=np.int64)
+    for p in range(targets.shape[0]):
+        sources[p] = neighbors[targets[p], k]
+    return sources, targets
+
+
+@numba.njit(**_JIT)
+def gather_rows(features, rows, out):
+    for p in range(rows.shape[0]):
+        out[p] = features[rows[p]]
+
+
+@numba.njit(**_JIT_FLOAT)
+def scatter_add_rows(out, rows, values):
+    """``out[rows[p]] += values[p]`` for p in order (rows may repeat)."""
+    for p in range(rows.shape[0]):
+        target = out[rows[p]]
+        source = values[p]
+        for c in range(target.shape[0]):
+            target[c] += source[c]
+
+
+@numba.njit(**_JIT_FLOAT)
+def convolve_rows(features, kernel, neighbors, out, start, stop):
+    """``out[i] = sum_k features[neighbors[i, k]] @ kernel[k]`` for rows i in [start, stop), directly.
+
+    For narrow layers, where the products are too small for BLAS to pay off.
+    """
+    volume, c_in, c_out = kernel.shape
+    for i in range(start, stop):
+        row = out[i]
+        for c in range(c_out):
+            row[c] = 0.0
+        for k in range(volume):
+            j = neighbors[i, k]
+            if j < 0:
+                continue
+            weights = kernel[k]
+            source = features[j]
+            for a in range(c_in):
+                value = source[a]
+                w = weights[a]
+                for c in range(c_out):
+                    row[c] += value * w[c]
+
+
+@numba.njit(**_JIT_FLOAT)
+def kernel_gradient_rows(features, grad_out, neighbors, partial, start, stop):
+    """``partial[k] = sum_i outer(features[neighbors[i, k]], grad_out[i])`` over rows i in [start, stop)."""
+    volume, c_in, c_out = partial.shape
+    for k in range(volume):
+        block = partial[k]
+        for a in range(c_in):
+            for c in range(c_out):
+                block[a, c] = 0.0
+        for i in range(start, stop):
+            j = neighbors[i, k]
+            if j < 0:
+                continue
+            source = features[j]
+            grad = grad_out[i]
+            for a in range(c_in):
+                value = source[a]
+                w = block[a]
+                for c in range(c_out):
+                    w[c] += value * grad[c]
+
+
+@numba.njit(**_JIT)
+def _same_row(cells, i, j):
+    for d in range(cells.shape[1]):
+        if cells[i, d] != cells[j, d]:
+            return False
+    return True
+
+
+@numba.njit(**_JIT)
+def first_occurrence(cells):
+    """Unique rows of ``cells`` (N, D) int64 in order of first occurrence: (first point of each, voxel of each point).
+
+    Rows are hashed whole (no linearisation into one key, which would overflow for far-apart cells).
+    """
+    n, dims = cells.shape
+    bits = 4
+    while (1 << bits) < 2 * n:
+        bits += 1
+    shift = np.uint64(64 - bits)
+    mask = (1 << bits) - 1
+    table_point = np.full(1 << bits, -1, dtype=np.int64)
+    table_voxel = np.empty(1 << bits, dtype=np.int64)
+    first = np.empty(n, dtype=np.int64)
+    voxel = np.empty(n, dtype=np.int64)
+    count = 0
+    for i in range(n):
+        h = np.uint64(0)
+        for d in range(dims):
+            h = (h ^ np.uint64(cells[i, d])) * _GOLDEN
+        slot = np.int64(h >> shift)
+        while table_point[slot] >= 0 and not _same_row(cells, table_point[slot], i):
+            slot = (slot + 1) & mask
+        if table_point[slot] < 0:
+            table_point[slot] = i
+            table_voxel[slot] = count
+            first[count] = i
+            count += 1
+        voxel[i] = table_voxel[slot]
+    return first[:count].copy(), voxel
+
+
+@numba.njit(**_JIT)
+def voxel_means(values, voxel, count):
+    """Mean of ``values`` per voxel, summed in point order (as ``np.bincount`` with weights)."""
+    sums = np.zeros(count, dtype=np.float64)
+    counts = np.zeros(count, dtype=np.int64)
+    for i in range(values.shape[0]):
+        sums[voxel[i]] += values[i]
+        counts[voxel[i]] += 1
+    return sums / counts
