@@ -9,7 +9,7 @@ PIP    := $(BIN)/pip install -q -c constraints.txt
 OMP_WAIT_POLICY ?= PASSIVE
 export OMP_WAIT_POLICY
 
-.PHONY: install demo test lint format bench clean
+.PHONY: install demo test lint format bench campaign clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -37,6 +37,12 @@ test: install lint
 
 bench: install
 	for topic in sparse descriptor sim slam recall; do $(BIN)/python -m eval.bench.$$topic --quick || exit 1; done
+
+# The background training campaign: nice 19, one thread, resumes from its checkpoint in ~/.cache/loopclosure.
+campaign: install
+	mkdir -p ~/.cache/loopclosure/campaign
+	nice -n 19 $(BIN)/loopclosure train loopclosure/configs/campaign_sim_multisensor.yaml \
+		>> ~/.cache/loopclosure/campaign/sim_multisensor.log 2>&1
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -99,6 +99,14 @@ class TrainConfig(YamlConfig):
     out_dir: str = Field("runs/minkunext-si", description="checkpoints, log.csv, final weights")
     final_weights: str | None = Field(None, description="also write the final model here (with header)")
     resume: bool = Field(True, description="continue from out_dir/last.pt when it exists")
+    init_weights: str | None = Field(
+        None,
+        description="warm start: the model's weights from this checkpoint ('default': the installed default "
+        "weights) when there is no state to resume",
+    )
+    checkpoint_every_steps: int = Field(
+        0, ge=0, description="also save last.pt every this many steps (0: at the end of each epoch only)"
+    )
     data: DataConfig = Field(default_factory=DataConfig)
     model: ModelConfig = Field(default_factory=ModelConfig)
     preprocess: PreprocessSettings = Field(default_factory=PreprocessSettings)

@@ -7,7 +7,12 @@ writes checkpoints and logs.
 
 Exact resumption: every random choice of an epoch (batches, augmentations, point shuffles) derives from
 (seed, epoch, step, element) rather than from a running generator, and ``last.pt`` holds the model,
-optimiser, scheduler, sampler and global RNG states, so 1 epoch + resume + 1 epoch equals 2 epochs bit for bit.
+optimiser, scheduler, sampler and global RNG states and the position within the epoch, so 1 epoch + resume +
+1 epoch equals 2 epochs bit for bit, and a run stopped between ``checkpoint_every_steps`` checkpoints loses
+at most that many steps. Without a state to resume, ``init_weights`` warm-starts the model from a checkpoint.
+
+A file named ``PAUSE`` in ``out_dir`` holds the run before its next step until the file is removed (for
+timing benchmarks on a machine the run shares).
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from __future__ import annotations
 import csv
 import random
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +64,13 @@ def open_sources(uris: list[str]) -> list:
         else:
             sequences.append(open_sequence(uri))
     return sequences
+
+
+def resolve_weights(name: str) -> Path:
+    """``default`` names the installed default weights; anything else is a path."""
+    from loopclosure.descriptor import DEFAULT_WEIGHTS
+
+    return Path(DEFAULT_WEIGHTS) if name == "default" else Path(name).expanduser()
 
 
 def pick_device(name: str) -> str:
@@ -107,6 +119,17 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)  # noqa: NPY002
     torch.manual_seed(seed)
+
+
+@dataclass
+class EpochProgress:
+    """Steps done in the current epoch and their running figures (saved with mid-epoch checkpoints)."""
+
+    steps: int = 0
+    samples: int = 0
+    losses: list[float] = field(default_factory=list)
+    stats: dict[str, float] = field(default_factory=dict)
+    seconds: float = 0.0
 
 
 @dataclass
@@ -169,8 +192,11 @@ class Trainer:
             self.optimizer, milestones=config.optim.milestones, gamma=config.optim.gamma
         )
         self.epoch = 0  # epochs completed
+        self.progress = EpochProgress()  # of the epoch under way
         if config.resume and (self.out_dir / "last.pt").is_file():
             self.load_state(self.out_dir / "last.pt")
+        elif config.init_weights:
+            self.warm_start(resolve_weights(config.init_weights))
         self.ddp_model = distributed.wrap_model(self.model, self.dist)
 
     # data ---------------------------------------------------------------------------------------------
@@ -226,31 +252,54 @@ class Trainer:
 
     # training -----------------------------------------------------------------------------------------
     def train_epoch(self) -> EpochResult:
-        epoch = self.epoch
+        epoch, progress = self.epoch, self.progress
         self.sampler.set_epoch(epoch)
         batches = self.sampler.batches()
         if not batches:
             raise ConfigError("the sampler produced no batch: too few elements with positives")
         total = sum(len(b) for b in batches)
-        start, losses, stats_sum = time.perf_counter(), [], {}
+        start = time.perf_counter() - progress.seconds
+        every = self.config.checkpoint_every_steps
         with progress_bar(transient=self.quiet or not self.dist.is_main) as bar:
             task = bar.add_task(f"epoch {epoch + 1}/{self.config.epochs}", total=total, unit="samples")
-            for step, batch in enumerate(batches):
+            bar.update(task, completed=progress.samples)
+            for step in range(progress.steps, len(batches)):
+                self._wait_while_paused()
+                batch = batches[step]
                 loss, stats = self.train_step(batch, step)
-                losses.append(loss)
+                progress.steps, progress.samples = step + 1, progress.samples + len(batch)
+                progress.losses.append(loss)
                 for key, value in stats.items():
-                    stats_sum[key] = stats_sum.get(key, 0.0) + value
+                    progress.stats[key] = progress.stats.get(key, 0.0) + value
+                progress.seconds = time.perf_counter() - start
                 bar.update(task, advance=len(batch), description=f"epoch {epoch + 1} loss {loss:.4f}")
                 if self.dist.is_main and not self.quiet and not console.is_terminal:
                     # A log file gets no live bar: one line per step instead.
-                    rate = sum(len(b) for b in batches[: step + 1]) / (time.perf_counter() - start)
+                    rate = progress.samples / max(progress.seconds, 1e-9)
                     console.print(
                         f"epoch {epoch + 1} step {step + 1}/{len(batches)} loss {loss:.4f} {rate:.2f} samples/s"
                     )
+                if every and progress.steps % every == 0 and progress.steps < len(batches) and self.dist.is_main:
+                    self.save_state(self.out_dir / "last.pt")
         self.scheduler.step()
         self.epoch += 1
-        stats = {k: v / len(batches) for k, v in stats_sum.items()}
-        return EpochResult(epoch + 1, len(batches), total, float(np.mean(losses)), stats, time.perf_counter() - start)
+        self.progress = EpochProgress()
+        stats = {k: v / len(batches) for k, v in progress.stats.items()}
+        return EpochResult(epoch + 1, len(batches), total, float(np.mean(progress.losses)), stats, progress.seconds)
+
+    def _wait_while_paused(self) -> None:
+        """Hold while ``out_dir/PAUSE`` exists; ``out_dir/PAUSED`` tells whoever paused the run that it holds."""
+        pause, paused = self.out_dir / "PAUSE", self.out_dir / "PAUSED"
+        if not pause.exists():
+            return
+        if self.dist.is_main and not self.quiet:
+            console.print(f"paused while {pause} exists")
+        paused.touch()
+        try:
+            while pause.exists():
+                time.sleep(1.0)
+        finally:
+            paused.unlink(missing_ok=True)
 
     def train_step(self, batch: list[int], step: int) -> tuple[float, dict]:
         rows = distributed.local_rows(len(batch), self.dist)
@@ -363,6 +412,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "sampler": self.sampler.state_dict(),
+            "progress": asdict(self.progress),
             "rng": rng_states(),
             "config": self.config.model_dump(mode="json"),
         }
@@ -380,8 +430,19 @@ class Trainer:
             self.sampler.load_state_dict(state["sampler"])
             set_rng_states(state["rng"])
             self.epoch = int(state["epoch"])
+            self.progress = EpochProgress(**state.get("progress", {}))
         except (OSError, KeyError, RuntimeError, ValueError) as err:
             raise WeightsError(f"cannot resume from this training checkpoint: {err}", path=path) from err
+
+    def warm_start(self, path: Path) -> None:
+        """The model's weights from a descriptor checkpoint (its header must describe this architecture)."""
+        from loopclosure.models.checkpoint import load_checkpoint
+
+        checkpoint = load_checkpoint(path)
+        try:
+            self.model.load_state_dict(checkpoint.model.state_dict())
+        except RuntimeError as err:
+            raise WeightsError(f"these weights do not fit the configured model: {err}", path=path) from err
 
     def save_final(self) -> None:
         """``final.pt`` in out_dir (and ``final_weights``): a descriptor checkpoint with its header."""

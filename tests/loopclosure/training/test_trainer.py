@@ -53,6 +53,59 @@ def test_resume_continues_bit_identically(tmp_path):
     assert len(log) == 3 and log[0].startswith("epoch,")  # header + one row per epoch across the resume
 
 
+def test_a_run_stopped_mid_epoch_resumes_from_its_last_step_checkpoint(tmp_path, monkeypatch):
+    straight = Trainer(small_config(tmp_path / "a", batch_size=8), model=toy(), sequences=sessions(), quiet=True)
+    straight.run()
+    steps = len(straight.sampler.batches())
+    assert steps >= 4
+    config = small_config(tmp_path / "b", batch_size=8, checkpoint_every_steps=2)
+    stopped = Trainer(config, model=toy(), sequences=sessions(), quiet=True)
+    calls = []
+    step = stopped.train_step
+
+    def stop_after_three(batch, index):
+        if len(calls) == steps + 3:
+            raise KeyboardInterrupt  # a kill in epoch 2 between checkpoints: its step 3 is lost, 1-2 are on disk
+        calls.append(index)
+        return step(batch, index)
+
+    monkeypatch.setattr(stopped, "train_step", stop_after_three)
+    with pytest.raises(KeyboardInterrupt):
+        stopped.run()
+    resumed = Trainer(config, model=toy(), sequences=sessions(), quiet=True)
+    assert resumed.epoch == 1 and resumed.progress.steps == 2 and len(resumed.progress.losses) == 2
+    resumed.run()
+    for key, value in straight.model.state_dict().items():
+        assert torch.equal(resumed.model.state_dict()[key], value), key
+    rows = (tmp_path / "b" / "run" / "log.csv").read_text().splitlines()
+    straight_rows = (tmp_path / "a" / "run" / "log.csv").read_text().splitlines()
+    loss = rows[0].split(",").index("loss")
+    assert [r.split(",")[loss] for r in rows] == [r.split(",")[loss] for r in straight_rows]
+
+
+def test_warm_start_takes_the_weights_when_there_is_nothing_to_resume(tmp_path):
+    from loopclosure.models.checkpoint import save_checkpoint
+    from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
+    from loopclosure.preprocess import PreprocessConfig
+
+    model_config = {"width": 0.125, "out_channels": 16, "decoder_stages": 1, "keep_unused": False}
+    source = MinkUNeXt(MinkUNeXtConfig(**model_config), seed=7)
+    save_checkpoint(tmp_path / "w.pt", source, PreprocessConfig(), ["vlp16"], "test weights")
+    config = small_config(tmp_path, model=model_config, init_weights=str(tmp_path / "w.pt"), epochs=1)
+    trainer = Trainer(config, sequences=sessions(), quiet=True)
+    for key, value in source.state_dict().items():
+        assert torch.equal(trainer.model.state_dict()[key], value), key
+    trainer.run()  # leaves last.pt: the next start resumes it instead of warm-starting again
+    trained = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    again = Trainer(config, sequences=sessions(), quiet=True)
+    assert all(torch.equal(again.model.state_dict()[k], v) for k, v in trained.items())
+    wrong = small_config(tmp_path / "c", init_weights=str(tmp_path / "w.pt"))  # full width: no fit
+    from loopclosure.errors import WeightsError
+
+    with pytest.raises(WeightsError, match="do not fit"):
+        Trainer(wrong, sequences=sessions(), quiet=True)
+
+
 def test_test_region_elements_are_held_out(tmp_path):
     trainer = Trainer(small_config(tmp_path), model=toy(), sequences=sessions(), quiet=True)
     x, y = trainer.train_set.positions.T

@@ -1,0 +1,103 @@
+# A long, low-priority continuation of the shipped weights' training (train_sim_multisensor.yaml): same data,
+# model and recipe, warm-started from the installed default weights, checkpointed every 20 steps into the
+# cache so that a stopped run resumes exactly where it was.
+# Run in the background:  make campaign   (nice 19, one thread; `touch OUT_DIR/PAUSE` holds it)
+# Then:  loopclosure-eval ... / python -m eval.bench.recall --weights ~/.cache/loopclosure/campaign/sim_multisensor/final.pt
+seed: 43
+epochs: 16
+batch_size: 32
+chunk_size: 32
+val_chunk_size: 16
+val_every: 1
+device: auto
+threads: 1
+out_dir: ~/.cache/loopclosure/campaign/sim_multisensor
+final_weights: null
+resume: true
+init_weights: default
+checkpoint_every_steps: 20
+data:
+  train:
+    - "sim:campus?seed=101&sessions=4&session=0&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=101&sessions=4&session=0&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=101&sessions=4&session=1&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=101&sessions=4&session=1&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=101&sessions=4&session=2&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=101&sessions=4&session=2&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=101&sessions=4&session=3&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=101&sessions=4&session=3&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=102&sessions=4&session=0&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=102&sessions=4&session=0&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=102&sessions=4&session=1&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=102&sessions=4&session=1&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=102&sessions=4&session=2&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=102&sessions=4&session=2&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=102&sessions=4&session=3&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=102&sessions=4&session=3&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=103&sessions=4&session=0&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=103&sessions=4&session=0&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=103&sessions=4&session=1&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=103&sessions=4&session=1&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=103&sessions=4&session=2&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=103&sessions=4&session=2&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=103&sessions=4&session=3&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=103&sessions=4&session=3&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=104&sessions=4&session=0&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=104&sessions=4&session=0&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=104&sessions=4&session=1&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=104&sessions=4&session=1&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=104&sessions=4&session=2&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=104&sessions=4&session=2&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=104&sessions=4&session=3&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=104&sessions=4&session=3&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=105&sessions=4&session=0&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=105&sessions=4&session=0&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=105&sessions=4&session=1&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=105&sessions=4&session=1&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=105&sessions=4&session=2&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=105&sessions=4&session=2&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=105&sessions=4&session=3&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=105&sessions=4&session=3&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=106&sessions=4&session=0&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=106&sessions=4&session=0&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=106&sessions=4&session=1&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=106&sessions=4&session=1&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=106&sessions=4&session=2&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=106&sessions=4&session=2&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=106&sessions=4&session=3&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=106&sessions=4&session=3&sensor=hdl64&length_m=400"
+  val: []
+  min_spacing_m: 4.0
+  take_every: 1
+  positive_radius_m: 10.0
+  non_negative_radius_m: 25.0
+  positives_same_sensor: true   # positives are same-LiDAR pairs, as in the per-sensor evaluation
+  test_regions:             # validation places, held out with a 10 m buffer
+    - world: "sim:campus?seed=101"
+      box: [18.0, -165.0, 78.0, -105.0]
+  test_buffer_m: 10.0
+  cache_dir: ~/.cache/loopclosure/train
+model:
+  width: 0.25               # paper: 1.0 (43.5 M parameters; this is about 1.7 M)
+  decoder_stages: 1         # paper: 3; pooling at tensor stride 8 instead of 2
+  out_channels: 256         # paper: 512
+  keep_unused: false
+preprocess:
+  coordinates: spherical
+  feature: intensity
+  quantization: [1.0, 4.0, 3.75]    # paper: [0.1 m, 2.0 deg, 1.875 deg]; coarser = ~10x fewer voxels
+  shuffle: true
+  max_range: 60.0
+  equalize: always          # one intensity scale for all four sensors
+augment:
+  enabled: true
+  space: cartesian
+loss:
+  tau: 0.01
+  positives_per_query: 4
+  similarity: euclidean
+optim:
+  lr: 0.001
+  weight_decay: 0.0001
+  milestones: [12]
+  gamma: 0.1
