@@ -25,7 +25,7 @@ from typing import Literal
 import numba
 import numpy as np
 
-from loopclosure.errors import DataError, EmptyScanError, NonFiniteError
+from loopclosure.errors import ConfigError, DataError, EmptyScanError, NonFiniteError
 from loopclosure.sensors import SensorProfile, get_sensor
 from loopclosure.sparse import kernels
 
@@ -57,6 +57,14 @@ class PreprocessConfig:
         min_range / max_range: metres; None takes the sensor profile's limits.
         equalize: ``"auto"`` equalises unless the sensor profile says intensity lies in [0, 1] and the values
             do; ``"always"`` / ``"never"`` force it.
+        horizontal_range_below / z_below: keep only points with sqrt(x^2 + y^2) < this and z < this (metres,
+            strict; the authors' NCLT filter in NCLT's own z-down frame); None: no such filter.
+        arithmetic: ``"float64"`` computes everything in float64 (the same voxels whatever precision the scan
+            was stored in). ``"authors-float32"`` / ``"authors-float64"`` reproduce the authors' numerics bit for
+            bit (``authors``): the spherical conversion in the precision the scan was stored in (float32 for
+            KITTI / USyd ``.bin`` files, float64 for NCLT and IntensityOxford), with numpy 1.21's promotion of
+            a float32 angle to float64 when 360 is added or the phi offset subtracted, then float32 coordinates
+            quantised by float32 sizes (``ME.utils.sparse_quantize`` on torch tensors).
     """
 
     coordinates: Literal["spherical", "cartesian"] = "spherical"
@@ -68,6 +76,45 @@ class PreprocessConfig:
     min_range: float | None = None
     max_range: float | None = None
     equalize: Literal["auto", "always", "never"] = "auto"
+    horizontal_range_below: float | None = None
+    z_below: float | None = None
+    arithmetic: Literal["float64", "authors-float32", "authors-float64"] = "float64"
+
+    @classmethod
+    def authors(cls, dataset: str = "kitti", **changes) -> PreprocessConfig:
+        """The MinkUNeXt-SI authors' ``.bin`` pipeline (``datasets/pointnetvlad/pnv_raw.py`` and
+        ``spherical_coords.py``; spec B.1-B.5), bit for bit: no range filter, the per-scan equalisation of
+        every scan (KITTI's reflectance too), [0.1 m, 2 deg, 1.875 deg], the first point of each voxel.
+
+        ``dataset``: ``kitti`` / ``usyd`` (float32 files), ``oxford`` (IntensityOxford, float64), ``nclt``
+        (float64, plus their filter: horizontal range < 80 m and z < -0.5 m, in NCLT's z-down sensor frame, so
+        give it NCLT's raw points). The phi offset is the sensor profile's (the authors': USyd 75, KITTI 88,
+        NCLT 79.33, ARVC 67.5, Oxford 0 degrees). They shuffle each scan unseeded before quantising; this keeps
+        the input order unless ``shuffle_seed`` is set. Their ARVC csv path is not reproduced: it returns the
+        Cartesian points although it computes spherical ones. Give KITTI scans without the HDL-64E vertical
+        correction (``kitti:...&correct=0``): the authors read the files as they are.
+
+        Our default differs where it is better for SLAM: the sensor's range limits drop the self-returns and
+        far outliers, reflectance already in [0, 1] is used as it is, and float64 keeps voxel boundaries
+        independent of how the scan was stored.
+        """
+        presets = {
+            "kitti": dict(arithmetic="authors-float32"),
+            "usyd": dict(arithmetic="authors-float32"),
+            "oxford": dict(arithmetic="authors-float64"),
+            "nclt": dict(arithmetic="authors-float64", horizontal_range_below=80.0, z_below=-0.5),
+        }
+        if dataset.lower() not in presets:
+            raise ConfigError(f"no authors' preset for dataset {dataset!r}; known: {', '.join(presets)}")
+        values = dict(
+            coordinates="spherical",
+            feature="intensity",
+            quantization=SPHERICAL_QUANTIZATION,
+            voxel_feature="first",
+            range_filter=False,
+            equalize="always",
+        )
+        return cls(**{**values, **presets[dataset.lower()], **changes})
 
     @classmethod
     def variant(cls, name: Variant, **changes) -> PreprocessConfig:
@@ -101,6 +148,15 @@ class PreprocessConfig:
         else:
             sizes = CARTESIAN_QUANTIZATION
         return np.asarray(sizes, dtype=np.float64)
+
+    @property
+    def quantization_precision(self) -> type:
+        return np.float64 if self.arithmetic == "float64" else np.float32
+
+    def voxelize(self, prepared: PreparedPoints, sensor: SensorProfile | str) -> Voxels:
+        """``quantize`` with this config's sizes (for ``sensor``), voxel feature and precision."""
+        sizes = self.quantization_for(get_sensor(sensor))
+        return quantize(prepared, sizes, self.voxel_feature, self.quantization_precision)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -187,6 +243,22 @@ def to_spherical(points: np.ndarray, phi_offset_deg: float = 0.0) -> np.ndarray:
     return _spherical_rows(r, azimuth, np.arccos(cosine), phi_offset_deg)
 
 
+def authors_spherical(points: np.ndarray, phi_offset_deg: float) -> np.ndarray:
+    """The authors' per-point conversion (``SphericalCoords.to_spherical`` under numpy 1.21), vectorised.
+
+    In the points' own precision: r = ``np.linalg.norm`` (``vecdot`` gives its bits), theta =
+    ``rad2deg(arctan2(y, x))``, phi = ``rad2deg(arccos(z / r))``; then, as numpy 1.21 promoted a float32
+    scalar combined with a Python number to float64, ``theta + 360`` (where negative) and ``phi - offset`` in
+    float64. Returns float64 rows.
+    """
+    r = np.sqrt(np.vecdot(points, points))
+    theta = np.rad2deg(np.arctan2(points[:, 1], points[:, 0])).astype(np.float64)
+    theta = np.where(theta < 0, theta + 360, theta)
+    with np.errstate(invalid="ignore"):  # as theirs: no clip, arccos(|z / r| > 1) is NaN (never for real r)
+        phi = np.rad2deg(np.arccos(points[:, 2] / r)).astype(np.float64) - phi_offset_deg
+    return np.stack([r.astype(np.float64), theta, phi], axis=1)
+
+
 def equalize_intensity(intensity: np.ndarray) -> np.ndarray:
     """Per-scan histogram equalisation, exactly skimage's ``equalize_hist(x, nbins=256)`` on float64 input:
     values in (0, 1], monotone in the input. The 256-bin histogram is numpy's uniform-bin algorithm, compiled."""
@@ -232,7 +304,9 @@ def prepare_points(
     points, intensity = validate_scan(points, intensity if config.uses_intensity else None, frame)
     lo = sensor.min_range if config.min_range is None else config.min_range
     hi = sensor.max_range if config.max_range is None else config.max_range
-    keep = _kept_rows(points, config.range_filter, float(lo), float(hi))
+    keep = _kept_rows(points, config.range_filter, float(lo), float(hi), config.arithmetic == "authors-float32")
+    if config.horizontal_range_below is not None or config.z_below is not None:
+        keep = keep[_within_limits(points[keep], config.horizontal_range_below, config.z_below)]
     if len(keep) == 0:
         if not config.range_filter:
             raise EmptyScanError("every point lies at the origin", frame=frame)
@@ -246,7 +320,13 @@ def prepare_points(
         keep = keep[np.random.default_rng(config.shuffle_seed).permutation(len(keep))]
     points = points[keep]
     intensity = None if intensity is None else intensity[keep]
-    coords = to_spherical(points, sensor.phi_offset_deg) if config.coordinates == "spherical" else points
+    if config.coordinates == "cartesian":
+        coords = points
+    elif config.arithmetic == "float64":
+        coords = to_spherical(points, sensor.phi_offset_deg)
+    else:
+        stored = np.float32 if config.arithmetic == "authors-float32" else np.float64
+        coords = authors_spherical(points.astype(stored), sensor.phi_offset_deg)
     if intensity is None:
         return PreparedPoints(coords, np.ones(len(points), dtype=np.float32))
     if needs_equalization(intensity, sensor, config.equalize):
@@ -254,11 +334,18 @@ def prepare_points(
     return PreparedPoints(coords, intensity.astype(np.float32))
 
 
-def quantize(prepared: PreparedPoints, sizes: np.ndarray, voxel_feature: str = "first") -> Voxels:
-    """Floor-quantise (negatives included) to unique voxels in order of first occurrence, like ME."""
+def quantize(
+    prepared: PreparedPoints, sizes: np.ndarray, voxel_feature: str = "first", precision: type = np.float64
+) -> Voxels:
+    """Floor-quantise (negatives included) to unique voxels in order of first occurrence, like ME.
+
+    ``precision=np.float32``: float32 coordinates divided by float32 sizes, as ME's ``sparse_quantize`` does
+    on the authors' torch tensors.
+    """
     if voxel_feature not in ("first", "mean"):
         raise DataError(f"unknown voxel_feature {voxel_feature!r}; use 'first' or 'mean'")
-    cells = _cells(prepared.coordinates, np.asarray(sizes, dtype=np.float64))
+    coordinates = np.ascontiguousarray(prepared.coordinates, dtype=precision)
+    cells = _cells(coordinates, np.asarray(sizes, dtype=precision))
     first, voxel = kernels.first_occurrence(cells)
     if voxel_feature == "first":
         features = prepared.features_at(first)
@@ -277,14 +364,19 @@ def _nonfinite_rows(points):
 
 
 @numba.njit(cache=True, nogil=True)
-def _kept_rows(points, range_filter, lo, hi):
-    """Rows not at the origin (every |coordinate| below ORIGIN_EPS) and, with ``range_filter``, with
-    ``lo <= |p| <= hi`` (|p| as ``np.linalg.norm``: ``sqrt((x*x + y*y) + z*z)``)."""
+def _kept_rows(points, range_filter, lo, hi, float32_origin):
+    """Rows not at the origin (every |coordinate| below ORIGIN_EPS, compared in float32 with
+    ``float32_origin`` as the authors' float32 arrays did) and, with ``range_filter``, with ``lo <= |p| <= hi``
+    (|p| as ``np.linalg.norm``: ``sqrt((x*x + y*y) + z*z)``)."""
     keep = np.empty(points.shape[0], dtype=np.int64)
+    eps32 = np.float32(ORIGIN_EPS)
     count = 0
     for i in range(points.shape[0]):
         x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        if abs(x) < ORIGIN_EPS and abs(y) < ORIGIN_EPS and abs(z) < ORIGIN_EPS:
+        if float32_origin:
+            if abs(np.float32(x)) < eps32 and abs(np.float32(y)) < eps32 and abs(np.float32(z)) < eps32:
+                continue
+        elif abs(x) < ORIGIN_EPS and abs(y) < ORIGIN_EPS and abs(z) < ORIGIN_EPS:
             continue
         if range_filter:
             r = np.sqrt(x * x + y * y + z * z)
@@ -293,6 +385,15 @@ def _kept_rows(points, range_filter, lo, hi):
         keep[count] = i
         count += 1
     return keep[:count].copy()
+
+
+def _within_limits(points: np.ndarray, horizontal_below: float | None, z_below: float | None) -> np.ndarray:
+    keep = np.ones(len(points), dtype=bool)
+    if horizontal_below is not None:
+        keep &= points[:, 0] ** 2 + points[:, 1] ** 2 < horizontal_below**2
+    if z_below is not None:
+        keep &= points[:, 2] < z_below
+    return keep
 
 
 @numba.njit(cache=True, nogil=True)
@@ -358,5 +459,4 @@ def preprocess(
     """One scan -> the network's voxels (all steps)."""
     config = config or PreprocessConfig()
     sensor = get_sensor(sensor)
-    prepared = prepare_points(points, intensity, sensor, config, frame)
-    return quantize(prepared, config.quantization_for(sensor), config.voxel_feature)
+    return config.voxelize(prepare_points(points, intensity, sensor, config, frame), sensor)

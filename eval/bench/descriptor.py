@@ -39,7 +39,7 @@ import torch
 from eval.bench.common import machine_info, median_time, print_table, write_json
 from loopclosure.descriptor import MinkUNeXtDescriptor, load_descriptor
 from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
-from loopclosure.preprocess import prepare_points, quantize
+from loopclosure.preprocess import prepare_points
 from loopclosure.progress import progress_bar
 from loopclosure.sensors import get_sensor
 
@@ -97,9 +97,8 @@ def time_stages(desc: MinkUNeXtDescriptor, scan, repeats: int, warmup: int) -> d
     """Median seconds of each stage on one scan."""
     sensor = get_sensor(SENSOR)
     config = desc.preprocess
-    sizes = config.quantization_for(sensor)
     prepared = prepare_points(*scan, sensor, config)
-    voxels = quantize(prepared, sizes, config.voxel_feature)
+    voxels = config.voxelize(prepared, sensor)
 
     def network():
         desc.embed([voxels])
@@ -111,7 +110,7 @@ def time_stages(desc: MinkUNeXtDescriptor, scan, repeats: int, warmup: int) -> d
     return {
         "network_cpu": network_cpu,
         "preprocess": median_time(lambda: prepare_points(*scan, sensor, config), repeats, warmup),
-        "quantize": median_time(lambda: quantize(prepared, sizes, config.voxel_feature), repeats, warmup),
+        "quantize": median_time(lambda: config.voxelize(prepared, sensor), repeats, warmup),
         "network": median_time(network, repeats, warmup),
         "points": len(scan[0]),
         "voxels": len(voxels.coordinates),

@@ -5,7 +5,8 @@ Our format is a ``torch.save`` dict ``{"format": "loopclosure-descriptor", "form
 preprocessing config, the sensors the weights were trained for, the training data and the library version.
 A bare ``state_dict`` (the authors' ``torch.save(model.state_dict())``, optionally with DataParallel's
 ``module.`` prefix or nested under ``"model"`` / ``"state_dict"``) loads too: its architecture is read off the
-kernel shapes and it is taken to be the authors' default SI preprocessing, for unknown sensors.
+kernel shapes and it is given the authors' own preprocessing (``PreprocessConfig.authors()``, their KITTI / USyd
+``.bin`` path), for unknown sensors.
 Every failure (unreadable file, other architecture, wrong keys or shapes) is a WeightsError naming the file.
 """
 
@@ -111,7 +112,11 @@ def load_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "
         header, state_dict = _read_ours(payload, path)
     else:
         state_dict = strip_prefix(_find_state_dict(payload, path))
-        header = CheckpointHeader(model_config=infer_config(state_dict, path).to_dict(), authors_layout=True)
+        header = CheckpointHeader(
+            model_config=infer_config(state_dict, path).to_dict(),
+            preprocess_config=PreprocessConfig.authors().to_dict(),
+            authors_layout=True,
+        )
     model = MinkUNeXt(header.model, initialize=False)
     load_strict(model, state_dict, path)
     return Checkpoint(model.to(device).eval(), header, path)

@@ -28,10 +28,10 @@ from loopclosure.sparse.deterministic import linear, mm, outer_sum, row_sum, sca
 from loopclosure.sparse.parallel import block_rows, blocks, engine_threads, run_blocks
 from loopclosure.sparse.tensor import SparseTensor
 
-# Layers with at most this many multiply-adds per pair, or this many in all, run the compiled row kernel: it
-# matched BLAS up to 64 -> 64 channels on 25k LiDAR voxels, and below this much work handing each offset's
-# product to BLAS (~40 us a call) costs more than the product.
-DIRECT_MACS_PER_PAIR = 64 * 64
+# Layers with at most this many multiply-adds per pair, or this many in all, run the compiled row kernel:
+# BLAS needs wider products to beat it, and below this much work handing each offset's product to BLAS
+# (~40 us a call) costs more than the product.
+DIRECT_MACS_PER_PAIR = 16 * 16
 DIRECT_MACS = 16_000_000
 
 

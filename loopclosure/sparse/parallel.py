@@ -83,9 +83,11 @@ def blocks(rows: int, size: int) -> list[tuple[int, int]]:
 
 
 def run_blocks(spans: list[tuple[int, int]], work: Callable[[int, int], None]) -> None:
-    """``work(start, stop)`` for every span, outside autograd, shared between the workers in contiguous groups.
+    """``work(start, stop)`` for every span, outside autograd, shared between the workers.
 
-    Each span runs exactly as it would alone, so the results do not depend on how many workers there are.
+    Each span runs exactly as it would alone, so the results do not depend on how many workers there are or
+    which of them takes a span. Workers take the next span when they are free, so one that the machine's
+    other work holds back takes fewer.
     """
     with engine_threads(), torch.no_grad():
         count = min(workers(), len(spans), _CPUS)
@@ -93,22 +95,32 @@ def run_blocks(spans: list[tuple[int, int]], work: Callable[[int, int], None]) -
             for start, stop in spans:
                 work(start, stop)
             return
-        groups = [spans[i * len(spans) // count : (i + 1) * len(spans) // count] for i in range(count)]
+        queue = _SpanQueue(spans)
         inference = torch.is_inference_mode_enabled()
-        futures = [_executor().submit(_run_group, group, work, inference) for group in groups[1:]]
+        futures = [_executor().submit(_drain, queue, work, inference) for _ in range(count - 1)]
         try:
-            _run_group(groups[0], work, inference)
+            _drain(queue, work, inference)
         finally:
             for future in futures:
                 future.result()
 
 
-def _run_group(group: list[tuple[int, int]], work: Callable[[int, int], None], inference: bool) -> None:
+class _SpanQueue:
+    def __init__(self, spans: list[tuple[int, int]]):
+        self._spans = iter(spans)
+        self._lock = threading.Lock()
+
+    def next(self) -> tuple[int, int] | None:
+        with self._lock:
+            return next(self._spans, None)
+
+
+def _drain(queue: _SpanQueue, work: Callable[[int, int], None], inference: bool) -> None:
     _local.in_task = True
     try:
         with engine_threads(), torch.inference_mode(inference), torch.no_grad():  # modes are per thread
-            for start, stop in group:
-                work(start, stop)
+            while (span := queue.next()) is not None:
+                work(*span)
     finally:
         _local.in_task = False
 

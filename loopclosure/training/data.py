@@ -18,7 +18,7 @@ import torch
 
 from loopclosure.errors import DataError
 from loopclosure.geometry import atomic_write
-from loopclosure.preprocess import PreprocessConfig, Voxels, prepare_points, quantize
+from loopclosure.preprocess import PreprocessConfig, Voxels, prepare_points
 from loopclosure.sensors import SensorProfile
 from loopclosure.training.augment import Augmenter
 from loopclosure.training.tuples import sequence_positions
@@ -193,7 +193,7 @@ class VoxelBatcher:
             prepared.coordinates, prepared.features = self._augment(
                 prepared.coordinates, prepared.features, rng, transform
             )
-        return quantize(prepared, config.quantization_for(sensor), config.voxel_feature)
+        return config.voxelize(prepared, sensor)
 
     def _augment(self, coords, features, rng, transform):
         if features is None:

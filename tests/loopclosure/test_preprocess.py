@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from loopclosure.errors import DataError, EmptyScanError, NonFiniteError
+from loopclosure.errors import ConfigError, DataError, EmptyScanError, NonFiniteError
 from loopclosure.preprocess import (
     CARTESIAN_QUANTIZATION,
     SPHERICAL_QUANTIZATION,
@@ -279,3 +279,69 @@ def test_equalisation_equals_skimage_on_constant_and_tied_intensity():
     rng = np.random.default_rng(1)
     for values in (np.full(100, 7.0), rng.integers(0, 4, 1000).astype(float), rng.random(3), np.array([2.5])):
         assert np.array_equal(equalize_intensity(values), equalize_hist(values, nbins=256))
+
+
+def authors_literal_voxels(pc: np.ndarray, phi_offset: float) -> dict:
+    """The MinkUNeXt-SI authors' steps, point by point as their loader does (pnv_raw.py, spherical_coords.py,
+    ME.utils.sparse_quantize on torch tensors), with numpy 1.21's scalar promotion written out: a float32 angle
+    plus or minus a Python number was a float64. No shuffle. Returns {voxel: feature}."""
+    import torch
+    from skimage.exposure import equalize_hist
+
+    rows = []
+    for point in pc:
+        if (np.abs(point[:3]) < 1e-4).all():
+            continue
+        r = np.linalg.norm(point[:3])
+        theta = np.rad2deg(np.arctan2(point[1], point[0]))
+        if theta < 0:
+            theta = np.float64(theta) + 360
+        phi = np.float64(np.rad2deg(np.arccos(point[2] / r))) - phi_offset
+        rows.append([r, theta, phi, point[3]])
+    pc = np.array(rows)
+    pc[:, 3] = equalize_hist(pc[:, 3])
+    cloud, reflec = torch.tensor(pc[:, :3], dtype=torch.float), torch.tensor(pc[:, 3], dtype=torch.float)
+    cells = (cloud / torch.Tensor([0.1, 2.0, 1.875])).floor().int()
+    voxels = {}
+    for cell, feature in zip(map(tuple, cells.tolist()), reflec.tolist(), strict=True):
+        voxels.setdefault(cell, feature)  # the first point of each voxel
+    return voxels
+
+
+@pytest.mark.parametrize(("dataset", "stored"), [("kitti", np.float32), ("oxford", np.float64)])
+def test_authors_preset_reproduces_their_pipeline_bit_for_bit(dataset, stored):
+    root = os.environ.get("LOOPCLOSURE_TEST_DATA")
+    if root is None:
+        pytest.skip("LOOPCLOSURE_TEST_DATA is not set: no real KITTI scan on this machine")
+    raw = np.fromfile(Path(root) / "kitti/sequences/00/velodyne/000000.bin", dtype=np.float32).reshape(-1, 4)
+    pc = raw.astype(stored)  # KITTI / USyd files are float32; IntensityOxford float64 (same real geometry here)
+    pc[:20, :3] = 0.0  # rows the authors skip as "at the origin"
+    config = PreprocessConfig.authors(dataset)
+    sensor = get_sensor("hdl64")
+    voxels = config.voxelize(prepare_points(pc[:, :3], pc[:, 3], sensor, config), sensor)
+    ours = {tuple(c): float(f) for c, f in zip(voxels.coordinates.tolist(), voxels.features[:, 0], strict=True)}
+    theirs = authors_literal_voxels(pc, sensor.phi_offset_deg)
+    assert len(ours) == len(theirs) > 10_000
+    assert ours == theirs
+    default = preprocess(pc[:, :3], pc[:, 3], sensor)  # not the authors': the sensor's range, no equalisation
+    assert len(default.coordinates) != len(voxels.coordinates)
+
+
+def test_authors_nclt_preset_applies_their_horizontal_and_height_filter():
+    points = np.array([[10.0, 0, -1.0], [79.9, 10.0, -2.0], [10.0, 0, 0.0], [90.0, 0, -3.0], [3.0, 4.0, -0.6]])
+    prepared = prepare_points(points, np.arange(5.0), "hdl32", PreprocessConfig.authors("nclt"))
+    assert np.allclose(prepared.coordinates[:, 0], np.linalg.norm(points[[0, 4]], axis=1))  # (79.9, 10) lies past 80 m
+    with pytest.raises(ConfigError, match="no authors' preset for dataset 'arvc'"):
+        PreprocessConfig.authors("arvc")
+
+
+def test_headerless_authors_checkpoints_get_the_authors_preprocessing(tmp_path):
+    import torch
+
+    from loopclosure.models.checkpoint import load_checkpoint
+    from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
+
+    model = MinkUNeXt(MinkUNeXtConfig(width=0.125), seed=0)
+    torch.save(model.state_dict(), tmp_path / "authors.pth")
+    header = load_checkpoint(tmp_path / "authors.pth").header
+    assert header.authors_layout and header.preprocess == PreprocessConfig.authors()
