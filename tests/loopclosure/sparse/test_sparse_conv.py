@@ -1,5 +1,6 @@
 """Sparse convolutions against dense ``conv3d`` / ``conv_transpose3d`` masked to the active sites."""
 
+import numpy as np
 import pytest
 import torch
 from _sparse_helpers import ORIGIN, dense_conv, dense_conv_transpose, dense_of, random_sites, site_mask
@@ -7,6 +8,17 @@ from _sparse_helpers import ORIGIN, dense_conv, dense_conv_transpose, dense_of, 
 from loopclosure import sparse as ME
 
 GRID, BATCH = 6, 3
+
+
+@pytest.fixture(autouse=True, params=["compiled rows", "blas products"])
+def cpu_path(request, monkeypatch):
+    """Every test runs on both CPU paths: the compiled row kernel (narrow layers) and the blocked BLAS one."""
+    import loopclosure.sparse.conv as conv
+
+    if request.param == "blas products":
+        monkeypatch.setattr(conv, "DIRECT_MACS_PER_PAIR", 0)
+        monkeypatch.setattr(conv, "DIRECT_MACS", 0)
+    return request.param
 
 
 def _input(channels: int, stride: int = 1, seed: int = 0, density: float = 0.3):
@@ -199,3 +211,35 @@ def test_negative_coordinates_floor_parents():
     out = ME.MinkowskiConvolution(1, 1, kernel_size=2, stride=2)(x)
     assert sorted(map(tuple, out.C.tolist())) == [(0, -4, 0, 0), (0, -2, -2, -2), (0, 0, 0, 0)]
     assert ORIGIN % 4 == 0
+
+
+@pytest.mark.parametrize(("size", "stride"), [(3, 1), (5, 1), (2, 2)])
+def test_the_per_offset_cuda_form_matches_the_cpu_tables(size, stride):
+    """The GPU code path (per-offset pairs from sorted keys, gather / product / scatter per offset) run on CPU
+    tensors gives the CPU kernels' results, forward and both gradients."""
+    from loopclosure.sparse.conv import _kernel_gradient_by_offset, convolve, gather_mm_scatter, kernel_gradient
+    from loopclosure.sparse.coordinates import build_kernel_map, kernel_offsets
+
+    x = _input(6, seed=21 + size)
+    manager = x.coordinate_manager
+    out_key = manager.stride(x.coordinate_key, (stride,) * 3)
+    table_map = manager.kernel_map(x.coordinate_key, out_key, (size,) * 3, (1, 1, 1))
+    offsets = kernel_offsets((size,) * 3, (1, 1, 1))
+    out_coordinates = None if stride == 1 else manager.coordinates(out_key)
+    index = manager._index(x.coordinate_key, offsets.abs().max(0).values + stride, out_coordinates)
+    pair_map = build_kernel_map(index, out_coordinates, offsets, 1)
+    assert pair_map._neighbors is None and table_map._in_maps is None  # the two forms, built independently
+    assert np.array_equal(pair_map.neighbors, table_map.neighbors)
+    g = torch.Generator().manual_seed(size)
+    features = x.F.detach()
+    kernel = torch.randn(size**3, 6, 4, generator=g, dtype=torch.float64)
+    grad = torch.randn(table_map.n_out, 4, generator=g, dtype=torch.float64)
+    assert torch.allclose(gather_mm_scatter(features, kernel, pair_map), convolve(features, kernel, table_map))
+    assert torch.allclose(
+        gather_mm_scatter(grad, kernel.transpose(1, 2), pair_map.transposed()),
+        convolve(grad, kernel.transpose(1, 2), table_map.transposed()),
+    )
+    assert torch.allclose(
+        _kernel_gradient_by_offset(features, grad, pair_map, kernel.shape),
+        kernel_gradient(features, grad, table_map, kernel.shape),
+    )
