@@ -44,6 +44,7 @@ class DataConfig(_Strict):
     cache_dir: str | None = Field(
         "~/.cache/loopclosure/train", description="cache of the read/rendered scans (None: no cache)"
     )
+    cache_workers: int = Field(1, ge=1, description="processes that render / read scans into the cache")
 
 
 class ModelConfig(_Strict):

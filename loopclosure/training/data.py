@@ -99,19 +99,58 @@ class ScanSet:
         points = np.asarray(frame.points, dtype=np.float32)
         intensity = None if frame.intensity is None else np.asarray(frame.intensity, dtype=np.float32)
         if path is not None:
-            arrays = {"points": points} if intensity is None else {"points": points, "intensity": intensity}
-            with atomic_write(path, "wb") as handle:
-                np.savez(handle, **arrays)
+            _write_cached_scan(path, points, intensity)
         return points, intensity
 
-    def fill_cache(self, progress: Callable[[], None] | None = None) -> None:
-        """Read (render) every element not cached yet."""
+    def fill_cache(self, progress: Callable[[int], None] | None = None, workers: int = 1) -> None:
+        """Read (render) every element not cached yet; ``progress(n)`` after every n elements.
+
+        With ``workers`` > 1 and sequences that carry a ``uri``, whole sequences go to worker processes that
+        reopen them (a simulator builds its world once per sequence), so rendering uses every core.
+        """
+        missing: dict[int, list[int]] = {}
         for i in range(len(self)):
             path = self.cache_path(i)
             if path is None or not path.exists():
-                self.scan(i)
-            if progress is not None:
-                progress()
+                missing.setdefault(int(self.source[i]), []).append(i)
+            elif progress is not None:
+                progress(1)
+        reopenable = all(getattr(self.sequences[k], "uri", None) for k in missing)
+        if workers <= 1 or len(missing) <= 1 or not reopenable:
+            for elements in missing.values():
+                for i in elements:
+                    self.scan(i)
+                    if progress is not None:
+                        progress(1)
+            return
+        import multiprocessing
+
+        jobs = [
+            (self.sequences[k].uri, [int(self.frame[i]) for i in elements], [self.cache_path(i) for i in elements])
+            for k, elements in missing.items()
+        ]
+        with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+            for done in pool.imap_unordered(_cache_sequence_frames, jobs):
+                if progress is not None:
+                    progress(done)
+
+
+def _cache_sequence_frames(job: tuple[str, list[int], list[Path]]) -> int:
+    """Worker of ``ScanSet.fill_cache``: reopen one sequence by its URI and cache the given frames."""
+    from odometry.datasets import open_sequence
+
+    uri, frames, paths = job
+    sequence = open_sequence(uri)
+    one = ScanSet([sequence], np.zeros(len(frames), np.int64), np.asarray(frames), np.zeros((len(frames), 2)), None)
+    for i, path in enumerate(paths):
+        _write_cached_scan(path, *one.scan(i))
+    return len(paths)
+
+
+def _write_cached_scan(path: Path, points: np.ndarray, intensity: np.ndarray | None) -> None:
+    arrays = {"points": points} if intensity is None else {"points": points, "intensity": intensity}
+    with atomic_write(path, "wb") as handle:
+        np.savez(handle, **arrays)
 
 
 #: Different simulated worlds reuse the same coordinates; their elements are kept this far apart.

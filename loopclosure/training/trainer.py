@@ -243,7 +243,7 @@ class Trainer:
                     continue
                 with progress_bar(transient=self.quiet) as bar:
                     task = bar.add_task(f"caching {name} scans", total=len(scans), unit="scans")
-                    scans.fill_cache(lambda task=task: bar.advance(task))
+                    scans.fill_cache(lambda n, task=task: bar.advance(task, n), self.config.data.cache_workers)
         if self.dist.enabled:
             torch.distributed.barrier()
 
@@ -251,7 +251,9 @@ class Trainer:
         return [collate(part, self.device) for part in chunked(voxels, self.config.chunk_size)]
 
     # training -----------------------------------------------------------------------------------------
-    def train_epoch(self) -> EpochResult:
+    def train_epoch(self, deadline: float | None = None) -> EpochResult | None:
+        """One epoch (the rest of it after a mid-epoch resume); None when ``deadline`` (``time.monotonic``)
+        passed first, after the state of the last step was saved."""
         epoch, progress = self.epoch, self.progress
         self.sampler.set_epoch(epoch)
         batches = self.sampler.batches()
@@ -279,8 +281,12 @@ class Trainer:
                     console.print(
                         f"epoch {epoch + 1} step {step + 1}/{len(batches)} loss {loss:.4f} {rate:.2f} samples/s"
                     )
-                if every and progress.steps % every == 0 and progress.steps < len(batches) and self.dist.is_main:
-                    self.save_state(self.out_dir / "last.pt")
+                out_of_time = deadline is not None and time.monotonic() >= deadline and progress.steps < len(batches)
+                if every and progress.steps % every == 0 and progress.steps < len(batches) or out_of_time:
+                    if self.dist.is_main:
+                        self.save_state(self.out_dir / "last.pt")
+                if out_of_time:
+                    return None
         self.scheduler.step()
         self.epoch += 1
         self.progress = EpochProgress()
@@ -345,8 +351,9 @@ class Trainer:
         distances = true_match_distances(*self._validation_inputs())
         return float(np.quantile(distances, LOOP_THRESHOLD_QUANTILE)) if len(distances) else None
 
-    def run(self, max_epochs: int | None = None) -> list[EpochResult]:
-        """Train until ``config.epochs`` (or ``max_epochs`` more epochs); returns the epochs run here."""
+    def run(self, max_epochs: int | None = None, deadline: float | None = None) -> list[EpochResult]:
+        """Train until ``config.epochs`` (or ``max_epochs`` more epochs, or until ``deadline`` on
+        ``time.monotonic``, resumable from last.pt); returns the epochs completed here."""
         self.fill_caches()
         results = []
         if self.dist.is_main and not self.quiet:
@@ -355,7 +362,9 @@ class Trainer:
                 f"validation on {0 if self.val_set is None else len(self.val_set)}; from epoch {self.epoch}"
             )
         while self.epoch < self.config.epochs and (max_epochs is None or len(results) < max_epochs):
-            result = self.train_epoch()
+            result = self.train_epoch(deadline)
+            if result is None:
+                break
             val = {}
             if self.config.val_every and result.epoch % self.config.val_every == 0:
                 val = self.validate()

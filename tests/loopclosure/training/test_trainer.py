@@ -198,3 +198,35 @@ def test_scan_cache_key_follows_the_simulator_render_version(monkeypatch):
     assert _sequence_key(open_sequence("sim:town?frames=2")) == key  # same URI, same renders: same cache
     monkeypatch.setattr(SimSequence, "render_version", "changed")
     assert _sequence_key(sequence) != key  # old renders are not reused once the simulator changes
+
+
+def test_a_deadline_stops_after_one_step_with_a_state_that_resumes_exactly(tmp_path):
+    import time
+
+    straight = Trainer(small_config(tmp_path / "a", batch_size=8), model=toy(), sequences=sessions(), quiet=True)
+    straight.run()
+    config = small_config(tmp_path / "b", batch_size=8)
+    stopped = Trainer(config, model=toy(), sequences=sessions(), quiet=True)
+    assert stopped.run(deadline=time.monotonic()) == []
+    assert stopped.epoch == 0 and stopped.progress.steps == 1
+    resumed = Trainer(config, model=toy(), sequences=sessions(), quiet=True)
+    assert resumed.progress.steps == 1
+    resumed.run()
+    for key, value in straight.model.state_dict().items():
+        assert torch.equal(resumed.model.state_dict()[key], value), key
+
+
+def test_cache_filled_by_worker_processes_equals_the_serial_one(tmp_path):
+    from loopclosure.training.data import scan_set
+    from odometry.datasets import open_sequence
+
+    uris = ["sim:town?frames=3&sensor=vlp16", "sim:town?frames=2&sensor=vlp16&seed=4"]
+    serial = scan_set([open_sequence(u) for u in uris], 0.0, tmp_path / "serial")
+    parallel = scan_set([open_sequence(u) for u in uris], 0.0, tmp_path / "parallel")
+    counts = []
+    serial.fill_cache()
+    parallel.fill_cache(counts.append, workers=2)
+    assert sorted(counts) == [2, 3]
+    for i in range(len(serial)):
+        a, b = np.load(serial.cache_path(i)), np.load(parallel.cache_path(i))
+        assert np.array_equal(a["points"], b["points"]) and np.array_equal(a["intensity"], b["intensity"])
