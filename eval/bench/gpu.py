@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import yaml
 
-from eval.bench.common import machine_info, print_table, write_json
+from eval.bench.common import machine_info, median_time, print_table, write_json
 from eval.bench.descriptor import synthetic_scan
 
 CAMPAIGN_CONFIG = Path(__file__).resolve().parents[2] / "loopclosure" / "configs" / "campaign_sim_multisensor.yaml"
@@ -101,15 +101,10 @@ def full_width_timing(device: str, repeats: int = 10) -> dict[str, float]:
         model.zero_grad(set_to_none=True)
         synchronize(device)
 
-    figures = {}
-    for name, fn in (("ms_23k_full_forward", forward), ("ms_23k_full_train", train_step)):
-        fn()
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - start)
-        figures[name] = float(np.median(times) * 1e3)
+    figures = {
+        "ms_23k_full_forward": median_time(forward, repeats) * 1e3,
+        "ms_23k_full_train": median_time(train_step, repeats) * 1e3,
+    }
     descriptor.model.eval()
     figures["voxels_23k"] = float(len(voxels[0].coordinates))
     figures["paper_anchor_ratio"] = figures["ms_23k_full_forward"] / PAPER_ANCHOR_MS_23K
