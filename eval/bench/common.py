@@ -75,6 +75,31 @@ def interleaved_times(fns: dict[str, Callable[[], object]], repeats: int, warmup
     return {name: Timing(statistics.median(wall[name]), statistics.median(cpu[name])) for name in fns}
 
 
+@dataclass(frozen=True)
+class GemmRate:
+    """GFLOP per wall second and per CPU second (of this process, all threads)."""
+
+    wall_gflops: float
+    cpu_gflops: float
+
+
+def dense_gemm_rate(threads: int, size: int = 2048, repeats: int = 3) -> GemmRate:
+    """The rate of a large square float32 ``torch.mm`` at ``threads`` threads: the machine's real GEMM rate,
+    for efficiency figures that cannot exceed 1 by a badly shaped reference."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        g = torch.Generator().manual_seed(0)
+        a, b = torch.randn(size, size, generator=g), torch.randn(size, size, generator=g)
+        best = interleaved_times({"mm": lambda: a @ b}, repeats)["mm"]
+    finally:
+        torch.set_num_threads(previous)
+    flops = 2.0 * size**3 / 1e9
+    return GemmRate(flops / best.wall_s, flops / best.cpu_s)
+
+
 def print_table(title: str, headers: Sequence[str], rows: Sequence[Sequence[object]]) -> None:
     table = Table(title=title)
     for header in headers:

@@ -16,6 +16,12 @@ including the kernel maps, which are built per scan). ``ms_*`` is the sum of the
 ``*_network_cpu`` is the CPU time (``time.process_time``, all threads) of one more forward: on a shared machine
 it is steadier than the wall time, which waits for the CPU.
 
+``ms_120k_shipped``: the installed default weights with their own preprocessing on the whole scan, all stages.
+``flop_efficiency_full_23k``: the full network's multiply-adds on the 23k scan (counted from its kernel maps,
+``gmac_full_23k``) per second of its forward, over the dense GEMM rate measured in the same run at the same
+thread count (2048^3 products, ``dense_gemm_gflops``). ``fixed_cost_share_full``: the full network's 4k-point
+forward over its 23k-point forward (what does not scale with the work).
+
 Peak memory: ``peak_mb_23k_full`` is the growth of the peak resident set (``VmHWM``; ``ru_maxrss`` elsewhere) over one
 forward pass, measured in a fresh subprocess after the model and the voxels are in memory (tracemalloc does not
 see torch's allocations); ``peak_mb_23k_full_with_model`` is the growth since the interpreter started (weights,
@@ -36,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from eval.bench.common import machine_info, median_time, print_table, write_json
+from eval.bench.common import dense_gemm_rate, machine_info, median_time, print_table, write_json
 from loopclosure.descriptor import MinkUNeXtDescriptor, load_descriptor
 from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
 from loopclosure.preprocess import prepare_points
@@ -117,6 +123,38 @@ def time_stages(desc: MinkUNeXtDescriptor, scan, repeats: int, warmup: int) -> d
     }
 
 
+def network_macs(desc: MinkUNeXtDescriptor, voxels) -> int:
+    """Multiply-adds of one forward, counted from the kernel maps (pairs x in x out per convolution; rows x in
+    x out for 1x1 products)."""
+    from loopclosure import sparse as ME
+
+    total = 0
+
+    def count(module, inputs, output) -> None:
+        nonlocal total
+        x = inputs[0]
+        if module.use_mm:
+            pairs = x.F.shape[0]
+        else:
+            maps = x.coordinate_manager
+            kernel_map = maps.kernel_map(
+                x.coordinate_key, output.coordinate_key, module.kernel_size, module.dilation, module.is_transpose
+            )
+            pairs = kernel_map.pair_count
+        total += pairs * module.in_channels * module.out_channels
+
+    convolutions = [
+        m for m in desc.model.modules() if isinstance(m, ME.MinkowskiConvolution | ME.MinkowskiConvolutionTranspose)
+    ]
+    hooks = [m.register_forward_hook(count) for m in convolutions]
+    try:
+        desc.embed(voxels)
+    finally:
+        for hook in hooks:
+            hook.remove()
+    return total
+
+
 def peak_memory_mb(size: str, width: float, device: str, threads: int) -> dict[str, float]:
     """Run ``_measure_memory`` in a fresh interpreter, so that earlier runs do not hold the peak."""
     command = [sys.executable, "-m", "eval.bench.descriptor", "--memory-probe", f"{size},{width},{device},{threads}"]
@@ -186,7 +224,7 @@ def run(quick: bool, threads: int) -> tuple[dict, list, str]:
         cases += [("4k", "compact", MinkUNeXtConfig.compact()), ("120k", "compact", MinkUNeXtConfig.compact())]
     figures, rows = {}, []
     with progress_bar() as bar:
-        task = bar.add_task("descriptor bench", total=len(cases) * len(devices) + 2, unit="cases")
+        task = bar.add_task("descriptor bench", total=len(cases) * len(devices) + 3, unit="cases")
         models: dict[tuple[str, str], MinkUNeXtDescriptor] = {}
         for device in devices:
             for size, label, config in cases:
@@ -212,6 +250,27 @@ def run(quick: bool, threads: int) -> tuple[dict, list, str]:
             memory = peak_memory_mb("23k", 1.0, device, threads)
             figures[f"peak_mb_23k_full{suffix}"] = memory["forward_mb"]
             figures[f"peak_mb_23k_full_with_model{suffix}"] = memory["total_mb"]
+        bar.advance(task)
+        shipped = load_descriptor("minkunext-si", sensor=SENSOR)  # the installed weights and their preprocessing
+        stages = time_stages(shipped, scans["120k"], max(repeats, 3), max(warmup, 1))
+        shipped_ms = stages["preprocess"] + stages["quantize"] + stages["network"]
+        figures["ms_120k_shipped"] = shipped_ms * 1e3
+        for stage in ("preprocess", "quantize", "network", "network_cpu"):
+            figures[f"ms_120k_shipped_{stage}"] = stages[stage] * 1e3
+        rows.append(
+            ["120k shipped", "cpu", stages["points"], stages["voxels"]]
+            + [ms(stages[s]) for s in ("preprocess", "quantize", "network", "network_cpu")]
+            + [ms(shipped_ms)]
+        )
+        full = models[("full", "cpu")]
+        macs = network_macs(full, full.voxelize([scans["23k"]]))
+        dense = dense_gemm_rate(threads)
+        figures["gmac_full_23k"] = macs / 1e9
+        figures["dense_gemm_gflops"] = dense.wall_gflops
+        figures["flop_efficiency_full_23k"] = (
+            2.0 * macs / (figures["ms_23k_full_network"] / 1e3) / 1e9 / dense.wall_gflops
+        )
+        figures["fixed_cost_share_full"] = figures["ms_4k_full_network"] / figures["ms_23k_full_network"]
         bar.advance(task)
         describe, distance = scancontext_ms(scans["23k"], 3 if quick else 20)
         figures["ms_23k_scancontext"] = describe

@@ -8,8 +8,9 @@ when the data is absent. Measured, with every engine timed in turns (interleaved
 submanifold 3x3x3 convolutions 32->32 and 64->256, forward with a cached kernel map (the figure the targets
 refer to) and with the map built, and forward+backward, against spconv ``SubMConv3d`` with its rulebook
 cached / built; the same forward with one im2col GEMM instead of per-offset products; the kernel-map build;
-the GFLOP/s achieved (2 * in * out per existing neighbour pair) against a dense ``torch.mm`` of the same channel
-sizes on as many rows; and the largest difference between our output and spconv's for the same weights.
+the GFLOP/s achieved (2 * in * out per existing neighbour pair) against the machine's dense GEMM rate (2048^3
+products at the same thread count, ``dense_gemm_gflops``), so ``gemm_efficiency_*`` cannot pass 1 by a badly shaped
+reference; and the largest difference between our output and spconv's for the same weights.
 
 Figures are CPU time of this process (``*_ms``; ratios from them): on a machine shared with other work that is
 the steadier measure of single-threaded compute. Wall-clock medians are printed and kept as ``*_wall_ms``.
@@ -24,7 +25,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from eval.bench.common import Timing, interleaved_times, machine_info, print_table, write_json
+from eval.bench.common import (
+    GemmRate,
+    Timing,
+    dense_gemm_rate,
+    interleaved_times,
+    machine_info,
+    print_table,
+    write_json,
+)
 from loopclosure import sparse as ME
 from loopclosure.progress import progress_bar
 
@@ -128,11 +137,10 @@ class _SpconvCase:
         self.conv(self.train_input).features.backward(grad)
 
 
-def bench_channels(coordinates, c_in: int, c_out: int, repeats: int, spconv) -> tuple[dict, list]:
+def bench_channels(coordinates, c_in: int, c_out: int, repeats: int, spconv, dense: GemmRate) -> tuple[dict, list]:
     g = torch.Generator().manual_seed(c_in + c_out)
     features = torch.randn(len(coordinates), c_in, generator=g)
     grad = torch.randn(len(coordinates), c_out, generator=g)
-    dense_w = torch.randn(c_in, c_out, generator=g)
     conv = ME.MinkowskiConvolution(c_in, c_out, kernel_size=3)
     x = ME.SparseTensor(features, coordinates)
     out = conv(x)  # builds and caches the kernel map
@@ -151,7 +159,6 @@ def bench_channels(coordinates, c_in: int, c_out: int, repeats: int, spconv) -> 
         "ours": lambda: conv(x),
         "ours_cold": lambda: conv(ME.SparseTensor(features, coordinates)),
         "ours_im2col": lambda: im2col_forward(features, conv.kernel, kernel_map),
-        "dense_mm": lambda: features @ dense_w,
     }
     sp = None if spconv is None else _SpconvCase(spconv, coordinates, features, conv.kernel, c_in, c_out)
     if sp is not None:
@@ -170,9 +177,9 @@ def bench_channels(coordinates, c_in: int, c_out: int, repeats: int, spconv) -> 
     train_times = interleaved_times(train, max(3, repeats // 2))
 
     tag = f"{c_in}_{c_out}"
-    ours, dense = times["ours"], times["dense_mm"]
+    ours = times["ours"]
     achieved = 2.0 * pairs * c_in * c_out / ours.cpu_s / 1e9
-    dense_gflops = 2.0 * len(coordinates) * c_in * c_out / dense.cpu_s / 1e9
+    dense_gflops = dense.cpu_gflops
     figures = {
         f"neighbour_pairs_{tag}": pairs,
         f"ours_subm_{tag}_fwd_ms": ours.cpu_s * 1e3,
@@ -181,7 +188,6 @@ def bench_channels(coordinates, c_in: int, c_out: int, repeats: int, spconv) -> 
         f"ours_subm_{tag}_fwd_im2col_ms": times["ours_im2col"].cpu_s * 1e3,
         f"ours_subm_{tag}_fwd_bwd_ms": train_times["ours"].cpu_s * 1e3,
         f"gflops_subm_{tag}": achieved,
-        f"dense_mm_gflops_{tag}": dense_gflops,
         f"gemm_efficiency_{tag}": achieved / dense_gflops,
     }
     rows = [
@@ -190,7 +196,7 @@ def bench_channels(coordinates, c_in: int, c_out: int, repeats: int, spconv) -> 
         [f"{tag} ours fwd, im2col GEMM", times["ours_im2col"].cpu_s * 1e3, times["ours_im2col"].wall_s * 1e3, ""],
         [f"{tag} ours fwd+bwd", train_times["ours"].cpu_s * 1e3, train_times["ours"].wall_s * 1e3, ""],
         [
-            f"{tag} GFLOP/s ours / dense mm",
+            f"{tag} GFLOP/s ours / dense GEMM",
             f"{achieved:.1f} / {dense_gflops:.1f}",
             "",
             f"eff {achieved / dense_gflops:.2f}",
@@ -269,6 +275,9 @@ def main(argv: list[str] | None = None) -> dict:
     coordinates, source = lidar_voxels(args.voxels)
     spconv = _spconv_modules()
     figures: dict = {"voxels": len(coordinates), "threads": args.threads}
+    dense = dense_gemm_rate(args.threads)
+    figures["dense_gemm_gflops"] = dense.cpu_gflops
+    figures["dense_gemm_gflops_wall"] = dense.wall_gflops
     with progress_bar() as progress:
         task = progress.add_task("sparse bench", total=len(CHANNELS) + 1, unit="cases")
         maps = kernel_map_times(coordinates, repeats, spconv)
@@ -287,7 +296,7 @@ def main(argv: list[str] | None = None) -> dict:
             )
         progress.advance(task)
         for c_in, c_out in CHANNELS:
-            case_figures, case_rows = bench_channels(coordinates, c_in, c_out, repeats, spconv)
+            case_figures, case_rows = bench_channels(coordinates, c_in, c_out, repeats, spconv, dense)
             figures.update(case_figures)
             rows += case_rows
             progress.advance(task)
