@@ -41,11 +41,13 @@ def as_tuple(value: int | tuple[int, ...] | list[int], dimension: int, name: str
     return values
 
 
+@functools.lru_cache(maxsize=64)
 def kernel_offsets(kernel_size: tuple[int, ...], step: tuple[int, ...]) -> torch.Tensor:
     """Offsets (kernel_volume, D) in MinkowskiEngine's order: the first spatial axis varies fastest.
 
     Odd sizes are centred, ``(i - K//2) * step``; even sizes start at the site, ``i * step``, as ME's
-    ``kernel_region`` does (so a 2x2x2 kernel with stride 2 gathers the children of a parent).
+    ``kernel_region`` does (so a 2x2x2 kernel with stride 2 gathers the children of a parent). Cached: callers
+    must not modify the tensor.
     """
     axes = [(torch.arange(k) - (k // 2 if k % 2 else 0)) * s for k, s in zip(kernel_size, step, strict=True)]
     grids = torch.meshgrid(*reversed(axes), indexing="ij")  # last meshgrid axis = spatial axis 0 = fastest
@@ -250,17 +252,17 @@ class SortedIndex:
         """The keys in a hash table (CPU), for ``neighbor_table``."""
         return kernels.hash_table(self.keys.numpy(), self.order.to(torch.int32).numpy())
 
-    def contains_box(self, coordinates: torch.Tensor, reach: torch.Tensor) -> bool:
-        """Whether every row of ``coordinates`` moved by up to ``reach`` per spatial axis stays inside the box."""
-        if coordinates.shape[0] == 0:
+    def contains_box(self, bounds: tuple[torch.Tensor, torch.Tensor] | None, reach: torch.Tensor) -> bool:
+        """Whether rows within ``bounds`` (per-column min, max; None: no rows) moved by up to ``reach`` per spatial
+        axis stay inside the box."""
+        if bounds is None:
             return True
-        rows = coordinates.to(torch.int64)
-        reach = reach.to(rows.device)
+        reach = reach.to(self.linearizer.low.device)
         low = self.linearizer.low.clone()
         high = low + self.linearizer.span - 1
         low[1:] += reach
         high[1:] -= reach
-        return bool((rows.min(0).values >= low).all()) and bool((rows.max(0).values <= high).all())
+        return bool((bounds[0] >= low).all()) and bool((bounds[1] <= high).all())
 
 
 def _offset_columns(offsets: torch.Tensor) -> dict[tuple[int, ...], list[int]]:
@@ -408,6 +410,7 @@ class CoordinateManager:
     _strided: dict[tuple[CoordinateKey, tuple[int, ...]], CoordinateKey] = field(default_factory=dict, repr=False)
     _kernel_maps: dict[tuple, KernelMap] = field(default_factory=dict, repr=False)
     _indices: dict[CoordinateKey, SortedIndex] = field(default_factory=dict, repr=False)
+    _set_bounds: dict[CoordinateKey, tuple | None] = field(default_factory=dict, repr=False)
 
     def insert(self, coordinates: torch.Tensor, tensor_stride: tuple[int, ...]) -> CoordinateKey:
         """Register a validated, duplicate-free coordinate set; the first set of a stride gets the tag ``""``."""
@@ -472,14 +475,22 @@ class CoordinateManager:
             self._sets[key] = rows
         return key
 
-    def _index(self, key: CoordinateKey, reach: torch.Tensor, out_coordinates: torch.Tensor | None) -> SortedIndex:
+    def _bounds(self, key: CoordinateKey) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Per-column (min, max) of a set's rows, int64, computed once (None for an empty set)."""
+        if key not in self._set_bounds:
+            rows = self.coordinates(key).to(torch.int64)
+            self._set_bounds[key] = (rows.min(0).values, rows.max(0).values) if rows.shape[0] else None
+        return self._set_bounds[key]
+
+    def _index(self, key: CoordinateKey, reach: torch.Tensor, out_key: CoordinateKey | None) -> SortedIndex:
         """The set's sorted index, rebuilt with a wider box if rows moved by ``reach`` could leave it."""
         index = self._indices.get(key)
         coordinates = self.coordinates(key)
-        if index is None or not index.contains_box(coordinates, reach):
+        if index is None or not index.contains_box(self._bounds(key), reach):
             pad = tuple(max(int(r), p) for r, p in zip(reach, index.pad if index else reach.tolist(), strict=True))
             index = self._indices[key] = SortedIndex.build(coordinates, pad)
-        if out_coordinates is not None and not index.contains_box(out_coordinates, reach):
+        if out_key is not None and not index.contains_box(self._bounds(out_key), reach):
+            out_coordinates = self.coordinates(out_key)
             # an unrelated output set: a one-off box covering both
             linearizer = Linearizer.covering([coordinates, out_coordinates], pad=reach)
             keys, order = torch.sort(linearizer.keys(coordinates))
@@ -514,7 +525,7 @@ class CoordinateManager:
             same_set = in_key == out_key
             out_coordinates = None if same_set else self.coordinates(out_key)
             reach = offsets.abs().max(0).values + torch.tensor(out_key.tensor_stride)
-            index = self._index(in_key, reach, out_coordinates)
+            index = self._index(in_key, reach, None if same_set else out_key)
             if index.keys.device.type == "cpu":
                 kernel_map = build_neighbor_map(index, self.coordinates(in_key), out_coordinates, offsets)
             else:

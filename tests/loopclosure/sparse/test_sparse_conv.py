@@ -226,7 +226,7 @@ def test_the_per_offset_cuda_form_matches_the_cpu_tables(size, stride):
     table_map = manager.kernel_map(x.coordinate_key, out_key, (size,) * 3, (1, 1, 1))
     offsets = kernel_offsets((size,) * 3, (1, 1, 1))
     out_coordinates = None if stride == 1 else manager.coordinates(out_key)
-    index = manager._index(x.coordinate_key, offsets.abs().max(0).values + stride, out_coordinates)
+    index = manager._index(x.coordinate_key, offsets.abs().max(0).values + stride, None if stride == 1 else out_key)
     pair_map = build_kernel_map(index, out_coordinates, offsets, 1)
     assert pair_map._neighbors is None and table_map._in_maps is None  # the two forms, built independently
     assert np.array_equal(pair_map.neighbors, table_map.neighbors)
