@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import ClassVar, Self
@@ -9,13 +10,16 @@ from typing import ClassVar, Self
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from loopclosure.errors import ConfigError
+from loopclosure.errors import ConfigError, LoopClosureError
+from loopclosure.files import read_text
 
 
 class YamlConfig(BaseModel):
     """A strict (unknown keys are errors) pydantic model with YAML input and output.
 
-    Subclasses set `kind` so errors say which config a bad file was read as.
+    Every number of a config file must be finite: NaN or infinity (``.nan``, ``.inf``, ``"nan"``) is an error
+    naming its key, as no option means anything by them. An empty file is the defaults. Subclasses set `kind`
+    so errors say which config a bad file was read as.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -24,14 +28,44 @@ class YamlConfig(BaseModel):
     @classmethod
     def from_yaml(cls, path: str | os.PathLike[str]) -> Self:
         path = Path(path)
+        if path.is_dir():
+            raise ConfigError(f"the {cls.kind} is a folder, not a YAML file", path=path)
         try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except (OSError, yaml.YAMLError) as err:
-            raise ConfigError(f"cannot read the {cls.kind}: {err}", path=path) from None
+            text = read_text(path, cls.kind)
+        except LoopClosureError as err:
+            raise ConfigError(err.reason, path=path) from None
         try:
-            return cls.model_validate(data)
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            raise ConfigError(f"the {cls.kind} is not valid YAML: {err}", path=path) from None
+        except RecursionError:
+            raise ConfigError(f"the {cls.kind} nests too deeply to be a config", path=path) from None
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise ConfigError(
+                f"the {cls.kind} must be a mapping of option: value, found a {type(data).__name__}", path=path
+            )
+        try:
+            config = cls.model_validate(data)
         except ValidationError as err:
             raise ConfigError(f"invalid {cls.kind}: {err}", path=path) from None
+        bad = next(_nonfinite_numbers(config.model_dump()), None)
+        if bad is not None:
+            raise ConfigError(f"invalid {cls.kind}: {bad[0]} is {bad[1]}, expected a finite number", path=path)
+        return config
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+def _nonfinite_numbers(value, key: str = ""):
+    """(dotted key, value) of every NaN or infinite float in a dumped config."""
+    if isinstance(value, float) and not math.isfinite(value):
+        yield key, value
+    elif isinstance(value, dict):
+        for name, item in value.items():
+            yield from _nonfinite_numbers(item, f"{key}.{name}" if key else str(name))
+    elif isinstance(value, list | tuple):
+        for position, item in enumerate(value):
+            yield from _nonfinite_numbers(item, f"{key}[{position}]")

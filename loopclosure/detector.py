@@ -42,6 +42,7 @@ class DetectorConfig(BaseModel):
     max_candidates: int = Field(3, ge=1, description="candidates passed to ICP verification per keyframe")
     max_descriptor_distance: float | None = Field(
         None,
+        gt=0,
         description="re-ranked descriptor distance above which a candidate is dropped; None: the descriptor's "
         "`loop_threshold` attribute, else a per-descriptor default (scancontext 0.4, minkunext-si 1.0)",
     )

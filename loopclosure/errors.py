@@ -45,6 +45,10 @@ class PoseMismatchError(DataError):
     """Poses and scans (or two trajectories) do not correspond: different counts or stamps."""
 
 
+class StampError(DataError):
+    """Frame stamps are not finite or do not strictly increase (equal, decreasing)."""
+
+
 class UnknownSchemeError(LoopClosureError, ValueError):
     """A sequence URI names a scheme that no reader is registered for."""
 
@@ -63,3 +67,8 @@ class MapFileError(DataError):
 
 class RegistrationError(LoopClosureError, RuntimeError):
     """A registration could not be computed (too few points, no convergence)."""
+
+
+class DroppedPointsWarning(UserWarning):
+    """Points of a scan that cannot be real returns (NaN, infinite, absurdly far) were dropped; the message
+    names the scan and counts them."""

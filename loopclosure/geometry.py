@@ -8,14 +8,15 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from loopclosure.errors import FileFormatError, PoseMismatchError
+from loopclosure.errors import FileFormatError, PoseMismatchError, StampError
+from loopclosure.files import numbered_lines, read_text
 
 
 def make_pose(rotation: np.ndarray | None = None, translation: np.ndarray | None = None) -> np.ndarray:
@@ -95,6 +96,27 @@ def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, query: np.ndarray) 
     return out
 
 
+def check_stamps(stamps: np.ndarray, path: str | os.PathLike[str], where: Callable[[int], str]) -> np.ndarray:
+    """Frame stamps must be finite and strictly increasing: SLAM interpolates poses over them and orders
+    keyframes by them. The error names ``path`` and ``where(k)`` (the line, or the frame and its file) of the
+    first bad stamp, so the user can fix it before a run rather than after."""
+    stamps = np.asarray(stamps, dtype=np.float64)
+    finite = np.isfinite(stamps)
+    if not finite.all():
+        k = int(np.flatnonzero(~finite)[0])
+        raise StampError(f"{where(k)}: stamp {stamps[k]} is not a finite number", path=path)
+    steps = np.diff(stamps)
+    if (steps <= 0).any():
+        k = int(np.flatnonzero(steps <= 0)[0]) + 1
+        kind = "equals" if steps[k - 1] == 0 else "is earlier than"
+        raise StampError(
+            f"{where(k)}: stamp {stamps[k]!r} {kind} the one before it ({stamps[k - 1]!r}): frame stamps must "
+            "strictly increase",
+            path=path,
+        )
+    return stamps
+
+
 @contextmanager
 def atomic_write(path: str | os.PathLike[str], mode: str = "w") -> Iterator:
     """Write to a temporary file beside ``path`` and rename it into place when the block succeeds.
@@ -118,41 +140,60 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "w") -> Iterator:
         raise
 
 
-def _read_rows(path: Path, columns: int) -> np.ndarray:
-    if not path.is_file():
-        raise FileFormatError("trajectory file does not exist", path=path)
-    rows = []
-    with open(path) as handle:
-        for line_no, line in enumerate(handle, start=1):
-            text = line.strip()
-            if not text or text.startswith("#"):
-                continue
-            parts = text.replace(",", " ").split()
-            if len(parts) != columns:
-                raise FileFormatError(f"line {line_no} has {len(parts)} values, expected {columns}", path=path)
-            try:
-                rows.append([float(v) for v in parts])
-            except ValueError as err:
-                raise FileFormatError(f"line {line_no} is not numeric: {err}", path=path) from None
+def _read_rows(path: Path, columns: int) -> tuple[np.ndarray, list[int]]:
+    """(values, line number of each row)."""
+    rows, numbers = [], []
+    for line_no, text in _data_lines(path):
+        parts = text.replace(",", " ").split()
+        if len(parts) != columns:
+            raise FileFormatError(f"line {line_no} has {len(parts)} values, expected {columns}", path=path)
+        try:
+            values = [float(v) for v in parts]
+        except ValueError as err:
+            raise FileFormatError(f"line {line_no} is not numeric: {err}", path=path) from None
+        if not all(np.isfinite(values)):
+            raise FileFormatError(f"line {line_no} holds NaN or infinite values", path=path)
+        rows.append(values)
+        numbers.append(line_no)
     if not rows:
         raise FileFormatError("trajectory file holds no pose", path=path)
-    values = np.asarray(rows, dtype=np.float64)
-    if not np.all(np.isfinite(values)):
-        raise FileFormatError("trajectory file holds NaN or infinite values", path=path)
-    return values
+    return np.asarray(rows, dtype=np.float64), numbers
+
+
+def _data_lines(path: Path) -> list[tuple[int, str]]:
+    if not path.is_file():
+        raise FileFormatError("trajectory file does not exist", path=path)
+    return numbered_lines(read_text(path, "trajectory file"))
+
+
+def _check_rotations(rotations: np.ndarray, path: Path) -> None:
+    """A pose's rotation must be orthonormal with determinant 1 (to 1e-3: files hold 6-9 digits)."""
+    error = np.abs(rotations @ np.swapaxes(rotations, -1, -2) - np.eye(3)).max(axis=(1, 2))
+    bad = np.flatnonzero((error > 1e-3) | (np.linalg.det(rotations) < 0))
+    if len(bad):
+        raise FileFormatError(f"pose {bad[0] + 1} (of {len(rotations)}) does not hold a rotation matrix", path=path)
 
 
 def read_kitti_poses(path: str | os.PathLike[str]) -> np.ndarray:
     """KITTI pose file: one 3x4 row-major matrix (12 values) per line."""
-    values = _read_rows(Path(path), 12)
+    values, _ = _read_rows(Path(path), 12)
     poses = np.repeat(np.eye(4)[None], len(values), axis=0)
     poses[:, :3, :4] = values.reshape(-1, 3, 4)
+    _check_rotations(poses[:, :3, :3], Path(path))
     return poses
 
 
 def read_tum_poses(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
-    """TUM trajectory file: ``stamp tx ty tz qx qy qz qw`` per line. Returns (stamps, poses)."""
-    values = _read_rows(Path(path), 8)
+    """TUM trajectory file: ``stamp tx ty tz qx qy qz qw`` per line, stamps strictly increasing. Returns
+    (stamps, poses)."""
+    values, numbers = _read_rows(Path(path), 8)
+    check_stamps(values[:, 0], path, lambda k: f"line {numbers[k]}")
+    norms = np.linalg.norm(values[:, 4:8], axis=1)
+    bad = np.flatnonzero(np.abs(norms - 1.0) > 1e-2)
+    if len(bad):
+        raise FileFormatError(
+            f"pose {bad[0] + 1} (of {len(values)}) has a quaternion of norm {norms[bad[0]]:.6g}, not 1", path=path
+        )
     poses = np.repeat(np.eye(4)[None], len(values), axis=0)
     poses[:, :3, :3] = Rotation.from_quat(values[:, 4:8]).as_matrix()
     poses[:, :3, 3] = values[:, 1:4]
@@ -186,10 +227,7 @@ def read_trajectory(path: str | os.PathLike[str], fmt: str = "auto") -> tuple[np
 
 
 def _first_data_line(path: Path) -> str:
-    if not path.is_file():
-        raise FileFormatError("trajectory file does not exist", path=path)
-    with open(path) as handle:
-        for line in handle:
-            if line.strip() and not line.lstrip().startswith("#"):
-                return line
-    raise FileFormatError("trajectory file holds no pose", path=path)
+    lines = _data_lines(path)
+    if not lines:
+        raise FileFormatError("trajectory file holds no pose", path=path)
+    return lines[0][1]

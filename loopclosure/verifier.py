@@ -21,10 +21,15 @@ Each keyframe keeps only its voxel-downsampled cloud. The GICP preparation (cova
 the same for the coarse copy) is made when a verification first needs the cloud and kept in a cache of the
 ``prepared_cache_size`` most recently used ones: most keyframes never take part in a verification, and a
 prepared HDL-64E keyframe holds about 3.5 MB (4 GB over the 1,200 keyframes of a KITTI 00 length run).
+
+small_gicp's voxel grid packs each voxel coordinate in 21 bits, so it cannot place a point more than
+``2**20 - 1`` voxels from the origin (about 524 km at 0.5 m) and prints a line to stderr for each such point.
+Those points (a corrupted scan, a wrong dtype) are dropped before it with a `DroppedPointsWarning` counting them.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -32,8 +37,12 @@ import numpy as np
 import small_gicp
 from pydantic import BaseModel, ConfigDict, Field
 
+from loopclosure.errors import DroppedPointsWarning
 from loopclosure.geometry import transform_points, yaw_pose
 from loopclosure.types import LoopConstraint
+
+#: Voxels from the origin that small_gicp's 21-bit voxel coordinates reach.
+VOXEL_GRID_HALF_WIDTH = 2**20 - 1
 
 
 class VerifierConfig(BaseModel):
@@ -126,7 +135,7 @@ class Verifier:
 
     def voxelize(self, points: np.ndarray) -> np.ndarray:
         """The (M, 3) voxel-downsampled finite points of a raw scan (float32: what a keyframe keeps and saves)."""
-        points = _finite_xyz(points)
+        points = self._usable_xyz(points)
         if len(points) < self.config.min_points:
             return points.astype(np.float32)
         cloud = small_gicp.voxelgrid_sampling(points, self.config.voxel_size, self.config.num_threads)
@@ -138,11 +147,26 @@ class Verifier:
 
     def prepare(self, cloud_ds: np.ndarray) -> PreparedCloud:
         """Prepare an already downsampled cloud (a keyframe's ``cloud_ds``, e.g. from a saved map)."""
-        fine = _prepare_one(_finite_xyz(cloud_ds), self.config)
+        fine = _prepare_one(self._usable_xyz(cloud_ds), self.config)
         if fine.usable:
             coarse = small_gicp.voxelgrid_sampling(fine.points, self.config.coarse_voxel_size, self.config.num_threads)
             fine.coarse = _prepare_one(np.asarray(coarse.points())[:, :3], self.config)
         return fine
+
+    def _usable_xyz(self, points: np.ndarray) -> np.ndarray:
+        """The finite points that fit small_gicp's voxel grid at both voxel sizes (see the module docstring)."""
+        points = _finite_xyz(points)
+        limit = VOXEL_GRID_HALF_WIDTH * min(self.config.voxel_size, self.config.coarse_voxel_size)
+        inside = np.abs(points).max(axis=1, initial=0.0) < limit
+        if not inside.all():
+            warnings.warn(
+                f"dropped {int((~inside).sum())} of {len(points)} points farther than {limit:.0f} m from the "
+                "sensor: outside the ICP voxel grid",
+                DroppedPointsWarning,
+                stacklevel=3,
+            )
+            points = points[inside]
+        return points
 
     def add(self, id: int, cloud_ds: np.ndarray) -> None:
         """Keep keyframe ``id``'s downsampled cloud (from `voxelize`); it is prepared when first verified."""

@@ -11,7 +11,7 @@ from typing import Literal
 
 import numpy as np
 
-from loopclosure.errors import DataError, EmptyScanError, NonFiniteError
+from loopclosure.errors import DataError, DroppedPointsWarning, EmptyScanError, NonFiniteError
 from loopclosure.geometry import path_length
 from loopclosure.sensors import SensorProfile
 
@@ -21,9 +21,17 @@ NonFinitePolicy = Literal["drop", "raise"]
 #: since real drivers emit NaN for missing returns), or raise `NonFiniteError`.
 DEFAULT_NONFINITE_POLICY: NonFinitePolicy = "drop"
 
+#: No LiDAR return lies this far (metres, any coordinate) from its sensor: such values come from a wrong dtype
+#: or a corrupted file, and would overflow the voxel grids of the odometry and the ICP verification.
+MAX_COORDINATE_M = 1e5
 
-class NonFinitePointsWarning(UserWarning):
+
+class NonFinitePointsWarning(DroppedPointsWarning):
     """Some points of a scan were NaN or infinite and were dropped."""
+
+
+class FarPointsWarning(DroppedPointsWarning):
+    """Some points of a scan lay beyond `MAX_COORDINATE_M` and were dropped."""
 
 
 @dataclass
@@ -67,8 +75,9 @@ def make_frame(
     """Validate raw reader output and build a `Frame`.
 
     Casts to the documented dtypes, checks that the per-point arrays have one entry per point, applies
-    the non-finite policy, and raises `EmptyScanError` for a scan with no point left. Errors name
-    ``source`` (the file) and the frame index.
+    the non-finite policy, drops points with a coordinate beyond `MAX_COORDINATE_M` (with a
+    `FarPointsWarning` that counts them), and raises `EmptyScanError` for a scan with no point left. Errors
+    name ``source`` (the file) and the frame index.
     """
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
@@ -76,6 +85,10 @@ def make_frame(
     points = points.astype(np.float64, copy=False)
     per_point = {"intensity": intensity, "times": times, "ring": ring}
     for name, values in per_point.items():
+        if values is not None and np.ndim(values) != 1:
+            raise DataError(
+                f"{name} has shape {np.shape(values)}, expected one value per point", path=source, frame=index
+            )
         if values is not None and len(values) != len(points):
             raise DataError(f"{len(values)} {name} values for {len(points)} points", path=source, frame=index)
     if len(points) == 0:
@@ -93,10 +106,21 @@ def make_frame(
             NonFinitePointsWarning,
             stacklevel=2,
         )
-        points = points[finite]
-        per_point = {k: None if v is None else np.asarray(v)[finite] for k, v in per_point.items()}
+        points, per_point = _keep(points, per_point, finite)
         if len(points) == 0:
             raise EmptyScanError("no finite point in the scan", path=source, frame=index)
+    near = np.abs(points).max(axis=1) <= MAX_COORDINATE_M
+    far = int((~near).sum())
+    if far:
+        warnings.warn(
+            f"{source or 'scan'} frame {index}: dropped {far} of {len(points)} points farther than "
+            f"{MAX_COORDINATE_M:.0f} m (largest coordinate {np.abs(points).max():.3g} m): wrong dtype or corrupted?",
+            FarPointsWarning,
+            stacklevel=2,
+        )
+        points, per_point = _keep(points, per_point, near)
+        if len(points) == 0:
+            raise EmptyScanError(f"every point lies farther than {MAX_COORDINATE_M:.0f} m", path=source, frame=index)
 
     intensity, times, ring = per_point["intensity"], per_point["times"], per_point["ring"]
     return Frame(
@@ -108,6 +132,10 @@ def make_frame(
         index=int(index),
         ring=None if ring is None else np.asarray(ring, dtype=np.int16),
     )
+
+
+def _keep(points: np.ndarray, per_point: dict, mask: np.ndarray) -> tuple[np.ndarray, dict]:
+    return points[mask], {k: None if v is None else np.asarray(v)[mask] for k, v in per_point.items()}
 
 
 class Sequence(ABC):

@@ -173,14 +173,46 @@ class PickleSets:
         return [np.asarray(entry.get(m, []), dtype=np.int64) for entry in self.queries[n]]
 
 
+#: The only globals an evaluation pickle may name: numpy scalars and arrays (pandas' ``iterrows`` gave the
+#: benchmark scripts numpy.float64 positions; positives may be arrays), under numpy 1's and 2's module names,
+#: plus what protocol 2 uses for bytes and sets. Dicts, lists, tuples, strings and numbers need no global.
+PICKLE_GLOBALS = frozenset(
+    {(module, "scalar") for module in ("numpy.core.multiarray", "numpy._core.multiarray")}
+    | {(module, "_reconstruct") for module in ("numpy.core.multiarray", "numpy._core.multiarray")}
+    | {(module, "_frombuffer") for module in ("numpy.core.numeric", "numpy._core.numeric")}
+    | {("numpy", "dtype"), ("numpy", "ndarray"), ("_codecs", "encode")}
+    | {(module, name) for module in ("builtins", "__builtin__") for name in ("set", "frozenset")}
+)
+
+
+class PlainDataUnpickler(pickle.Unpickler):
+    """Builds plain data only (`PICKLE_GLOBALS`): a pickle naming any other class or function (the way a
+    crafted pickle runs code) is refused before that object is built."""
+
+    def find_class(self, module: str, name: str):
+        if (module, name) not in PICKLE_GLOBALS:
+            raise pickle.UnpicklingError(f"it names {module}.{name}, which is not plain data: refused")
+        return super().find_class(module, name)
+
+
 def _read_pickle(path: Path):
     if not path.is_file():
         raise FileFormatError("evaluation pickle does not exist", path=path)
     try:
         with open(path, "rb") as handle:
-            return pickle.load(handle)
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ValueError) as err:
+            return PlainDataUnpickler(handle).load()
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ValueError, TypeError) as err:
         raise FileFormatError(f"not a readable pickle: {err}", path=path) from None
+    except RecursionError:
+        raise FileFormatError("not a readable pickle: it nests too deeply", path=path) from None
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool | np.bool_)
+
+
+def _is_index(value) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
 
 
 def _runs_of(data, path: Path, key_options: tuple[str, ...]) -> list[list[dict]]:
@@ -201,6 +233,11 @@ def _runs_of(data, path: Path, key_options: tuple[str, ...]) -> list[list[dict]]
                 )
             if "northing" not in entry or "easting" not in entry:
                 raise FileFormatError(f"run {run_no} entry {index} has no northing/easting", path=path)
+            position = (entry["northing"], entry["easting"])
+            if not all(_is_real(v) and np.isfinite(v) for v in position):
+                raise FileFormatError(
+                    f"run {run_no} entry {index}: northing/easting {position} are not numbers", path=path
+                )
             entries.append(entry)
         runs.append(entries)
     return runs
@@ -215,7 +252,10 @@ def load_pnv_pickles(database_pickle: str | PathLike[str], query_pickle: str | P
     for n, run in enumerate(queries):
         for i, entry in enumerate(run):
             for m, positives in ((k, v) for k, v in entry.items() if isinstance(k, int)):
-                if m >= len(database) or any(not 0 <= int(p) < len(database[m]) for p in positives):
+                values = np.asarray(positives, dtype=object).reshape(-1).tolist()
+                if not all(_is_index(p) for p in values):
+                    raise FileFormatError(f"query run {n} entry {i}: positives in run {m} are not indices", path=q_path)
+                if m >= len(database) or any(not 0 <= int(p) < len(database[m]) for p in values):
                     raise FileFormatError(f"query run {n} entry {i}: positives outside database run {m}", path=q_path)
     return PickleSets(database, queries)
 

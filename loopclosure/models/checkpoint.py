@@ -8,12 +8,20 @@ A bare ``state_dict`` (the authors' ``torch.save(model.state_dict())``, optional
 kernel shapes and it is given the authors' own preprocessing (``PreprocessConfig.authors()``, their KITTI / USyd
 ``.bin`` path), for unknown sensors.
 Every failure (unreadable file, other architecture, wrong keys or shapes) is a WeightsError naming the file.
+
+Files are read with ``torch.load(weights_only=True)`` (`read_torch_file`): tensors, dicts, lists, numbers and
+strings only, so opening a stranger's file cannot run code. Nothing is allocated from what a header says: the
+network is first built on torch's ``meta`` device and its shapes compared with the file's tensors, so a header
+claiming a huge width is an error, not a 270 GB allocation. The header's fields are type-checked (the loop
+threshold must be a positive finite number), and every weight must be a finite real number: a NaN or
+infinite weight is an error naming the tensor, not NaN descriptors later.
 """
 
 from __future__ import annotations
 
+import math
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import torch
@@ -97,15 +105,34 @@ def save_checkpoint(
         torch.save(payload, handle)
 
 
+def read_torch_file(path: str | os.PathLike[str], map_location: str | torch.device = "cpu", what: str = "checkpoint"):
+    """``torch.load(path, weights_only=True)``: plain containers, numbers, strings and tensors only (a pickled
+    object of any other type is refused, never built), every failure a `WeightsError` naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"{what} file does not exist", path=path)
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many types for a damaged file (zip, pickle, EOF, runtime)
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        if lines and lines[0].startswith("Weights only load failed"):
+            refused = next((line for line in lines if "GLOBAL" in line or "WeightsUnpickler" in line), "")
+            raise WeightsError(
+                f"the {what} holds pickled objects other than tensors and plain data, which are never built "
+                f"(they could run code): {refused}",
+                path=path,
+            ) from None
+        raise WeightsError(
+            f"cannot read the {what} ({type(exc).__name__}: {lines[0] if lines else ''})", path=path
+        ) from None
+
+
 def load_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> Checkpoint:
     """Read either format, build the matching network and load the weights strictly, in eval mode."""
     path = Path(path)
     if not path.is_file():
         raise WeightsError("weights file does not exist", path=path)
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a damaged file (zip, pickle, EOF, runtime)
-        raise WeightsError(f"cannot read the checkpoint ({type(exc).__name__}: {exc})", path=path) from exc
+    payload = read_torch_file(path)
     if not isinstance(payload, dict):
         raise WeightsError(f"expected a dict of tensors, found {type(payload).__name__}", path=path)
     if payload.get("format") == FORMAT:
@@ -117,22 +144,56 @@ def load_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "
             preprocess_config=PreprocessConfig.authors().to_dict(),
             authors_layout=True,
         )
+    check_weights(state_dict, path)
+    try:
+        with torch.device("meta"):  # shapes only: nothing of the header's size is allocated before they match
+            shapes = MinkUNeXt(header.model, initialize=False)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise WeightsError(f"checkpoint header holds an invalid model config ({exc})", path=path) from None
+    load_strict(shapes, state_dict, path, check_only=True)
     model = MinkUNeXt(header.model, initialize=False)
     load_strict(model, state_dict, path)
     return Checkpoint(model.to(device).eval(), header, path)
 
 
+def check_weights(state_dict: dict, path: Path) -> None:
+    """Every weight a tensor of finite real numbers (integer buffers such as BatchNorm's step count allowed)."""
+    for key, value in state_dict.items():
+        if not isinstance(value, torch.Tensor):
+            raise WeightsError(f"{key!r} is a {type(value).__name__}, not a tensor", path=path)
+        if value.is_complex() or value.dtype == torch.bool:
+            raise WeightsError(f"tensor {key!r} holds {value.dtype} values, expected real numbers", path=path)
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            bad = int((~torch.isfinite(value)).sum())
+            raise WeightsError(f"tensor {key!r} holds {bad} NaN or infinite values of {value.numel()}", path=path)
+
+
+#: The type each `CheckpointHeader` field must have on disk, and how an error names it.
+_HEADER_TYPES = {
+    "architecture": (str, "a name"),
+    "model_config": (dict, "a dict"),
+    "preprocess_config": (dict, "a dict"),
+    "sensors": (list, "a list of sensor names"),
+    "training_data": (str, "a text"),
+    "loop_threshold": ((int, float), "a positive number or null"),
+    "library_version": (str, "a version text"),
+    "authors_layout": (bool, "true or false"),
+}
+
+
 def _read_ours(payload: dict, path: Path) -> tuple[CheckpointHeader, dict]:
-    if payload.get("format_version", 0) > FORMAT_VERSION:
+    version = payload.get("format_version", 0)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise WeightsError(f"checkpoint format_version {version!r} is not an integer", path=path)
+    if version > FORMAT_VERSION:
         raise WeightsError(
             f"checkpoint format version {payload['format_version']} is newer than this library's "
             f"{FORMAT_VERSION}; upgrade loopclosure",
             path=path,
         )
-    try:
-        header = CheckpointHeader(**payload["header"])
-    except (KeyError, TypeError) as exc:
-        raise WeightsError(f"malformed checkpoint header ({exc})", path=path) from exc
+    if not isinstance(payload.get("state_dict"), dict):
+        raise WeightsError("checkpoint has no state_dict of tensors", path=path)
+    header = checked_header(payload.get("header"), path)
     if header.architecture != ARCHITECTURE:
         raise WeightsError(
             f"checkpoint is for architecture {header.architecture!r}, this loader builds {ARCHITECTURE!r}",
@@ -144,6 +205,29 @@ def _read_ours(payload: dict, path: Path) -> tuple[CheckpointHeader, dict]:
     except (TypeError, ValueError) as exc:
         raise WeightsError(f"checkpoint header holds an invalid config ({exc})", path=path) from exc
     return header, payload["state_dict"]
+
+
+def checked_header(values, path: Path) -> CheckpointHeader:
+    """The header of our format, every field of the type `CheckpointHeader` declares (a string where a number
+    belongs fails here, naming the file and the field, not at the first keyframe of a run)."""
+    if not isinstance(values, dict):
+        raise WeightsError("checkpoint has no header dict", path=path)
+    known = {f.name for f in fields(CheckpointHeader)}
+    unknown = sorted(map(str, set(values) - known))
+    if unknown:
+        raise WeightsError(f"checkpoint header has unknown field(s) {unknown[:MAX_LISTED]}", path=path)
+    for name, value in values.items():
+        allowed, expected = _HEADER_TYPES[name]
+        if value is None and name == "loop_threshold":
+            continue
+        if not isinstance(value, allowed) or (isinstance(value, bool) and allowed is not bool):
+            raise WeightsError(f"checkpoint header {name} is {value!r}: expected {expected}", path=path)
+    if not all(isinstance(s, str) for s in values.get("sensors", [])):
+        raise WeightsError(f"checkpoint header sensors {values['sensors']!r}: expected sensor names", path=path)
+    threshold = values.get("loop_threshold")
+    if threshold is not None and not (math.isfinite(threshold) and threshold > 0):
+        raise WeightsError(f"checkpoint header loop_threshold is {threshold!r}: expected a positive number", path=path)
+    return CheckpointHeader(**values)
 
 
 def _find_state_dict(payload: dict, path: Path) -> dict:
@@ -191,8 +275,9 @@ def infer_config(state_dict: dict, path: Path) -> MinkUNeXtConfig:
         raise WeightsError(f"cannot infer a MinkUNeXt architecture: {exc}", path=path) from exc
 
 
-def load_strict(model: MinkUNeXt, state_dict: dict, path: Path) -> None:
-    """``load_state_dict(strict=True)`` with an error that lists the mismatching keys and shapes."""
+def load_strict(model: MinkUNeXt, state_dict: dict, path: Path, check_only: bool = False) -> None:
+    """``load_state_dict(strict=True)`` with an error that lists the mismatching keys and shapes (only the
+    check with ``check_only``, e.g. for a network built on the meta device)."""
     expected = model.state_dict()
     state_dict = dict(state_dict)
     for key, value in state_dict.items():
@@ -206,7 +291,14 @@ def load_strict(model: MinkUNeXt, state_dict: dict, path: Path) -> None:
         for k, v in expected.items()
         if k in state_dict and tuple(state_dict[k].shape) != tuple(v.shape)
     ]
+    kinds = [
+        f"{k}: file {state_dict[k].dtype} vs model {v.dtype}"
+        for k, v in expected.items()
+        if k in state_dict and state_dict[k].is_floating_point() != v.is_floating_point()
+    ]
     problems = []
+    if kinds:
+        problems.append(f"{len(kinds)} value types differ {kinds[:MAX_LISTED]}")
     if missing:
         problems.append(f"{len(missing)} missing keys {missing[:MAX_LISTED]}")
     if unexpected:
@@ -215,4 +307,5 @@ def load_strict(model: MinkUNeXt, state_dict: dict, path: Path) -> None:
         problems.append(f"{len(shapes)} shape mismatches {shapes[:MAX_LISTED]}")
     if problems:
         raise WeightsError("weights do not fit the MinkUNeXt architecture: " + "; ".join(problems), path=path)
-    model.load_state_dict(state_dict, strict=True)
+    if not check_only:
+        model.load_state_dict(state_dict, strict=True)

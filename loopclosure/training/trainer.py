@@ -10,6 +10,8 @@ Exact resumption: every random choice of an epoch (batches, augmentations, point
 optimiser, scheduler, sampler and global RNG states and the position within the epoch, so 1 epoch + resume +
 1 epoch equals 2 epochs bit for bit, and a run stopped between ``checkpoint_every_steps`` checkpoints loses
 at most that many steps. Without a state to resume, ``init_weights`` warm-starts the model from a checkpoint.
+``last.pt`` holds tensors, dicts, lists, numbers and strings only (numpy's RNG state as a dict of numbers), so
+it is read back with ``torch.load(weights_only=True)``: resuming from a file cannot run code.
 
 A file named ``PAUSE`` in ``out_dir`` holds the run before its next step until the file is removed (for
 timing benchmarks on a machine the run shares).
@@ -101,7 +103,16 @@ def preprocess_config(config: TrainConfig, shuffle: bool) -> PreprocessConfig:
 # The global numpy / python generators are saved and seeded because user code and libraries may draw from
 # them; this library's own randomness uses seeded Generators.
 def rng_states() -> dict:
-    states = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}  # noqa: NPY002
+    """The global generators' states in types ``torch.load(weights_only=True)`` reads (no numpy array)."""
+    name, keys, position, has_gauss, cached_gaussian = np.random.get_state(legacy=True)  # noqa: NPY002
+    numpy_state = {
+        "name": name,
+        "keys": keys.tolist(),
+        "position": int(position),
+        "has_gauss": int(has_gauss),
+        "cached_gaussian": float(cached_gaussian),
+    }
+    states = {"torch": torch.get_rng_state(), "numpy": numpy_state, "python": random.getstate()}
     if torch.cuda.is_available():
         states["cuda"] = torch.cuda.get_rng_state_all()
     return states
@@ -109,7 +120,16 @@ def rng_states() -> dict:
 
 def set_rng_states(states: dict) -> None:
     torch.set_rng_state(states["torch"])
-    np.random.set_state(states["numpy"])  # noqa: NPY002
+    numpy_state = states["numpy"]
+    np.random.set_state(  # noqa: NPY002
+        (
+            numpy_state["name"],
+            np.asarray(numpy_state["keys"], dtype=np.uint32),
+            numpy_state["position"],
+            numpy_state["has_gauss"],
+            numpy_state["cached_gaussian"],
+        )
+    )
     random.setstate(states["python"])
     if "cuda" in states and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(states["cuda"])
@@ -431,8 +451,10 @@ class Trainer:
             torch.save(self.state(), handle)
 
     def load_state(self, path: Path) -> None:
+        from loopclosure.models.checkpoint import read_torch_file
+
+        state = read_torch_file(path, self.device, "training checkpoint")
         try:
-            state = torch.load(path, map_location=self.device, weights_only=False)
             self.model.load_state_dict(state["model"])
             self.optimizer.load_state_dict(state["optimizer"])
             self.scheduler.load_state_dict(state["scheduler"])
@@ -440,8 +462,8 @@ class Trainer:
             set_rng_states(state["rng"])
             self.epoch = int(state["epoch"])
             self.progress = EpochProgress(**state.get("progress", {}))
-        except (OSError, KeyError, RuntimeError, ValueError) as err:
-            raise WeightsError(f"cannot resume from this training checkpoint: {err}", path=path) from err
+        except (OSError, KeyError, RuntimeError, ValueError, TypeError, IndexError) as err:
+            raise WeightsError(f"cannot resume from this training checkpoint: {err!r}", path=path) from err
 
     def warm_start(self, path: Path) -> None:
         """The model's weights from a descriptor checkpoint (its header must describe this architecture)."""
@@ -493,16 +515,16 @@ def export_weights(state_path: str | Path, out: str | Path, config: TrainConfig 
 
     For a run stopped before its last epoch; the header's training text records how many epochs it had.
     """
-    from loopclosure.models.checkpoint import save_checkpoint
+    from loopclosure.models.checkpoint import read_torch_file, save_checkpoint
     from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
 
+    state = read_torch_file(state_path, "cpu", "training checkpoint")
     try:
-        state = torch.load(state_path, map_location="cpu", weights_only=False)
         config = config or TrainConfig.model_validate(state["config"])
         model = MinkUNeXt(MinkUNeXtConfig(**config.model.model_dump()))
         model.load_state_dict(state["model"])
-    except (OSError, KeyError, RuntimeError, ValueError) as err:
-        raise WeightsError(f"not a training checkpoint of this trainer: {err}", path=state_path) from err
+    except (OSError, KeyError, RuntimeError, ValueError, TypeError) as err:
+        raise WeightsError(f"not a training checkpoint of this trainer: {err!r}", path=state_path) from err
     sensors = sorted({_uri_sensor(uri) for uri in config.data.train} - {None})
     text = (
         f"{len(config.data.train)} sequences ({', '.join(config.data.train[:2])}, ...); "

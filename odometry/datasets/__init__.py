@@ -12,16 +12,23 @@ by those who use them. Each reader module documents its layout and options:
 
 Options every file reader takes: ``nonfinite=drop|raise`` (NaN/inf points dropped with a
 `odometry.frame.NonFinitePointsWarning` that counts them, or a `NonFiniteError`) and ``sensor=NAME``.
+Each reader module lists the options it takes in ``OPTIONS``: any other key, or a key given twice, is a
+`ConfigError` when the sequence is opened (a misspelt ``sensr=vlp16`` would otherwise be ignored).
+
+Frame stamps are checked when a sequence is opened: they must be finite and strictly increasing, and an
+equal, earlier or non-numeric stamp is an error naming the file and its line (or the frame and its file);
+see each reader for where its stamps come from.
 """
 
 from __future__ import annotations
 
+import difflib
 import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import parse_qsl
 
-from loopclosure.errors import UnknownSchemeError
+from loopclosure.errors import ConfigError, UnknownSchemeError
 from odometry.frame import Sequence
 
 #: scheme -> "module:factory"; each factory takes a `SequenceURI` and returns a `Sequence`.
@@ -58,7 +65,11 @@ def parse_uri(uri: str) -> SequenceURI:
     if not sep or len(scheme) < 2 or "/" in scheme or "\\" in scheme:
         # A bare path (a one-letter "scheme" would be a Windows drive letter).
         scheme, path = detect_scheme(Path(head)), head
-    options = dict(parse_qsl(query, keep_blank_values=True))
+    pairs = parse_qsl(query, keep_blank_values=True)
+    options = dict(pairs)
+    if len(options) != len(pairs):
+        twice = sorted({key for key, _ in pairs if [k for k, _ in pairs].count(key) > 1})
+        raise ConfigError(f"option(s) {', '.join(twice)} given more than once in {text!r}")
     return SequenceURI(scheme=scheme.lower(), path=path, options=options, text=text)
 
 
@@ -88,10 +99,26 @@ def open_sequence(uri: str) -> Sequence:
         raise UnknownSchemeError(f"unknown sequence scheme {parsed.scheme!r} in {uri!r}; known schemes: {known}")
     module_name, _, factory = target.partition(":")
     module = importlib.import_module(module_name)
+    check_options(parsed, module.OPTIONS)
     sequence = getattr(module, factory)(parsed)
     sequence.uri = parsed.text
     sequence.scheme = parsed.scheme
     return sequence
 
 
-__all__ = ["READERS", "SequenceURI", "detect_scheme", "open_sequence", "parse_uri"]
+def check_options(uri: SequenceURI, allowed: frozenset[str]) -> None:
+    """A `ConfigError` for an option the reader does not take, with the closest one it does take."""
+    unknown = sorted(set(uri.options) - allowed)
+    if not unknown:
+        return
+    hints = []
+    for key in unknown:
+        close = difflib.get_close_matches(key, allowed, 1)
+        hints.append(f"{key} (did you mean {close[0]}?)" if close else key)
+    raise ConfigError(
+        f"{uri.scheme}: does not take option(s) {', '.join(hints)} in {uri.text!r}; "
+        f"it takes {', '.join(sorted(allowed))}"
+    )
+
+
+__all__ = ["READERS", "SequenceURI", "check_options", "detect_scheme", "open_sequence", "parse_uri"]

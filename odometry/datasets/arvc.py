@@ -32,19 +32,22 @@ from pathlib import Path
 import numpy as np
 
 from loopclosure.errors import ConfigError, DataError, EmptyScanError, FileFormatError
+from loopclosure.files import decode_text
 from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.common import (
     column_index,
+    fields_option,
     frame_from_fields,
     is_number,
     list_option,
+    name_stamps_checked,
     nonfinite_option,
     numeric_columns,
-    parse_stamp,
     read_csv_table,
     sensor_option,
     sort_by_name,
+    stamp_column,
     stamp_from_name,
     time_unit_option,
 )
@@ -55,6 +58,8 @@ _TIME_NAMES = ("timestamp", "time", "stamp", "utime")
 _METRIC_NAMES = (("x", "easting", "utm_x", "east"), ("y", "northing", "utm_y", "north"), ("z", "altitude", "alt"))
 _LATLON_NAMES = (("latitude", "lat"), ("longitude", "lon", "lng"), ("altitude", "alt", "height"))
 
+OPTIONS = frozenset({"fields", "scans", "gps", "gps_columns", "outside", "sensor", "nonfinite", "time_unit"})
+
 
 def _first(header: list[str], names: tuple[str, ...]) -> int | None:
     return next((header.index(n) for n in names if n in header), None)
@@ -62,7 +67,7 @@ def _first(header: list[str], names: tuple[str, ...]) -> int | None:
 
 def read_gps(path: Path, columns: tuple[str, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
     """(stamps in seconds, positions (M, 3) in metres) of a GPS CSV, sorted by time."""
-    header, rows = read_csv_table(path)
+    header, rows, lines = read_csv_table(path)
     if not rows:
         raise FileFormatError("GPS CSV has no row", path=path)
     latlon = False
@@ -82,8 +87,8 @@ def read_gps(path: Path, columns: tuple[str, ...] = ()) -> tuple[np.ndarray, np.
         if None in index:
             raise FileFormatError(f"cannot find time and position columns in {header}; use gps_columns=", path=path)
         index += [] if height is None else [height]
-    stamps = np.asarray([parse_stamp(row[index[0]]) for row in rows])
-    values = numeric_columns([[row[k] for k in index[1:]] for row in rows], path)
+    stamps = stamp_column([row[index[0]] for row in rows], lines, path)
+    values = numeric_columns([[row[k] for k in index[1:]] for row in rows], lines, path)
     if values.shape[1] == 2:
         values = np.column_stack([values, np.zeros(len(values))])
     if latlon:
@@ -105,8 +110,8 @@ def read_scan_csv(path: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
     """Named columns of one scan CSV (numpy's C parser: an OS1-128 scan has 131,072 lines)."""
     if not path.is_file():
         raise DataError("scan file does not exist", path=path)
-    with open(path) as handle:
-        first = handle.readline().strip()
+    with open(path, "rb") as handle:
+        first = decode_text(handle.readline(), path, "scan CSV").strip()
     if not first:
         raise EmptyScanError("scan file is empty", path=path)
     delimiter = "," if "," in first else None
@@ -181,7 +186,7 @@ def open_arvc(uri: SequenceURI) -> ArvcSequence:
     sensor = sensor_option(uri, "os1_128")
     named = [stamp_from_name(p.stem) for p in files]
     stamps = (
-        np.asarray(named, dtype=np.float64)
+        name_stamps_checked(np.asarray(named, dtype=np.float64), files)
         if all(s is not None for s in named)
         else np.arange(len(files), dtype=np.float64) / sensor.rate_hz
     )
@@ -209,7 +214,7 @@ def open_arvc(uri: SequenceURI) -> ArvcSequence:
         positions,
         sensor,
         name=f"arvc-{root.name}",
-        fields=list_option(uri, "fields", ()),
+        fields=fields_option(uri),
         nonfinite=nonfinite_option(uri),
         time_unit=time_unit_option(uri),
     )

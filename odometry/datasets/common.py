@@ -19,11 +19,13 @@ from __future__ import annotations
 
 from os import PathLike
 from pathlib import Path
-from typing import get_args
+from typing import NamedTuple, get_args
 
 import numpy as np
 
 from loopclosure.errors import ConfigError, DataError, FileFormatError
+from loopclosure.files import numbered_lines, read_text
+from loopclosure.geometry import check_stamps
 from loopclosure.sensors import SensorProfile, get_sensor
 from odometry.datasets import SequenceURI
 from odometry.frame import DEFAULT_NONFINITE_POLICY, Frame, NonFinitePolicy, make_frame
@@ -78,6 +80,15 @@ def list_option(uri: SequenceURI, key: str, default: tuple[str, ...]) -> tuple[s
     return tuple(part.strip() for part in value.split(","))
 
 
+def fields_option(uri: SequenceURI) -> tuple[str, ...]:
+    """The ``fields=`` column names: each named once (``_`` skips a column and may repeat), none empty."""
+    fields = list_option(uri, "fields", ())
+    named = [name.lower() for name in fields if name != "_"]
+    if "" in named or len(set(named)) != len(named):
+        raise ConfigError(f"fields={uri.option('fields')!r} in {uri.text!r}: name each column once (_ skips one)")
+    return fields
+
+
 def time_unit_option(uri: SequenceURI) -> str:
     unit = uri.option("time_unit", "auto")
     if unit != "auto" and unit not in TIME_UNITS:
@@ -100,9 +111,54 @@ def stamp_from_name(stem: str) -> float | None:
 
 def parse_stamp(text: str) -> float:
     """Seconds of a stamp column or file name: an epoch stamp in any unit (see `stamp_from_name`), else
-    the number as it is (already seconds, e.g. since the start of the run)."""
+    the number as it is (already seconds, e.g. since the start of the run). Raises ValueError for text that
+    is not a number."""
     stamp = stamp_from_name(text)
     return float(text) if stamp is None else stamp
+
+
+def stamp_column(values: list[str], lines: list[int], path: Path) -> np.ndarray:
+    """Seconds of a column of stamp texts (`parse_stamp`); a non-numeric one is an error naming its line."""
+    stamps = []
+    for text, line in zip(values, lines, strict=True):
+        try:
+            stamps.append(parse_stamp(text))
+        except ValueError:
+            raise FileFormatError(f"line {line}: stamp {text!r} is not a number", path=path) from None
+    return np.asarray(stamps, dtype=np.float64)
+
+
+def read_stamp_file(path: Path) -> np.ndarray:
+    """One stamp a line: seconds, or KITTI raw's ``2011-09-26 13:02:25.964389445`` (UTC, nanoseconds), the
+    format told by the first line. Non-numeric, non-finite, equal or decreasing stamps are errors naming
+    their line (`check_stamps`)."""
+    lines = numbered_lines(read_text(path, "stamp file"))
+    if not lines:
+        return np.zeros(0)
+    if is_number(lines[0][1]):
+        stamps = []
+        for number, text in lines:
+            try:
+                stamps.append(float(text))
+            except ValueError:
+                raise FileFormatError(f"line {number}: {text!r} is not a stamp in seconds", path=path) from None
+        values = np.asarray(stamps, dtype=np.float64)
+    else:
+        nanoseconds = []
+        for number, text in lines:
+            try:
+                nanoseconds.append(np.datetime64(text.replace(" ", "T"), "ns").astype(np.int64))
+            except ValueError:
+                raise FileFormatError(f"line {number}: {text!r} is neither seconds nor a date", path=path) from None
+        stamp_ns = np.asarray(nanoseconds, dtype=np.int64)
+        # Whole seconds and the fraction apart, so that the float64 result keeps its microseconds.
+        values = (stamp_ns // 10**9).astype(np.float64) + (stamp_ns % 10**9) * 1e-9
+    return check_stamps(values, path, lambda k: f"line {lines[k][0]}")
+
+
+def name_stamps_checked(stamps: np.ndarray, files: list[Path]) -> np.ndarray:
+    """`check_stamps` of stamps read off file names: the error names the frame and its file."""
+    return check_stamps(stamps, files[0].parent, lambda k: f"frame {k} ({files[k].name})")
 
 
 def sort_by_name(files: list[Path]) -> list[Path]:
@@ -131,6 +187,23 @@ def times_to_seconds(values: np.ndarray, unit: str = "auto") -> np.ndarray:
     return seconds
 
 
+#: numpy dtype kinds that are not real numbers, as a user would name them.
+_NOT_NUMBERS = {"b": "true/false", "c": "complex", "U": "text", "S": "byte-string", "O": "Python object",
+                "M": "date", "m": "time-span", "V": "raw-byte"}  # fmt: skip
+
+
+def real_values(name: str, values: np.ndarray, source: str | PathLike[str], index: int) -> np.ndarray:
+    """``values`` when they are real numbers (integers or floats); complex, text, boolean, date or object
+    values are a `FileFormatError` naming the field (numpy would drop an imaginary part or parse text)."""
+    values = np.asarray(values)
+    if values.dtype.kind not in "iuf":
+        kind = _NOT_NUMBERS.get(values.dtype.kind, str(values.dtype))
+        raise FileFormatError(
+            f"field {name!r} holds {kind} values ({values.dtype}), expected real numbers", path=source, frame=index
+        )
+    return values
+
+
 def frame_from_fields(
     fields: dict[str, np.ndarray],
     *,
@@ -141,20 +214,27 @@ def frame_from_fields(
     nonfinite: NonFinitePolicy = DEFAULT_NONFINITE_POLICY,
     time_unit: str = "auto",
 ) -> Frame:
-    """Build a frame from named per-point arrays (names as in the module docstring; case-insensitive)."""
-    xyz = [_pick(fields, (axis,)) for axis in "xyz"]
-    if any(column is None for column in xyz):
+    """Build a frame from named per-point arrays (names as in the module docstring; case-insensitive).
+    The fields used must hold real numbers (`real_values`), one per point."""
+    picked = {"x": _pick(fields, ("x",)), "y": _pick(fields, ("y",)), "z": _pick(fields, ("z",))}
+    if any(column is None for column in picked.values()):
         raise DataError(f"point fields {sorted(fields)} lack one of x, y, z", path=source, frame=index)
-    points = np.column_stack([np.asarray(column, dtype=np.float64) for column in xyz])
-    times = _pick(fields, TIME_NAMES)
+    picked |= {"intensity": _pick(fields, INTENSITY_NAMES), "time": _pick(fields, TIME_NAMES)}
+    picked["ring"] = _pick(fields, RING_NAMES)
+    checked = {
+        name: None if column is None else real_values(name, column, source, index) for name, column in picked.items()
+    }
+    with np.errstate(invalid="ignore"):  # a float32 signalling NaN warns on the cast; make_frame counts it
+        points = np.column_stack([checked[axis].astype(np.float64) for axis in "xyz"])
+    times = checked["time"]
     return make_frame(
         points,
-        _pick(fields, INTENSITY_NAMES),
-        None if times is None else times_to_seconds(np.asarray(times), time_unit),
+        checked["intensity"],
+        None if times is None else times_to_seconds(times, time_unit),
         stamp=stamp,
         gt_pose=gt_pose,
         index=index,
-        ring=_pick(fields, RING_NAMES),
+        ring=checked["ring"],
         source=source,
         nonfinite=nonfinite,
     )
@@ -169,26 +249,34 @@ def structured_to_fields(array: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-def read_csv_table(path: Path) -> tuple[list[str] | None, list[list[str]]]:
-    """(header or None, rows of strings) of a small CSV; commas or whitespace separate values, and a first
-    line that is not all numbers is the header."""
+class CsvTable(NamedTuple):
+    """A small CSV: the lower-cased header (None without one), the rows of strings and their line numbers."""
+
+    header: list[str] | None
+    rows: list[list[str]]
+    lines: list[int]
+
+
+def read_csv_table(path: Path) -> CsvTable:
+    """A small CSV; commas or whitespace separate values, and a first line that is not all numbers is the
+    header. Blank lines and ``#`` comments are skipped."""
     path = Path(path)
     if not path.is_file():
         raise DataError("CSV file does not exist", path=path)
-    lines = [line.strip() for line in path.read_text().splitlines()]
-    lines = [line for line in lines if line and not line.startswith("#")]
+    lines = numbered_lines(read_text(path, "CSV file"))
     if not lines:
         raise FileFormatError("CSV file is empty", path=path)
-    split = (lambda line: [v.strip() for v in line.split(",")]) if "," in lines[0] else str.split
-    rows = [split(line) for line in lines]
+    split = (lambda line: [v.strip() for v in line.split(",")]) if "," in lines[0][1] else str.split
+    rows = [split(line) for _, line in lines]
+    numbers = [number for number, _ in lines]
     header = None
     if not all(is_number(v) for v in rows[0]):
-        header, rows = [name.lower() for name in rows[0]], rows[1:]
+        header, rows, numbers = [name.lower() for name in rows[0]], rows[1:], numbers[1:]
     width = len(header) if header else len(rows[0]) if rows else 0
-    for number, row in enumerate(rows, start=2 if header else 1):
+    for number, row in zip(numbers, rows, strict=True):
         if len(row) != width:
             raise FileFormatError(f"line {number} has {len(row)} values, expected {width}", path=path)
-    return header, rows
+    return CsvTable(header, rows, numbers)
 
 
 def is_number(text: str) -> bool:
@@ -199,11 +287,17 @@ def is_number(text: str) -> bool:
     return True
 
 
-def numeric_columns(rows: list[list[str]], path: Path) -> np.ndarray:
+def numeric_columns(rows: list[list[str]], lines: list[int], path: Path) -> np.ndarray:
+    """The rows as a float64 table (NaN and infinity allowed); a non-numeric value is an error naming its line."""
     try:
-        return np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)
-    except ValueError as err:
-        raise FileFormatError(f"non-numeric value: {err}", path=path) from None
+        table = np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)
+    except ValueError:
+        for row, line in zip(rows, lines, strict=True):
+            bad = next((v for v in row if not is_number(v)), None)
+            if bad is not None:
+                raise FileFormatError(f"line {line}: {bad!r} is not a number", path=path) from None
+        raise
+    return table
 
 
 def column_index(header: list[str] | None, name: str, path: Path) -> int:

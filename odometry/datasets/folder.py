@@ -14,6 +14,7 @@ URI: ``folder:PATH?key=value...`` (a bare path with no scheme lands here too). O
 Files are sorted by number when every name is a number, otherwise by name. Frame stamps come from the TUM
 poses, else from names that are epoch stamps (``1326652795280148.pcd``), else from ``times.txt`` in the
 folder or KITTI raw's ``timestamps.txt`` (dates) in it or its parent, else from the index and sensor rate.
+Stamps must strictly increase in file order: an equal or earlier one is an error naming its line or file.
 ``.npz`` files hold either ``points`` (N, 3|4) plus optional per-point arrays (``intensity``, ``time``,
 ``ring``...), or one array per named field.
 """
@@ -32,20 +33,25 @@ from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.binary import read_float_records
 from odometry.datasets.common import (
+    fields_option,
     frame_from_fields,
-    list_option,
+    name_stamps_checked,
     nonfinite_option,
+    read_stamp_file,
     sensor_option,
     sort_by_name,
     stamp_from_name,
     structured_to_fields,
     time_unit_option,
 )
+from odometry.datasets.npy import load_npy, load_npz
 from odometry.datasets.pcd import read_pcd
 from odometry.datasets.ply import read_ply
 from odometry.frame import FileSequence, Frame, NonFinitePolicy
 
 _DTYPES = {"float32": np.float32, "float64": np.float64}
+
+OPTIONS = frozenset({"ext", "fields", "dtype", "poses", "poses_format", "sensor", "nonfinite", "time_unit"})
 
 
 @dataclass(frozen=True)
@@ -84,25 +90,15 @@ def _array_fields(array: np.ndarray, layout: TableLayout, path: Path) -> dict[st
 
 
 def read_npy(path: Path, layout: TableLayout) -> dict[str, np.ndarray]:
-    return _array_fields(_load_numpy(path), layout, path)
+    return _array_fields(load_npy(path), layout, path)
 
 
 def read_npz(path: Path, layout: TableLayout) -> dict[str, np.ndarray]:
-    with _load_numpy(path) as archive:
-        arrays = {key: archive[key] for key in archive.files}
+    arrays = load_npz(path)
     if "points" not in arrays:
         return arrays
     fields = _array_fields(arrays.pop("points"), layout, path)
     return fields | arrays
-
-
-def _load_numpy(path: Path):
-    if not path.is_file():
-        raise DataError("scan file does not exist", path=path)
-    try:
-        return np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as err:
-        raise FileFormatError(f"not a readable numpy file: {err}", path=path) from None
 
 
 SCAN_READERS: dict[str, Callable[[Path, TableLayout], dict[str, np.ndarray]]] = {
@@ -134,7 +130,7 @@ def list_scans(folder: Path, ext: str | None) -> list[Path]:
 def scan_stamps(files: list[Path], folder: Path, rate_hz: float) -> np.ndarray:
     from_names = [stamp_from_name(p.stem) for p in files]
     if all(stamp is not None for stamp in from_names):
-        return np.asarray(from_names, dtype=np.float64)
+        return name_stamps_checked(np.asarray(from_names, dtype=np.float64), files)
     # times.txt (KITTI odometry) beside the scans; timestamps.txt (KITTI raw) there or one folder up.
     candidates = [folder / "times.txt", folder / "timestamps.txt", folder.parent / "timestamps.txt"]
     stamp_file = next((p for p in candidates if p.is_file()), None)
@@ -144,21 +140,6 @@ def scan_stamps(files: list[Path], folder: Path, rate_hz: float) -> np.ndarray:
             raise PoseMismatchError(f"{len(stamps)} stamps for {len(files)} scans", path=stamp_file)
         return stamps
     return np.arange(len(files), dtype=np.float64) / rate_hz
-
-
-def read_stamp_file(path: Path) -> np.ndarray:
-    """One stamp a line: seconds, or KITTI raw's ``2011-09-26 13:02:25.964389445`` (UTC, nanoseconds)."""
-    lines = [line.strip() for line in path.read_text().splitlines() if line.strip()]
-    try:
-        return np.asarray([float(line) for line in lines], dtype=np.float64)
-    except ValueError:
-        pass
-    try:
-        nanoseconds = np.asarray([np.datetime64(line.replace(" ", "T"), "ns") for line in lines]).astype(np.int64)
-    except ValueError as err:
-        raise FileFormatError(f"stamps are neither seconds nor dates: {err}", path=path) from None
-    # Whole seconds and the fraction apart, so that the float64 result keeps its microseconds.
-    return (nanoseconds // 10**9).astype(np.float64) + (nanoseconds % 10**9) * 1e-9
 
 
 class FolderSequence(FileSequence):
@@ -212,7 +193,7 @@ def open_folder(uri: SequenceURI) -> FolderSequence:
     dtype_name = uri.option("dtype", "float32")
     if dtype_name not in _DTYPES:
         raise ConfigError(f"dtype={dtype_name!r} in {uri.text!r}: expected float32 or float64")
-    fields = list_option(uri, "fields", ())
+    fields = fields_option(uri)
     layout = TableLayout(fields=fields or None, dtype=_DTYPES[dtype_name])
     gt, stamps = None, None
     poses_file = uri.option("poses")

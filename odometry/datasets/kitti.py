@@ -2,8 +2,9 @@
 
 URI: ``kitti:ROOT?seq=00`` where ROOT holds ``sequences/`` (and optionally ``poses/``), or
 ``kitti:ROOT/sequences/00`` directly. Options: ``poses=FILE``, ``sensor=hdl64``, ``nonfinite=drop|raise``,
-``correct=1|0``. Ground truth is given in the cam0 frame; it is converted to the LiDAR frame as
-``inv(Tr) @ P @ Tr``.
+``correct=1|0``. Stamps come from ``times.txt`` (seconds, one a line; at least one per scan, strictly
+increasing) or, without it, from the index and the sensor rate. Ground truth is given in the cam0 frame; it is
+converted to the LiDAR frame as ``inv(Tr) @ P @ Tr``.
 
 KITTI's HDL-64E scans are bent by an intrinsic calibration error: the points of a flat road sink with range.
 With ``correct=1`` (the default for the ``hdl64`` sensor, the KITTI unit) every point is raised by
@@ -18,15 +19,18 @@ from pathlib import Path
 import numpy as np
 
 from loopclosure.errors import DataError, FileFormatError, PoseMismatchError
+from loopclosure.files import read_text
 from loopclosure.geometry import invert, read_kitti_poses
 from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.binary import read_float_records
-from odometry.datasets.common import bool_option, nonfinite_option, sensor_option
+from odometry.datasets.common import bool_option, nonfinite_option, read_stamp_file, sensor_option
 from odometry.frame import FileSequence, Frame, NonFinitePolicy, make_frame
 
 #: Elevation (degrees) every point of a KITTI HDL-64E scan is raised by (KISS-ICP's ``VERTICAL_ANGLE_OFFSET``).
 KITTI_VERTICAL_CORRECTION_DEG = 0.205
+
+OPTIONS = frozenset({"seq", "poses", "sensor", "nonfinite", "correct"})
 
 
 def correct_kitti_scan(points: np.ndarray, degrees: float = KITTI_VERTICAL_CORRECTION_DEG) -> np.ndarray:
@@ -51,14 +55,20 @@ def read_calib_tr(path: Path) -> np.ndarray:
     """The ``Tr`` (velodyne -> cam0) matrix of a KITTI ``calib.txt`` as 4x4."""
     if not path.is_file():
         raise FileFormatError("calibration file does not exist", path=path)
-    for line in path.read_text().splitlines():
+    for number, line in enumerate(read_text(path, "calibration file").splitlines(), start=1):
         key, _, values = line.partition(":")
         if key.strip() in {"Tr", "Tr_velo_cam"}:
             numbers = values.split()
             if len(numbers) != 12:
-                raise FileFormatError(f"Tr has {len(numbers)} values, expected 12", path=path)
+                raise FileFormatError(f"line {number}: Tr has {len(numbers)} values, expected 12", path=path)
+            try:
+                matrix = np.asarray(numbers, dtype=np.float64).reshape(3, 4)
+            except ValueError:
+                raise FileFormatError(f"line {number}: Tr holds a value that is not a number", path=path) from None
+            if not np.isfinite(matrix).all():
+                raise FileFormatError(f"line {number}: Tr holds NaN or infinite values", path=path)
             tr = np.eye(4)
-            tr[:3, :4] = np.asarray(numbers, dtype=np.float64).reshape(3, 4)
+            tr[:3, :4] = matrix
             return tr
     raise FileFormatError("no Tr entry in calibration file", path=path)
 
@@ -96,7 +106,7 @@ class KittiSequence(FileSequence):
 
         times_file = seq_dir / "times.txt"
         if times_file.is_file():
-            self._stamps = np.loadtxt(times_file, dtype=np.float64, ndmin=1)
+            self._stamps = read_stamp_file(times_file)
             if len(self._stamps) < len(self.files):
                 raise PoseMismatchError(f"{len(self._stamps)} stamps for {len(self.files)} scans", path=times_file)
             self._stamps = self._stamps[: len(self.files)]

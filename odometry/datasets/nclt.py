@@ -40,7 +40,7 @@ from loopclosure.errors import ConfigError, DataError, FileFormatError
 from loopclosure.geometry import interpolate_poses
 from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
-from odometry.datasets.common import nonfinite_option, sensor_option
+from odometry.datasets.common import name_stamps_checked, nonfinite_option, sensor_option
 from odometry.frame import FileSequence, Frame, NonFinitePolicy, make_frame
 
 RECORD = np.dtype([("x", "<u2"), ("y", "<u2"), ("z", "<u2"), ("intensity", "u1"), ("laser", "u1")])
@@ -48,6 +48,8 @@ SCALE, OFFSET = 0.005, -100.0
 FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
 #: x, y, z (m), roll, pitch, yaw (deg) of the Velodyne in the body frame (NCLT paper / devkit x_body_vel).
 BODY_VELODYNE_XYZ_RPY_DEG = (0.002, -0.004, -0.957, 0.807, 0.166, -90.703)
+
+OPTIONS = frozenset({"date", "gt", "outside", "calib", "sensor", "nonfinite"})
 
 
 def ssc_to_pose(xyz: np.ndarray, rpy: np.ndarray) -> np.ndarray:
@@ -134,7 +136,7 @@ class NcltSequence(FileSequence):
         self.files = scan_files
         self.sensor = sensor
         self.name = name
-        self._stamps = np.asarray([int(p.stem) * 1e-6 for p in scan_files], dtype=np.float64)
+        self._stamps = name_stamps_checked(np.asarray([int(p.stem) * 1e-6 for p in scan_files]), scan_files)
         self._gt = gt
         self.gt_valid = np.ones(len(scan_files), bool) if gt_valid is None else gt_valid
         self.nonfinite = nonfinite

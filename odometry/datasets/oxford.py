@@ -33,6 +33,8 @@ from odometry.datasets.located import LocatedScanSequence, read_locations
 #: Points per submap in the PointNetVLAD benchmark and IntensityOxford.
 SUBMAP_POINTS = 4096
 
+OPTIONS = frozenset({"run", "submaps", "csv", "columns", "sensor", "nonfinite"})
+
 
 def find_run(root: Path, run: str | None) -> Path:
     if run is None:

@@ -4,6 +4,10 @@ Field types follow the PCD spec: ``F`` with size 4 or 8, ``I``/``U`` with size 1
 is a `FileFormatError` naming the file and the field. ``binary_compressed`` data is one LZF block
 (``uint32`` compressed size, ``uint32`` uncompressed size, then the stream) holding the fields column by
 column, as PCL writes it. ``VIEWPOINT`` is read but not applied (PCL itself ignores it when loading).
+
+The header is checked as PCL checks it, before any data is decoded: ``POINTS`` must equal ``WIDTH`` x
+``HEIGHT`` (none negative), every ``COUNT`` is at least 1, field names are distinct (but PCL's ``_`` padding),
+and the data must hold exactly ``POINTS`` points: more data than that is an error too, not a scan read in part.
 """
 
 from __future__ import annotations
@@ -66,6 +70,9 @@ def parse_pcd_header(raw: bytes, path: Path) -> PcdHeader:
     counts = values.get("COUNT", ["1"] * len(fields))
     if not len(fields) == len(values["SIZE"]) == len(values["TYPE"]) == len(counts):
         raise FileFormatError("PCD header FIELDS, SIZE, TYPE and COUNT have different lengths", path=path)
+    repeated = sorted({name for name in fields if name != "_" and fields.count(name) > 1})
+    if repeated:
+        raise FileFormatError(f"PCD header names field(s) {', '.join(repeated)} more than once", path=path)
     try:
         sizes = [int(v) for v in values["SIZE"]]
         counts_int = [int(v) for v in counts]
@@ -74,15 +81,22 @@ def parse_pcd_header(raw: bytes, path: Path) -> PcdHeader:
         points = int(values["POINTS"][0]) if "POINTS" in values else width * height
     except (ValueError, IndexError) as err:
         raise FileFormatError(f"PCD header has a malformed number: {err}", path=path) from None
+    if min(counts_int, default=1) < 1:
+        raise FileFormatError(f"PCD header COUNT {' '.join(counts)}: every field needs at least 1 value", path=path)
+    if width < 0 or height < 0 or points < 0:
+        raise FileFormatError(f"PCD header WIDTH {width}, HEIGHT {height}, POINTS {points}: negative", path=path)
+    if points != width * height:
+        raise FileFormatError(f"PCD header POINTS {points} is not WIDTH {width} x HEIGHT {height}", path=path)
     data = values["DATA"][0].lower() if values["DATA"] else ""
     return PcdHeader(fields, sizes, [t.upper() for t in values["TYPE"]], counts_int, points, data, offset)
 
 
 def lzf_decompress(data: bytes, expected_size: int, path: Path | None = None) -> bytes:
-    """Decode a liblzf stream (the compression PCL's ``binary_compressed`` uses)."""
+    """Decode a liblzf stream (the compression PCL's ``binary_compressed`` uses); a stream that does not
+    decode to exactly ``expected_size`` bytes is a `FileFormatError` (decoding stops once it overshoots)."""
     out = bytearray()
     ip, end = 0, len(data)
-    while ip < end:
+    while ip < end and len(out) <= expected_size:
         ctrl = data[ip]
         ip += 1
         if ctrl < 32:  # literal run of ctrl + 1 bytes
@@ -94,6 +108,8 @@ def lzf_decompress(data: bytes, expected_size: int, path: Path | None = None) ->
             continue
         length = ctrl >> 5
         if length == 7:
+            if ip >= end:
+                raise FileFormatError("LZF back reference length past the end of the data", path=path)
             length += data[ip]
             ip += 1
         if ip >= end:
@@ -110,7 +126,8 @@ def lzf_decompress(data: bytes, expected_size: int, path: Path | None = None) ->
             pattern = bytes(out[start:])
             out += (pattern * (length // distance + 1))[:length]
     if len(out) != expected_size:
-        raise FileFormatError(f"LZF data decodes to {len(out)} bytes, header says {expected_size}", path=path)
+        more = "more than " if ip < end else ""
+        raise FileFormatError(f"LZF data decodes to {more}{len(out)} bytes, header says {expected_size}", path=path)
     return bytes(out)
 
 
@@ -127,8 +144,12 @@ def read_pcd(path: Path) -> dict[str, np.ndarray]:
         return _read_ascii(body, header, dtype, path)
     if header.data == "binary":
         need = header.points * dtype.itemsize
-        if len(body) < need:
-            raise FileFormatError(f"binary data holds {len(body)} bytes, {header.points} points need {need}", path=path)
+        # Fewer bytes than one more point may follow (a trailing newline); more is a header that undercounts.
+        if not need <= len(body) < need + max(dtype.itemsize, 1):
+            held = f"{len(body) // dtype.itemsize} points" if dtype.itemsize else f"{len(body)} bytes"
+            raise FileFormatError(
+                f"binary data holds {len(body)} bytes ({held}), {header.points} points need {need}", path=path
+            )
         return structured_to_fields(np.frombuffer(body, dtype=dtype, count=header.points))
     if header.data == "binary_compressed":
         return _read_compressed(body, header, dtype, path)

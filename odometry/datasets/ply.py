@@ -3,6 +3,9 @@
 Only the ``vertex`` element is read, with all its scalar properties by name (so ``intensity`` and
 per-point ``time`` survive, which mesh libraries tend to drop). Elements before ``vertex`` are skipped;
 they must have scalar properties only in the binary formats (a list there has no fixed size to skip).
+Element counts must not be negative and property names not repeat. When nothing of unknown size follows
+the vertices, the file must end with them: more vertex data than ``element vertex N`` says is an error,
+not a scan read in part.
 """
 
 from __future__ import annotations
@@ -67,6 +70,8 @@ def parse_ply_header(raw: bytes, path: Path) -> tuple[str, list[PlyElement], int
                 elements.append(PlyElement(words[1], int(words[2])))
             except (IndexError, ValueError):
                 raise FileFormatError(f"malformed PLY line {line!r}", path=path) from None
+            if elements[-1].count < 0:
+                raise FileFormatError(f"element {words[1]!r} has a negative count {words[2]}", path=path)
         elif words[0] == "property":
             if not elements:
                 raise FileFormatError("PLY property before any element", path=path)
@@ -75,6 +80,8 @@ def parse_ply_header(raw: bytes, path: Path) -> tuple[str, list[PlyElement], int
                 continue
             if len(words) != 3 or words[1] not in _PLY_TYPES:
                 raise FileFormatError(f"property {line!r} of element {elements[-1].name!r} is unsupported", path=path)
+            if any(words[2] == name for name, _ in elements[-1].properties):
+                raise FileFormatError(f"element {elements[-1].name!r} has property {words[2]!r} twice", path=path)
             elements[-1].properties.append((words[2], _PLY_TYPES[words[1]]))
     if fmt is None:
         raise FileFormatError("PLY header has no format line", path=path)
@@ -95,27 +102,47 @@ def read_ply(path: Path) -> dict[str, np.ndarray]:
     vertex = elements[position]
     if vertex.has_list:
         raise FileFormatError("PLY vertex element has a list property", path=path)
+    if not vertex.properties:
+        raise FileFormatError("PLY vertex element has no property", path=path)
     if fmt == "ascii":
-        return _read_ascii(raw[offset:], elements[:position], vertex, path)
+        return _read_ascii(raw[offset:], elements[:position], vertex, path, last=position == len(elements) - 1)
     byte_order = _FORMATS[fmt]
     for element in elements[:position]:
         if element.has_list:
             raise FileFormatError(f"cannot skip element {element.name!r} with a list property", path=path)
         offset += element.count * element.dtype(byte_order).itemsize
+    if offset > len(raw):
+        raise FileFormatError(f"the elements before vertex need {offset} bytes, the file holds {len(raw)}", path=path)
     dtype = vertex.dtype(byte_order)
     need = vertex.count * dtype.itemsize
     if len(raw) - offset < need:
         raise FileFormatError(f"vertex data holds {len(raw) - offset} bytes, {vertex.count} need {need}", path=path)
+    after = elements[position + 1 :]
+    if not any(element.has_list for element in after):
+        rest = len(raw) - offset - need - sum(e.count * e.dtype(byte_order).itemsize for e in after)
+        if rest >= dtype.itemsize:
+            raise FileFormatError(
+                f"the file holds {rest} bytes more than its elements (element vertex {vertex.count}: "
+                f"{need} bytes): the header undercounts the vertices",
+                path=path,
+            )
     array = np.frombuffer(raw, dtype=dtype, count=vertex.count, offset=offset)
     return {name: column.astype(column.dtype.newbyteorder("=")) for name, column in structured_to_fields(array).items()}
 
 
-def _read_ascii(body: bytes, before: list[PlyElement], vertex: PlyElement, path: Path) -> dict[str, np.ndarray]:
+def _read_ascii(
+    body: bytes, before: list[PlyElement], vertex: PlyElement, path: Path, last: bool
+) -> dict[str, np.ndarray]:
     lines = body.splitlines()
     skip = sum(element.count for element in before)
     rows = lines[skip : skip + vertex.count]
     if len(rows) != vertex.count:
         raise FileFormatError(f"ASCII PLY holds {len(rows)} vertex lines, header says {vertex.count}", path=path)
+    extra = sum(1 for line in lines[skip + vertex.count :] if line.strip())
+    if last and extra:
+        raise FileFormatError(
+            f"ASCII PLY holds {extra} lines after its {vertex.count} vertices: the header undercounts them", path=path
+        )
     try:
         table = np.array(b" ".join(rows).split(), dtype=np.float64)
     except ValueError as err:

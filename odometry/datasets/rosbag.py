@@ -7,11 +7,15 @@ URI: ``rosbag:PATH?topic=/points`` where PATH is a ROS 1 ``.bag`` file or a ROS 
 
 Each PointCloud2 message is one frame: ``x``, ``y``, ``z`` and the optional intensity, per-point time and
 ring fields named as in `odometry.datasets.common` (``intensity``, ``t``, ``time``, ``ring``...), decoded
-with the message's own offsets, ``point_step``, ``row_step`` and endianness. The frame stamp is the header
-stamp. Options: ``sensor=generic``, ``nonfinite=drop|raise``, ``time_unit=auto|s|ms|us|ns``.
+with the message's own offsets, ``point_step``, ``row_step`` and endianness. Options: ``sensor=generic``,
+``nonfinite=drop|raise``, ``time_unit=auto|s|ms|us|ns``, and ``stamp=header|bag``: the frame stamp is the
+message's header stamp (the default) or the time the bag recorded the message (for drivers that leave the
+header stamp at zero or let it jump back).
 
 Frames are read by streaming through the bag: in-order access is one pass; going back restarts the pass.
-`stamps` costs one pass the first time it is asked for.
+`stamps` costs one pass the first time it is asked for. Stamps must strictly increase in bag order: a
+message whose stamp is not later than the one before is a `StampError` naming the bag, the topic and the
+message, raised when that message is read (or by `stamps`, which reads them all).
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from loopclosure.errors import ConfigError, DataError, FileFormatError
+from loopclosure.errors import ConfigError, DataError, FileFormatError, StampError
 from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.common import frame_from_fields, nonfinite_option, sensor_option, time_unit_option
@@ -31,6 +35,9 @@ from odometry.frame import Frame, NonFinitePolicy, Sequence
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 #: sensor_msgs/PointField datatype constants -> numpy type codes.
 POINTFIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+STAMP_SOURCES = ("header", "bag")
+
+OPTIONS = frozenset({"topic", "sensor", "nonfinite", "time_unit", "stamp"})
 
 
 def _anyreader():
@@ -140,7 +147,11 @@ class RosbagSequence(Sequence):
         sensor: SensorProfile,
         nonfinite: NonFinitePolicy = "drop",
         time_unit: str = "auto",
+        stamp: str = "header",
     ):
+        if stamp not in STAMP_SOURCES:
+            raise ConfigError(f"stamp={stamp!r}: expected header or bag", path=path)
+        self.stamp_source = stamp
         self.path = bag_path(path)
         self.sensor = sensor
         self.nonfinite = nonfinite
@@ -183,15 +194,28 @@ class RosbagSequence(Sequence):
     def __len__(self) -> int:
         return self._count
 
-    def _messages(self) -> Iterator[Any]:
+    def _messages(self) -> Iterator[tuple[float, Any]]:
+        """(stamp, message) in bag order; a stamp not later than the one before it is a `StampError`."""
         reader = self._open()
-        for connection, _, raw in reader.messages(connections=self._connections):
+        previous = None
+        for index, (connection, recorded_ns, raw) in enumerate(reader.messages(connections=self._connections)):
             try:
-                yield reader.deserialize(raw, connection.msgtype)
+                msg = reader.deserialize(raw, connection.msgtype)
             except Exception as err:
                 raise FileFormatError(f"cannot decode a {connection.msgtype} message: {err}", path=self.path) from None
+            stamp = recorded_ns * 1e-9 if self.stamp_source == "bag" else _stamp(msg)
+            if previous is not None and not stamp > previous:
+                hint = "" if self.stamp_source == "bag" else "; stamp=bag takes the times the bag recorded instead"
+                raise StampError(
+                    f"message {index} of {self.topic}: {self.stamp_source} stamp {stamp!r} is not later than the one "
+                    f"before it ({previous!r}){hint}",
+                    path=self.path,
+                    frame=index,
+                )
+            previous = stamp
+            yield stamp, msg
 
-    def _message(self, index: int) -> Any:
+    def _message(self, index: int) -> tuple[float, Any]:
         if self._cursor is None or index < self._position:
             self._cursor, self._position = self._messages(), 0
         while self._position < index:
@@ -203,15 +227,16 @@ class RosbagSequence(Sequence):
     @property
     def stamps(self) -> np.ndarray:
         if self._stamps is None:
-            self._stamps = np.asarray([_stamp(msg) for msg in self._messages()], dtype=np.float64)
+            self._stamps = np.asarray([stamp for stamp, _ in self._messages()], dtype=np.float64)
         return self._stamps
 
-    def _frame(self, msg: Any, index: int) -> Frame:
+    def _frame(self, stamped: tuple[float, Any], index: int) -> Frame:
+        stamp, msg = stamped
         return frame_from_fields(
             pointcloud2_fields(msg, self.path, index),
             source=f"{self.path}{self.topic}",
             index=index,
-            stamp=_stamp(msg),
+            stamp=stamp,
             nonfinite=self.nonfinite,
             time_unit=self.time_unit,
         )
@@ -220,8 +245,8 @@ class RosbagSequence(Sequence):
         return self._frame(self._message(index), index)
 
     def __iter__(self) -> Iterator[Frame]:
-        for index, msg in enumerate(self._messages()):
-            yield self._frame(msg, index)
+        for index, stamped in enumerate(self._messages()):
+            yield self._frame(stamped, index)
 
 
 def open_rosbag(uri: SequenceURI) -> RosbagSequence:
@@ -231,4 +256,5 @@ def open_rosbag(uri: SequenceURI) -> RosbagSequence:
         sensor_option(uri, "generic"),
         nonfinite_option(uri),
         time_unit_option(uri),
+        uri.option("stamp", "header"),
     )

@@ -27,6 +27,8 @@ from odometry.datasets.located import LocatedScanSequence, read_locations
 
 SCAN_FOLDER = "pointclouds_with_locations_5m"
 
+OPTIONS = frozenset({"week", "csv", "submaps", "sensor", "nonfinite"})
+
 
 def find_week(root: Path, week: str | None) -> Path:
     if week is None:

@@ -5,6 +5,7 @@ the scenarios and options, `export_kitti` to write one to disk in the KITTI odom
 """
 
 from odometry.sim.export import export_kitti
+from odometry.sim.scenarios import OPTIONS
 from odometry.sim.sequence import SimSequence, open_sessions, open_sim
 
-__all__ = ["SimSequence", "export_kitti", "open_sessions", "open_sim"]
+__all__ = ["OPTIONS", "SimSequence", "export_kitti", "open_sessions", "open_sim"]

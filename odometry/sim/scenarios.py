@@ -41,6 +41,8 @@ _ALLOWED = {
     "campus": _COMMON | {"sessions", "session"},
     "trajectory": _COMMON | {"poses", "format", "frame"},
 }
+#: Every option of some scenario (`parse_options` then checks those of the scenario named).
+OPTIONS = frozenset().union(*_ALLOWED.values())
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,52 @@
+"""Reading the text files a user hands over (trajectories, stamps, CSVs, calibration, configs).
+
+A binary file given where text is expected, or text in another encoding, is a `FileFormatError` that names the
+file and the line, instead of a ``UnicodeDecodeError`` from deep inside a parser. A leaf module (errors only).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from loopclosure.errors import DataError, FileFormatError
+
+
+def decode_text(raw: bytes, path: str | os.PathLike[str], what: str = "file") -> str:
+    """``raw`` as UTF-8 text (a leading byte-order mark dropped); NUL bytes or invalid UTF-8 are a
+    `FileFormatError` naming ``path`` and the line."""
+    nul = raw.find(b"\0")
+    if nul >= 0:
+        line = raw.count(b"\n", 0, nul) + 1
+        raise FileFormatError(f"{what} is binary, not text (a NUL byte on line {line})", path=path)
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        line = raw.count(b"\n", 0, err.start) + 1
+        raise FileFormatError(
+            f"{what} is not UTF-8 text (byte 0x{raw[err.start]:02x} on line {line}): binary or another encoding",
+            path=path,
+        ) from None
+
+
+def read_text(path: str | os.PathLike[str], what: str = "file") -> str:
+    """The text of ``path`` (see `decode_text`); a file that cannot be read is a `DataError` naming it."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise DataError(f"{what} does not exist", path=path) from None
+    except OSError as err:
+        raise DataError(f"cannot read the {what}: {err.strerror or err}", path=path) from None
+    return decode_text(raw, path, what)
+
+
+def numbered_lines(text: str) -> list[tuple[int, str]]:
+    """(1-based line number, stripped line) of the lines that hold data: blank lines and ``#`` comments
+    are left out, so errors can still name the line of the file."""
+    lines = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if stripped and not stripped.startswith("#"):
+            lines.append((number, stripped))
+    return lines
