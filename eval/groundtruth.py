@@ -23,7 +23,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from loopclosure.errors import DataError, FileFormatError
+from loopclosure.files import read_text
 from loopclosure.geometry import atomic_write, cumulative_distance
+from odometry.datasets.npy import load_npz
 
 SCHEMA_VERSION = 1
 
@@ -204,6 +206,8 @@ def _ragged_to_csr(lists: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _csr_to_ragged(offsets: np.ndarray, values: np.ndarray) -> list[np.ndarray]:
+    if len(offsets) == 0 or offsets[0] != 0 or offsets[-1] != len(values) or (np.diff(offsets) < 0).any():
+        raise ValueError(f"offsets {offsets[:4].tolist()}... do not index the {len(values)} values in order")
     return [values[a:b] for a, b in zip(offsets[:-1], offsets[1:], strict=True)]
 
 
@@ -246,13 +250,12 @@ def _read_schema(path: Path) -> _Schema:
         raise FileFormatError("ground-truth file does not exist", path=path)
     try:
         if path.suffix == ".json":
-            body = json.loads(path.read_text())
-            header = body
-            arrays = {k: np.asarray(v) for k, v in body.get("arrays", {}).items()}
+            header = json.loads(read_text(path, "ground-truth file"))
+            stored = header.get("arrays", {}) if isinstance(header, dict) else {}
+            arrays = {k: np.asarray(v) for k, v in stored.items()} if isinstance(stored, dict) else {}
         elif path.suffix == ".npz":
-            with np.load(path, allow_pickle=False) as data:
-                header = json.loads(str(data["header"]))
-                arrays = {k: data[k] for k in data.files if k != "header"}
+            arrays = load_npz(path, "ground-truth file")
+            header = json.loads(str(arrays.pop("header")))
         else:
             raise FileFormatError("ground-truth files must end in .json or .npz", path=path)
     except (ValueError, KeyError, OSError) as err:
@@ -268,6 +271,8 @@ def _read_schema(path: Path) -> _Schema:
             raise FileFormatError(f"missing array {name!r}", path=path)
         if arrays[name].ndim != ndim and arrays[name].size:
             raise FileFormatError(f"array {name!r} has {arrays[name].ndim} dimensions, expected {ndim}", path=path)
+        if arrays[name].size and arrays[name].dtype.kind not in "iuf":
+            raise FileFormatError(f"array {name!r} holds {arrays[name].dtype} values, expected numbers", path=path)
     return _Schema(kind, header.get("params", {}), arrays)
 
 
@@ -297,8 +302,8 @@ def load_ground_truth(path: str | PathLike[str]) -> RetrievalGroundTruth | LoopG
         return LoopGroundTruth(
             LoopParams(**params), a["candidate_end"].astype(np.int64), pairs, positions, a["stamps"].astype(float)
         )
-    except TypeError as err:
-        raise FileFormatError(f"ground-truth parameters do not match this version: {err}", path=path) from None
+    except (TypeError, ValueError, IndexError) as err:
+        raise FileFormatError(f"ground-truth parameters or arrays do not fit this version: {err}", path=path) from None
 
 
 __all__ = [

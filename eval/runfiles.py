@@ -9,6 +9,7 @@ An odometry-only trajectory (before loop closure) is read from ``odometry_poses_
 from __future__ import annotations
 
 import csv
+import io
 import json
 from dataclasses import dataclass
 from os import PathLike
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from loopclosure.errors import FileFormatError
+from loopclosure.files import read_text
 from loopclosure.geometry import read_kitti_poses, read_tum_poses
 from loopclosure.outputs import LOOP_COLUMNS
 
@@ -55,7 +57,7 @@ def read_loops_csv(path: str | PathLike[str]) -> LoopTable:
     path = Path(path)
     if not path.is_file():
         raise FileFormatError("loops file does not exist", path=path)
-    with open(path, newline="") as handle:
+    with io.StringIO(read_text(path, "loops file"), newline="") as handle:
         reader = csv.reader(handle)
         header = next(reader, None)
         if header is None:
@@ -127,9 +129,11 @@ def read_run(run_dir: str | PathLike[str], gt_poses: str | PathLike[str] | None 
     summary = {}
     if (root / "summary.json").is_file():
         try:
-            summary = json.loads((root / "summary.json").read_text())
+            summary = json.loads(read_text(root / "summary.json", "summary"))
         except json.JSONDecodeError as err:
             raise FileFormatError(f"summary.json is not JSON: {err}", path=root / "summary.json") from None
+        if not isinstance(summary, dict):
+            raise FileFormatError("summary.json is not a JSON object", path=root / "summary.json")
     gt_file = Path(gt_poses) if gt_poses is not None else root / "gt_poses_kitti.txt"
     gt = read_kitti_poses(gt_file) if gt_file.is_file() or gt_poses is not None else None
     odometry_file = root / "odometry_poses_kitti.txt"

@@ -104,14 +104,14 @@ def check_stamps(stamps: np.ndarray, path: str | os.PathLike[str], where: Callab
     finite = np.isfinite(stamps)
     if not finite.all():
         k = int(np.flatnonzero(~finite)[0])
-        raise StampError(f"{where(k)}: stamp {stamps[k]} is not a finite number", path=path)
+        raise StampError(f"{where(k)}: stamp {float(stamps[k])} is not a finite number", path=path)
     steps = np.diff(stamps)
     if (steps <= 0).any():
         k = int(np.flatnonzero(steps <= 0)[0]) + 1
         kind = "equals" if steps[k - 1] == 0 else "is earlier than"
+        stamp, before = float(stamps[k]), float(stamps[k - 1])
         raise StampError(
-            f"{where(k)}: stamp {stamps[k]!r} {kind} the one before it ({stamps[k - 1]!r}): frame stamps must "
-            "strictly increase",
+            f"{where(k)}: stamp {stamp!r} {kind} the one before it ({before!r}): frame stamps must strictly increase",
             path=path,
         )
     return stamps

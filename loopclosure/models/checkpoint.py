@@ -115,16 +115,17 @@ def read_torch_file(path: str | os.PathLike[str], map_location: str | torch.devi
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises many types for a damaged file (zip, pickle, EOF, runtime)
         lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-        if lines and lines[0].startswith("Weights only load failed"):
-            refused = next((line for line in lines if "GLOBAL" in line or "WeightsUnpickler" in line), "")
+        refused = next((line for line in lines if "GLOBAL" in line), None)
+        if refused is not None:
             raise WeightsError(
                 f"the {what} holds pickled objects other than tensors and plain data, which are never built "
                 f"(they could run code): {refused}",
                 path=path,
             ) from None
-        raise WeightsError(
-            f"cannot read the {what} ({type(exc).__name__}: {lines[0] if lines else ''})", path=path
-        ) from None
+        # torch's text for a file that is no pickle at all: keep the line saying what it choked on.
+        boilerplate = ("Weights only", "Please file", "Check the", "WeightsUnpickler error")
+        detail = next((line for line in lines if not line.startswith(boilerplate)), "damaged file")
+        raise WeightsError(f"cannot read the {what} ({type(exc).__name__}: {detail})", path=path) from None
 
 
 def load_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> Checkpoint:

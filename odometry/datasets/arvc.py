@@ -21,7 +21,9 @@ URI: ``arvc:ROOT`` with options:
 - ``sensor=os1_128``, ``nonfinite=drop|raise``, ``time_unit=auto|s|ms|us|ns``.
 
 Positions are linearly interpolated to each scan stamp; stamps of file names and of the GPS column are
-epoch stamps whose unit (s, ms, us, ns) is told by magnitude. No orientation ground truth exists.
+epoch stamps whose unit (s, ms, us, ns) is told by magnitude. GPS fixes holding NaN (dropouts) are left out
+and the rest sorted by time; scan stamps must strictly increase in file order. No orientation ground truth
+exists.
 """
 
 from __future__ import annotations
@@ -87,15 +89,26 @@ def read_gps(path: Path, columns: tuple[str, ...] = ()) -> tuple[np.ndarray, np.
         if None in index:
             raise FileFormatError(f"cannot find time and position columns in {header}; use gps_columns=", path=path)
         index += [] if height is None else [height]
+    if max(index) >= len(rows[0]):
+        raise FileFormatError(f"no column {max(index)}: the rows hold {len(rows[0])} values", path=path)
     stamps = stamp_column([row[index[0]] for row in rows], lines, path)
     values = numeric_columns([[row[k] for k in index[1:]] for row in rows], lines, path)
     if values.shape[1] == 2:
         values = np.column_stack([values, np.zeros(len(values))])
-    if latlon:
-        values = latlon_to_local(values)
     keep = np.isfinite(stamps) & np.isfinite(values).all(axis=1)
-    order = np.argsort(stamps[keep], kind="stable")
-    return stamps[keep][order], values[keep][order]
+    if not keep.any():
+        raise FileFormatError("GPS CSV holds no fix with a finite time and position", path=path)
+    stamps, values, kept_lines = stamps[keep], values[keep], np.asarray(lines)[keep]
+    if latlon:
+        bad = np.flatnonzero((np.abs(values[:, 0]) > 90) | (np.abs(values[:, 1]) > 180))
+        if len(bad):
+            raise FileFormatError(
+                f"line {kept_lines[bad[0]]}: latitude {values[bad[0], 0]} / longitude {values[bad[0], 1]} out of range",
+                path=path,
+            )
+        values = latlon_to_local(values)
+    order = np.argsort(stamps, kind="stable")
+    return stamps[order], values[order]
 
 
 def latlon_to_local(lat_lon_alt: np.ndarray) -> np.ndarray:
@@ -117,6 +130,8 @@ def read_scan_csv(path: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
     delimiter = "," if "," in first else None
     parts = [v.strip() for v in first.split(delimiter)]
     header = None if all(is_number(v) for v in parts) else [v.lower() for v in parts]
+    if header is not None and len(set(header)) != len(header):
+        raise FileFormatError(f"header {first!r} names a column twice", path=path)
     names = fields or tuple(header or ("x", "y", "z", "intensity"))
     try:
         with warnings.catch_warnings():  # a header-only file is an empty scan, reported below

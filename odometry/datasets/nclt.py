@@ -17,11 +17,13 @@ in a z-up world whose x axis is NCLT's.
 
 Ground truth (``groundtruth_<date>.csv``, no header): ``utime, x, y, z, roll, pitch, yaw`` in metres and
 radians, the body pose in NCLT's local frame with R = Rz(yaw) Ry(pitch) Rx(roll) (the devkit's
-``ssc_to_homo``). Rows holding NaN are dropped. Poses are interpolated in SE(3) (slerp + linear) to each
-scan stamp with `loopclosure.geometry.interpolate_poses`, never the nearest row. Scans outside the
-ground-truth time span are dropped (``outside=drop``, the default when there is ground truth, so that
-every frame has a pose) or kept with ``gt_pose=None`` (``outside=keep``; `gt_poses` is then None unless
-every scan is covered, and ``gt_valid`` says which are).
+``ssc_to_homo``). Rows holding NaN are dropped, the rest sorted by time (a repeated time kept once). Scan
+stamps are the file names' utimes and must differ (``0001.bin`` and ``1.bin`` are the same stamp).
+Poses are interpolated in SE(3) (slerp + linear) to each scan stamp with
+`loopclosure.geometry.interpolate_poses`, never the nearest row. Scans outside the ground-truth time span
+are dropped (``outside=drop``, the default when there is ground truth, so that every frame has a pose) or
+kept with ``gt_pose=None`` (``outside=keep``; `gt_poses` is then None unless every scan is covered, and
+``gt_valid`` says which are).
 
 Calibration: ``T_body_velodyne`` from the NCLT paper and devkit (``x_body_vel``): translation
 (0.002, -0.004, -0.957) m, roll/pitch/yaw (0.807, 0.166, -90.703) degrees, same Euler convention, as the

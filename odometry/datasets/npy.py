@@ -58,9 +58,9 @@ def check_array_header(handle: BinaryIO, available: int, path: Path, key: str | 
         )
 
 
-def load_npy(path: Path) -> np.ndarray:
+def load_npy(path: Path, what: str = "scan file") -> np.ndarray:
     """The array of a ``.npy`` file (headers checked first, see the module docstring)."""
-    _require_file(path)
+    _require_file(path, what)
     with open(path, "rb") as handle:
         check_array_header(handle, path.stat().st_size, path)
     try:
@@ -69,9 +69,9 @@ def load_npy(path: Path) -> np.ndarray:
         raise FileFormatError(f"not a readable numpy file: {err}", path=path) from None
 
 
-def load_npz(path: Path) -> dict[str, np.ndarray]:
+def load_npz(path: Path, what: str = "scan file") -> dict[str, np.ndarray]:
     """Every array of a ``.npz`` archive by key (each header checked first, see the module docstring)."""
-    _require_file(path)
+    _require_file(path, what)
     try:
         with zipfile.ZipFile(path) as archive:
             for info in archive.infolist():
@@ -89,6 +89,6 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
     return arrays
 
 
-def _require_file(path: Path) -> None:
+def _require_file(path: Path, what: str) -> None:
     if not path.is_file():
-        raise DataError("scan file does not exist", path=path)
+        raise DataError(f"{what} does not exist", path=path)

@@ -113,6 +113,14 @@ def pointcloud2_fields(msg: Any, source: Path, index: int) -> dict[str, np.ndarr
         code = POINTFIELD_TYPES.get(field.datatype)
         if code is None:
             raise FileFormatError(f"PointField {field.name!r} has unknown datatype {field.datatype}", path=source)
+        end = field.offset + np.dtype(code).itemsize * max(field.count, 1)
+        if end > msg.point_step:
+            raise FileFormatError(
+                f"message {index}: PointField {field.name!r} ends at byte {end}, past point_step {msg.point_step}",
+                path=source,
+            )
+        if field.name in names:
+            raise FileFormatError(f"message {index}: PointField {field.name!r} appears twice", path=source)
         names.append(field.name)
         formats.append((order + code, (field.count,)) if field.count > 1 else order + code)
         offsets.append(field.offset)

@@ -4,7 +4,9 @@
   other way round.
 - ``sim:campus?sessions=N&session=k``: N drives over overlapping routes of one campus; between sessions the
   season (leaf density), the parked cars and the people and traffic change. GPS-like positions.
-- ``sim:trajectory?poses=FILE``: a town generated along a recorded KITTI or TUM trajectory.
+- ``sim:trajectory?poses=FILE``: a town generated along a recorded KITTI or TUM trajectory; ``format``
+  (auto|kitti|tum) says which, ``frame`` (auto|cam|zup) whether its poses are KITTI's camera frame (auto: a
+  KITTI file is, a TUM file is z-up).
 
 Options common to all: ``seed`` (int), ``sensor`` (vlp16|hdl32|hdl64|os1_128), ``columns``, ``frames``
 (truncate), ``length_m``, ``deskewed`` (0|1), ``noise`` (range sigma, metres), ``calib`` (0|1: per-beam

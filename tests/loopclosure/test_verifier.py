@@ -190,3 +190,19 @@ def test_real_pair_is_well_conditioned(real_pair):
     verifier = Verifier()
     reg = verifier.register(verifier.downsample(source), verifier.downsample(target), [(0.0, T_ref)])
     assert reg.conditioning > 3 * verifier.config.min_conditioning
+
+
+def test_points_beyond_the_voxel_grid_are_dropped_with_a_count_not_printed(capfd):
+    """small_gicp packs voxel coordinates in 21 bits and prints a line for every point beyond them."""
+    from loopclosure.errors import DroppedPointsWarning
+    from loopclosure.verifier import VOXEL_GRID_HALF_WIDTH
+
+    rng = np.random.default_rng(0)
+    near = rng.normal(size=(3000, 3)) * 10
+    limit = VOXEL_GRID_HALF_WIDTH * 0.5  # the default 0.5 m voxel
+    far = np.column_stack([rng.uniform(1.001, 3, 1000) * limit * rng.choice([-1, 1], 1000), rng.normal(size=(1000, 2))])
+    verifier = Verifier()
+    with pytest.warns(DroppedPointsWarning, match=r"dropped 1000 of 4000 points farther than 52428\d m"):
+        cloud = verifier.voxelize(np.vstack([near, far]))
+    assert "voxel coord is out of range" not in capfd.readouterr().err
+    np.testing.assert_array_equal(cloud, verifier.voxelize(near))  # the same cloud as the near points alone

@@ -184,3 +184,37 @@ def velodyne_pointcloud2(
         data=np.frombuffer(data, dtype=np.uint8),
         is_dense=True,
     )
+
+
+def pcd_bytes(body: bytes, **header: str) -> bytes:
+    """A PCD file of x, y, z float32 fields whose header lines can be overridden (``POINTS="-5"``); a value of
+    None leaves the line out. For writing malformed files on purpose."""
+    lines = {"VERSION": "0.7", "FIELDS": "x y z", "SIZE": "4 4 4", "TYPE": "F F F", "COUNT": "1 1 1"}
+    lines |= {"WIDTH": "3", "HEIGHT": "1", "VIEWPOINT": "0 0 0 1 0 0 0", "POINTS": "3", "DATA": "binary"}
+    lines |= header
+    return "".join(f"{key} {value}\n" for key, value in lines.items() if value is not None).encode() + body
+
+
+def ply_bytes(header: list[str], body: bytes, fmt: str = "binary_little_endian") -> bytes:
+    """A PLY file with the given element/property lines (written as they are, malformed or not)."""
+    return ("\n".join(["ply", f"format {fmt} 1.0", *header, "end_header"]) + "\n").encode() + body
+
+
+def npy_claiming(shape: tuple[int, ...], descr: str = "<f8", payload: bytes = bytes(48)) -> bytes:
+    """The bytes of a ``.npy`` file whose header claims ``shape`` but which holds only ``payload``."""
+    import io
+
+    buffer = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buffer, {"descr": descr, "fortran_order": False, "shape": shape})
+    return buffer.getvalue() + payload
+
+
+def write_kitti_sequence(root: Path, scans: int = 3, times: str | bytes | None = None) -> Path:
+    """``root/sequences/00`` with ``scans`` random float32 scans and, when given, that ``times.txt`` text."""
+    seq = root / "sequences" / "00"
+    (seq / "velodyne").mkdir(parents=True)
+    for k in range(scans):
+        np.random.default_rng(k).normal(size=(50, 4)).astype(np.float32).tofile(seq / "velodyne" / f"{k:06d}.bin")
+    if times is not None:
+        (seq / "times.txt").write_bytes(times.encode() if isinstance(times, str) else times)
+    return seq

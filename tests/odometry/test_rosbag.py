@@ -96,3 +96,62 @@ def test_unknown_pointfield_datatype(tmp_path: Path):
     with pytest.raises(FileFormatError, match="PointField 'intensity' has unknown datatype 42") as info:
         open_sequence(f"rosbag:{bag}")[0]
     assert info.value.path == str(bag)
+
+
+def _bag_with_stamps(tmp_path: Path, header_ns: list[int]) -> Path:
+    """A ROS 2 bag whose messages have these header stamps and bag record times 1 ms apart."""
+    typestore = get_typestore(Stores.ROS2_HUMBLE)
+    bag = tmp_path / "bag"
+    with Writer2(bag, version=9) as writer:
+        connection = writer.add_connection("/points", PCL2, typestore=typestore)
+        for k, stamp in enumerate(header_ns):
+            msg = velodyne_pointcloud2(typestore, velodyne_cloud(k), stamp)
+            writer.write(connection, T0 * 10**9 + k * 10**6, typestore.serialize_cdr(msg, PCL2))
+    return bag
+
+
+@pytest.mark.parametrize("header_ns", [[0, 0, 0], [3 * 10**9, 2 * 10**9, 10**9]], ids=["zero", "backwards"])
+def test_header_stamps_that_do_not_increase(tmp_path: Path, header_ns: list[int]):
+    from loopclosure.errors import StampError
+
+    bag = _bag_with_stamps(tmp_path, header_ns)
+    sequence = open_sequence(f"rosbag:{bag}")
+    with pytest.raises(StampError, match="message 1 of /points: header stamp .* stamp=bag") as info:
+        sequence.stamps  # noqa: B018
+    assert info.value.path == str(bag) and info.value.frame == 1
+    sequence[0]  # the first message is readable; streaming stops at the second
+    with pytest.raises(StampError, match="message 1"):
+        list(sequence)
+    # stamp=bag: the times the bag recorded, 1 ms apart.
+    recorded = open_sequence(f"rosbag:{bag}?stamp=bag")
+    np.testing.assert_allclose(recorded.stamps - T0, [0.0, 1e-3, 2e-3], atol=1e-6)
+    assert [frame.stamp for frame in recorded] == list(recorded.stamps)
+    with pytest.raises(ConfigError, match="stamp='receive': expected header or bag"):
+        open_sequence(f"rosbag:{bag}?stamp=receive")
+
+
+def test_unknown_and_repeated_options_on_a_bag(tmp_path: Path):
+    bag = _bag_with_stamps(tmp_path, [10**9, 2 * 10**9])
+    with pytest.raises(ConfigError, match=r"topik \(did you mean topic\?\)"):
+        open_sequence(f"rosbag:{bag}?topik=/points")
+    with pytest.raises(ConfigError, match="topic given more than once"):
+        open_sequence(f"rosbag:{bag}?topic=/points&topic=/points")
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (lambda msg: setattr(msg.fields[5], "offset", 22), "PointField 'time' ends at byte 26, past point_step 24"),
+        (lambda msg: setattr(msg.fields[1], "name", "x"), "PointField 'x' appears twice"),
+    ],
+    ids=["field past point_step", "field named twice"],
+)
+def test_pointcloud2_layout_that_does_not_fit(change, match):
+    from loopclosure.errors import FileFormatError
+    from odometry.datasets.rosbag import pointcloud2_fields
+
+    msg = velodyne_pointcloud2(get_typestore(Stores.ROS2_HUMBLE), velodyne_cloud(0), T0 * 10**9)
+    change(msg)
+    with pytest.raises(FileFormatError, match=match) as info:
+        pointcloud2_fields(msg, Path("run.bag"), 3)
+    assert info.value.path == "run.bag" and "message 3" in str(info.value)

@@ -230,3 +230,58 @@ def test_cache_filled_by_worker_processes_equals_the_serial_one(tmp_path):
     for i in range(len(serial)):
         a, b = np.load(serial.cache_path(i)), np.load(parallel.cache_path(i))
         assert np.array_equal(a["points"], b["points"]) and np.array_equal(a["intensity"], b["intensity"])
+
+
+class _TouchMarker:
+    """Unpickling this runs ``touch marker``: what a crafted checkpoint does to a loader that builds objects."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_training_state_reads_back_with_weights_only_and_restores_the_generators(tmp_path):
+    import random
+
+    from loopclosure.training.trainer import rng_states, set_rng_states
+
+    trainer = Trainer(small_config(tmp_path), model=toy(), sequences=sessions(), quiet=True)
+    trainer.run(max_epochs=1)
+    state = torch.load(tmp_path / "run" / "last.pt", weights_only=True)  # plain data only: no object is built
+    assert set(state) == {"epoch", "model", "optimizer", "scheduler", "sampler", "rng", "config"}
+    # The saved generator states continue exactly as the live ones would have.
+    np.random.seed(11)  # noqa: NPY002
+    random.seed(12)
+    torch.manual_seed(13)
+    saved = rng_states()
+    expected = (np.random.random(5), random.random(), torch.rand(3))  # noqa: NPY002
+    torch.save(saved, tmp_path / "rng.pt")
+    np.random.seed(0)  # noqa: NPY002
+    random.seed(0)
+    torch.manual_seed(0)
+    set_rng_states(torch.load(tmp_path / "rng.pt", weights_only=True))
+    assert np.array_equal(np.random.random(5), expected[0])  # noqa: NPY002
+    assert random.random() == expected[1] and torch.equal(torch.rand(3), expected[2])
+
+
+@pytest.mark.parametrize("target", ["resume", "export"])
+def test_a_crafted_training_checkpoint_runs_no_code(tmp_path, target):
+    from loopclosure.errors import WeightsError
+    from loopclosure.training.trainer import export_weights
+
+    marker = tmp_path / "marker"
+    last = tmp_path / "run" / "last.pt"
+    last.parent.mkdir()
+    torch.save({"epoch": 1, "model": _TouchMarker(marker), "config": {}}, last)
+    with pytest.raises(WeightsError, match="pickled objects other than tensors") as info:
+        if target == "resume":
+            Trainer(small_config(tmp_path), model=toy(), sequences=sessions(), quiet=True)
+        else:
+            export_weights(last, tmp_path / "w.pt")
+    assert not marker.exists()
+    assert info.value.path == str(last) and "system" in str(info.value)
+    assert not (tmp_path / "w.pt").exists()
