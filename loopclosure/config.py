@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Hashable
 from pathlib import Path
 from typing import ClassVar, Self
 
@@ -18,8 +19,9 @@ class YamlConfig(BaseModel):
     """A strict (unknown keys are errors) pydantic model with YAML input and output.
 
     Every number of a config file must be finite: NaN or infinity (``.nan``, ``.inf``, ``"nan"``) is an error
-    naming its key, as no option means anything by them. An empty file is the defaults. Subclasses set `kind`
-    so errors say which config a bad file was read as.
+    naming its key, as no option means anything by them, and a key given twice in one mapping is an error (YAML
+    would keep the last silently). An empty file is the defaults. Subclasses set `kind` so errors say which
+    config a bad file was read as.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -35,7 +37,7 @@ class YamlConfig(BaseModel):
         except LoopClosureError as err:
             raise ConfigError(err.reason, path=path) from None
         try:
-            data = yaml.safe_load(text)
+            data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
         except yaml.YAMLError as err:
             raise ConfigError(f"the {cls.kind} is not valid YAML: {err}", path=path) from None
         except RecursionError:
@@ -57,6 +59,21 @@ class YamlConfig(BaseModel):
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a mapping that gives one key twice."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if not isinstance(key, Hashable):
+                continue  # the base class reports an unhashable key
+            if key in seen:
+                raise yaml.constructor.ConstructorError(None, None, f"key {key!r} is given twice", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 def _nonfinite_numbers(value, key: str = ""):

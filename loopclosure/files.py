@@ -7,6 +7,8 @@ file and the line, instead of a ``UnicodeDecodeError`` from deep inside a parser
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from loopclosure.errors import DataError, FileFormatError
@@ -29,16 +31,29 @@ def decode_text(raw: bytes, path: str | os.PathLike[str], what: str = "file") ->
         ) from None
 
 
-def read_text(path: str | os.PathLike[str], what: str = "file") -> str:
-    """The text of ``path`` (see `decode_text`); a file that cannot be read is a `DataError` naming it."""
-    path = Path(path)
+@contextmanager
+def reading(path: str | os.PathLike[str], what: str = "file") -> Iterator[None]:
+    """Turn the `OSError` of reading ``path`` (missing, a folder, no permission, an I/O error) into a
+    `DataError` naming it."""
     try:
-        raw = path.read_bytes()
+        yield
     except FileNotFoundError:
         raise DataError(f"{what} does not exist", path=path) from None
+    except IsADirectoryError:
+        raise DataError(f"{what} is a folder, not a file", path=path) from None
     except OSError as err:
         raise DataError(f"cannot read the {what}: {err.strerror or err}", path=path) from None
-    return decode_text(raw, path, what)
+
+
+def read_bytes(path: str | os.PathLike[str], what: str = "file") -> bytes:
+    """The bytes of ``path``; a file that cannot be read is a `DataError` naming it (see `reading`)."""
+    with reading(path, what):
+        return Path(path).read_bytes()
+
+
+def read_text(path: str | os.PathLike[str], what: str = "file") -> str:
+    """The text of ``path`` (see `decode_text`); a file that cannot be read is a `DataError` naming it."""
+    return decode_text(read_bytes(path, what), path, what)
 
 
 def numbered_lines(text: str) -> list[tuple[int, str]]:

@@ -157,7 +157,9 @@ class Verifier:
         """The finite points that fit small_gicp's voxel grid at both voxel sizes (see the module docstring)."""
         points = _finite_xyz(points)
         limit = VOXEL_GRID_HALF_WIDTH * min(self.config.voxel_size, self.config.coarse_voxel_size)
-        inside = np.abs(points).max(axis=1, initial=0.0) < limit
+        if len(points) == 0 or max(points.max(), -points.min()) < limit:  # the whole-array bound is cheap
+            return points
+        inside = np.abs(points).max(axis=1) < limit
         if not inside.all():
             warnings.warn(
                 f"dropped {int((~inside).sum())} of {len(points)} points farther than {limit:.0f} m from the "

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from loopclosure.errors import ConfigError, DataError, EmptyScanError, FileFormatError
-from loopclosure.files import decode_text
+from loopclosure.files import decode_text, reading
 from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.common import (
@@ -123,7 +123,7 @@ def read_scan_csv(path: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
     """Named columns of one scan CSV (numpy's C parser: an OS1-128 scan has 131,072 lines)."""
     if not path.is_file():
         raise DataError("scan file does not exist", path=path)
-    with open(path, "rb") as handle:
+    with reading(path, "scan CSV"), open(path, "rb") as handle:
         first = decode_text(handle.readline(), path, "scan CSV").strip()
     if not first:
         raise EmptyScanError("scan file is empty", path=path)
@@ -139,6 +139,8 @@ def read_scan_csv(path: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
             table = np.loadtxt(path, delimiter=delimiter, skiprows=0 if header is None else 1, ndmin=2)
     except ValueError as err:
         raise FileFormatError(f"not a numeric CSV scan: {err}", path=path) from None
+    except OSError as err:
+        raise DataError(f"cannot read the scan CSV: {err.strerror or err}", path=path) from None
     if table.size == 0:
         table = np.zeros((0, len(names)))
     if table.shape[1] != len(names):

@@ -7,12 +7,15 @@ from pathlib import Path
 import numpy as np
 
 from loopclosure.errors import DataError, FileFormatError
+from loopclosure.files import reading
 
 
 def read_float_records(path: Path, dtype: type[np.floating], fields: int) -> np.ndarray:
     """Read ``path`` as rows of ``fields`` values of ``dtype``; a size that is not a whole number of
     records is reported as a truncated file rather than silently reshaped."""
     path = Path(path)
+    if path.is_dir():
+        raise DataError("scan file is a folder, not a file", path=path)
     if not path.is_file():
         raise DataError("scan file does not exist", path=path)
     record = np.dtype(dtype).itemsize * fields
@@ -23,4 +26,5 @@ def read_float_records(path: Path, dtype: type[np.floating], fields: int) -> np.
             f"({fields} x {np.dtype(dtype).name}): truncated or wrong format",
             path=path,
         )
-    return np.fromfile(path, dtype=dtype).reshape(-1, fields)
+    with reading(path, "scan file"):
+        return np.fromfile(path, dtype=dtype).reshape(-1, fields)

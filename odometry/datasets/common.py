@@ -188,8 +188,16 @@ def times_to_seconds(values: np.ndarray, unit: str = "auto") -> np.ndarray:
 
 
 #: numpy dtype kinds that are not real numbers, as a user would name them.
-_NOT_NUMBERS = {"b": "true/false", "c": "complex", "U": "text", "S": "byte-string", "O": "Python object",
-                "M": "date", "m": "time-span", "V": "raw-byte"}  # fmt: skip
+_NOT_NUMBERS = {
+    "b": "true/false",
+    "c": "complex",
+    "U": "text",
+    "S": "byte-string",
+    "O": "Python object",
+    "M": "date",
+    "m": "time-span",
+    "V": "raw-byte",
+}
 
 
 def real_values(name: str, values: np.ndarray, source: str | PathLike[str], index: int) -> np.ndarray:
@@ -216,11 +224,14 @@ def frame_from_fields(
 ) -> Frame:
     """Build a frame from named per-point arrays (names as in the module docstring; case-insensitive).
     The fields used must hold real numbers (`real_values`), one per point."""
-    picked = {"x": _pick(fields, ("x",)), "y": _pick(fields, ("y",)), "z": _pick(fields, ("z",))}
+    picked = {axis: _pick(fields, (axis,)) for axis in "xyz"}
     if any(column is None for column in picked.values()):
         raise DataError(f"point fields {sorted(fields)} lack one of x, y, z", path=source, frame=index)
-    picked |= {"intensity": _pick(fields, INTENSITY_NAMES), "time": _pick(fields, TIME_NAMES)}
-    picked["ring"] = _pick(fields, RING_NAMES)
+    picked |= {
+        "intensity": _pick(fields, INTENSITY_NAMES),
+        "time": _pick(fields, TIME_NAMES),
+        "ring": _pick(fields, RING_NAMES),
+    }
     checked = {
         name: None if column is None else real_values(name, column, source, index) for name, column in picked.items()
     }

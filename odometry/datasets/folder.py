@@ -98,6 +98,9 @@ def read_npz(path: Path, layout: TableLayout) -> dict[str, np.ndarray]:
     if "points" not in arrays:
         return arrays
     fields = _array_fields(arrays.pop("points"), layout, path)
+    both = sorted(set(fields) & set(arrays))
+    if both:
+        raise FileFormatError(f"'points' and array(s) {', '.join(both)} both give field(s) {both}", path=path)
     return fields | arrays
 
 

@@ -39,6 +39,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from loopclosure.errors import ConfigError, DataError, FileFormatError
+from loopclosure.files import reading
 from loopclosure.geometry import interpolate_poses
 from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
@@ -80,7 +81,8 @@ def read_nclt_scan(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise FileFormatError(
             f"size {size} bytes is not a multiple of the {RECORD.itemsize}-byte NCLT record: truncated?", path=path
         )
-    records = np.fromfile(path, dtype=RECORD)
+    with reading(path, "scan file"):
+        records = np.fromfile(path, dtype=RECORD)
     raw = np.column_stack([records["x"], records["y"], records["z"]]).astype(np.float64) * SCALE + OFFSET
     return raw @ FLIP[:3, :3].T, records["intensity"], records["laser"]
 

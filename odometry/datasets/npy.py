@@ -18,6 +18,7 @@ import numpy as np
 from numpy.lib import format as npy_format
 
 from loopclosure.errors import DataError, FileFormatError
+from loopclosure.files import reading
 
 # Format 3.0 has the 2.0 layout with a UTF-8 header (only UTF-8 field names need it; numpy reads them then).
 _HEADER_READERS = {
@@ -61,7 +62,7 @@ def check_array_header(handle: BinaryIO, available: int, path: Path, key: str | 
 def load_npy(path: Path, what: str = "scan file") -> np.ndarray:
     """The array of a ``.npy`` file (headers checked first, see the module docstring)."""
     _require_file(path, what)
-    with open(path, "rb") as handle:
+    with reading(path, what), open(path, "rb") as handle:
         check_array_header(handle, path.stat().st_size, path)
     try:
         return np.load(path, allow_pickle=False)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from loopclosure.errors import DataError, FileFormatError
+from loopclosure.files import read_bytes
 from odometry.datasets.common import structured_to_fields
 
 _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8"} | {
@@ -136,7 +137,7 @@ def read_pcd(path: Path) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise DataError("scan file does not exist", path=path)
-    raw = path.read_bytes()
+    raw = read_bytes(path, "scan file")
     header = parse_pcd_header(raw, path)
     dtype = header.dtype(path)
     body = raw[header.data_offset :]

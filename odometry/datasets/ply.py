@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from loopclosure.errors import DataError, FileFormatError
+from loopclosure.files import read_bytes
 from odometry.datasets.common import structured_to_fields
 
 _PLY_TYPES = {
@@ -93,7 +94,7 @@ def read_ply(path: Path) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise DataError("scan file does not exist", path=path)
-    raw = path.read_bytes()
+    raw = read_bytes(path, "scan file")
     fmt, elements, offset = parse_ply_header(raw, path)
     names = [element.name for element in elements]
     if "vertex" not in names:

@@ -65,7 +65,8 @@ class PathTerrain:
 
 
 def load_poses(path: str, fmt: str = "auto", frame: str = "auto") -> tuple[np.ndarray, np.ndarray]:
-    """(stamps, z-up poses) from a KITTI or TUM file; `DataError` for a missing or malformed file."""
+    """(stamps, z-up poses) from a KITTI or TUM file; `DataError` for a missing or malformed file (the reader
+    checks that stamps increase and rotations are rotations)."""
     if not Path(path).is_file():
         raise FileFormatError("trajectory file does not exist or is not readable", path=path)
     if fmt not in {"auto", "kitti", "tum"}:
@@ -78,11 +79,6 @@ def load_poses(path: str, fmt: str = "auto", frame: str = "auto") -> tuple[np.nd
         stamps = np.arange(len(poses)) * 0.1
     if len(poses) < 2:
         raise DataError("a trajectory needs at least two poses", path=path)
-    if np.any(np.diff(stamps) <= 0):
-        raise DataError("trajectory stamps are not strictly increasing", path=path)
-    rot = poses[:, :3, :3]
-    if not np.allclose(rot @ np.swapaxes(rot, 1, 2), np.eye(3), atol=1e-3):
-        raise DataError("trajectory holds rotations that are not orthonormal", path=path)
     if frame == "cam" or (frame == "auto" and kitti):
         poses = CAM_TO_VEHICLE @ poses @ np.linalg.inv(CAM_TO_VEHICLE)
     return stamps - stamps[0], poses

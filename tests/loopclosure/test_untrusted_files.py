@@ -199,6 +199,9 @@ BAD_CONFIGS = {
     "YAML that nests 10,000 deep": (b"[" * 10_000 + b"]" * 10_000, "nests too deeply|not valid YAML", "both"),
     "a list at the top": (b"- 1\n- 2\n", "must be a mapping of option: value, found a list", "both"),
     "broken YAML": (b"epochs: [1, 2\n", "not valid YAML", "both"),
+    "a key given twice": (b"read_workers: 1\nseed: 1\nread_workers: 2\n", "key 'read_workers' is given twice", "slam"),
+    "a nested key given twice": (b"data:\n  take_every: 2\n  take_every: 5\n", "'take_every' is given twice", "train"),
+    "an unhashable key": (b"? [1, 2]\n: 3\n", "unhashable|not valid YAML", "both"),
     "a .nan radius": (
         b"data:\n  positive_radius_m: .nan\n",
         "data.positive_radius_m is nan, expected a finite",

@@ -295,6 +295,12 @@ def _kitti(times: str | bytes, calib: str | None = None) -> Callable:
     return make
 
 
+def _kitti_folder_scan(root: Path) -> tuple[str, Path]:
+    seq = write_kitti_sequence(root, 2)
+    (seq / "velodyne" / "000002.bin").mkdir()
+    return f"kitti:{seq}", seq / "velodyne" / "000002.bin"
+
+
 def _nclt_names(*stems: str) -> Callable:
     def make(root: Path) -> tuple[str, Path]:
         scans = root / "2012-01-08" / "velodyne_sync"
@@ -440,6 +446,9 @@ BAD_FILES = {
     ),
     "npz with a flipped byte": Bad(_scan_file("0.npz", _damaged_npz(cut=False)), FileFormatError, "npz"),
     "npz cut in half": Bad(_scan_file("0.npz", _damaged_npz(cut=True)), FileFormatError, "npz"),
+    "npz giving x twice": Bad(
+        _scan_file("0.npz", _npz({"points": np.ones((4, 3)), "x": np.zeros(4)})), FileFormatError, "both give"
+    ),
     "npz with a 2-D intensity": Bad(
         _scan_file("0.npz", _npz({"points": np.ones((4, 3)), "intensity": np.ones((4, 2))})),
         DataError,
@@ -471,6 +480,7 @@ BAD_FILES = {
     "kitti times.txt with a word": Bad(_kitti("0.0\nabc\n0.2\n"), FileFormatError, "line 2"),
     "kitti times.txt of two columns": Bad(_kitti("0.0 1\n0.1 2\n0.2 3\n"), FileFormatError, "line 1"),
     "kitti times.txt of binary data": Bad(_kitti(BINARY), FileFormatError, "binary, not text"),
+    "kitti scan that is a folder": Bad(_kitti_folder_scan, DataError, "is a folder, not a file"),
     "kitti calib.txt with a word": Bad(
         _kitti("0\n1\n2\n", "P0: 1\nTr: 1 0 0 0 0 1 0 0 0 0 1 x\n"), FileFormatError, "line 2: Tr holds a value"
     ),
