@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from loopclosure.errors import DataError, FileFormatError
+from loopclosure.errors import DataError, FileFormatError, LoopClosureError
 from loopclosure.files import read_text
 from loopclosure.geometry import atomic_write, cumulative_distance
 from odometry.datasets.npy import load_npz
@@ -258,6 +258,8 @@ def _read_schema(path: Path) -> _Schema:
             header = json.loads(str(arrays.pop("header")))
         else:
             raise FileFormatError("ground-truth files must end in .json or .npz", path=path)
+    except LoopClosureError:
+        raise
     except (ValueError, KeyError, OSError) as err:
         raise FileFormatError(f"not a ground-truth file: {err}", path=path) from None
     if not isinstance(header, dict) or header.get("schema") != SCHEMA_VERSION:
@@ -302,6 +304,8 @@ def load_ground_truth(path: str | PathLike[str]) -> RetrievalGroundTruth | LoopG
         return LoopGroundTruth(
             LoopParams(**params), a["candidate_end"].astype(np.int64), pairs, positions, a["stamps"].astype(float)
         )
+    except LoopClosureError:
+        raise
     except (TypeError, ValueError, IndexError) as err:
         raise FileFormatError(f"ground-truth parameters or arrays do not fit this version: {err}", path=path) from None
 

@@ -17,7 +17,7 @@ from typing import BinaryIO
 import numpy as np
 from numpy.lib import format as npy_format
 
-from loopclosure.errors import DataError, FileFormatError
+from loopclosure.errors import DataError, FileFormatError, LoopClosureError
 from loopclosure.files import reading
 
 # Format 3.0 has the 2.0 layout with a UTF-8 header (only UTF-8 field names need it; numpy reads them then).
@@ -78,6 +78,8 @@ def load_npz(path: Path, what: str = "scan file") -> dict[str, np.ndarray]:
             for info in archive.infolist():
                 with archive.open(info) as member:
                     check_array_header(member, info.file_size, path, info.filename.removesuffix(".npy"))
+    except LoopClosureError:
+        raise
     except _READ_ERRORS as err:
         raise FileFormatError(f"not a readable .npz archive: {err}", path=path) from None
     arrays = {}

@@ -104,7 +104,7 @@ def test_bad_ground_truth_files(tmp_path: Path, write, match: str):
     path = write(tmp_path)
     with pytest.raises(FileFormatError, match=match) as info:
         load_ground_truth(path)
-    assert info.value.path == str(path)
+    assert info.value.path == str(path) and str(info.value).count(str(path)) == 1  # named once: not re-wrapped
 
 
 def _run_folder(root: Path, summary: bytes | None = None, loops: bytes | None = None) -> Path:

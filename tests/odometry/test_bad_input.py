@@ -528,7 +528,7 @@ def test_bad_file_is_a_clear_error_naming_it(tmp_path: Path, case: Bad):
     uri, path = case.make(tmp_path)
     with pytest.raises(case.error, match=case.match) as info:
         _read_everything(uri)
-    assert info.value.path == str(path) and str(path) in str(info.value)
+    assert info.value.path == str(path) and str(info.value).count(str(path)) == 1  # named once: not re-wrapped
 
 
 def _usyd_week(root: Path) -> Path:
