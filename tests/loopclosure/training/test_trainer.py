@@ -252,7 +252,7 @@ def test_training_state_reads_back_with_weights_only_and_restores_the_generators
     trainer = Trainer(small_config(tmp_path), model=toy(), sequences=sessions(), quiet=True)
     trainer.run(max_epochs=1)
     state = torch.load(tmp_path / "run" / "last.pt", weights_only=True)  # plain data only: no object is built
-    assert set(state) == {"epoch", "model", "optimizer", "scheduler", "sampler", "rng", "config"}
+    assert set(state) == {"epoch", "model", "optimizer", "scheduler", "sampler", "rng", "progress", "config"}
     # The saved generator states continue exactly as the live ones would have.
     np.random.seed(11)  # noqa: NPY002
     random.seed(12)
