@@ -24,6 +24,7 @@ import os
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from loopclosure import __version__
@@ -105,14 +106,29 @@ def save_checkpoint(
         torch.save(payload, handle)
 
 
-def read_torch_file(path: str | os.PathLike[str], map_location: str | torch.device = "cpu", what: str = "checkpoint"):
+def _numpy_array_globals() -> list:
+    """What a pickled numpy uint32 array names (numpy 2): rebuilding one runs no code of the file's choosing."""
+    from numpy._core.multiarray import _reconstruct
+
+    return [_reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32))]
+
+
+def read_torch_file(
+    path: str | os.PathLike[str],
+    map_location: str | torch.device = "cpu",
+    what: str = "checkpoint",
+    numpy_arrays: bool = False,
+):
     """``torch.load(path, weights_only=True)``: plain containers, numbers, strings and tensors only (a pickled
-    object of any other type is refused, never built), every failure a `WeightsError` naming the file."""
+    object of any other type is refused, never built), every failure a `WeightsError` naming the file.
+    ``numpy_arrays`` also admits numpy uint32 arrays (the RNG state of training checkpoints written before
+    that state became plain numbers)."""
     path = Path(path)
     if not path.is_file():
         raise WeightsError(f"{what} file does not exist", path=path)
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        with torch.serialization.safe_globals(_numpy_array_globals() if numpy_arrays else []):
+            return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises many types for a damaged file (zip, pickle, EOF, runtime)
         lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
         refused = next((line for line in lines if "GLOBAL" in line), None)

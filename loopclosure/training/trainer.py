@@ -11,7 +11,8 @@ optimiser, scheduler, sampler and global RNG states and the position within the 
 1 epoch equals 2 epochs bit for bit, and a run stopped between ``checkpoint_every_steps`` checkpoints loses
 at most that many steps. Without a state to resume, ``init_weights`` warm-starts the model from a checkpoint.
 ``last.pt`` holds tensors, dicts, lists, numbers and strings only (numpy's RNG state as a dict of numbers), so
-it is read back with ``torch.load(weights_only=True)``: resuming from a file cannot run code.
+it is read back with ``torch.load(weights_only=True)``: resuming from a file cannot run code (a ``last.pt`` of
+an older version, with numpy's state as an array, still resumes: numpy arrays are admitted, nothing else).
 
 A file named ``PAUSE`` in ``out_dir`` holds the run before its next step until the file is removed (for
 timing benchmarks on a machine the run shares).
@@ -119,17 +120,18 @@ def rng_states() -> dict:
 
 
 def set_rng_states(states: dict) -> None:
+    """Restore `rng_states` (or the legacy tuple of numpy's state that older checkpoints hold)."""
     torch.set_rng_state(states["torch"])
     numpy_state = states["numpy"]
-    np.random.set_state(  # noqa: NPY002
-        (
+    if isinstance(numpy_state, dict):
+        numpy_state = (
             numpy_state["name"],
             np.asarray(numpy_state["keys"], dtype=np.uint32),
             numpy_state["position"],
             numpy_state["has_gauss"],
             numpy_state["cached_gaussian"],
         )
-    )
+    np.random.set_state(numpy_state)  # noqa: NPY002
     random.setstate(states["python"])
     if "cuda" in states and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(states["cuda"])
@@ -453,7 +455,7 @@ class Trainer:
     def load_state(self, path: Path) -> None:
         from loopclosure.models.checkpoint import read_torch_file
 
-        state = read_torch_file(path, self.device, "training checkpoint")
+        state = read_torch_file(path, self.device, "training checkpoint", numpy_arrays=True)
         try:
             self.model.load_state_dict(state["model"])
             self.optimizer.load_state_dict(state["optimizer"])

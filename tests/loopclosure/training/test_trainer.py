@@ -285,3 +285,22 @@ def test_a_crafted_training_checkpoint_runs_no_code(tmp_path, target):
     assert not marker.exists()
     assert info.value.path == str(last) and "system" in str(info.value)
     assert not (tmp_path / "w.pt").exists()
+
+
+def test_a_training_checkpoint_of_the_older_format_still_resumes(tmp_path):
+    """Before the state became plain numbers, last.pt held numpy's RNG state as (name, uint32 array, ...)."""
+    straight = Trainer(small_config(tmp_path / "a"), model=toy(), sequences=sessions(), quiet=True)
+    straight.run()
+    first = Trainer(small_config(tmp_path / "b"), model=toy(), sequences=sessions(), quiet=True)
+    first.run(max_epochs=1)
+    last = tmp_path / "b" / "run" / "last.pt"
+    state = torch.load(last, weights_only=True)
+    numpy_state = state["rng"]["numpy"]
+    keys = np.asarray(numpy_state["keys"], dtype=np.uint32)
+    legacy = ("MT19937", keys, numpy_state["position"], numpy_state["has_gauss"], numpy_state["cached_gaussian"])
+    state["rng"]["numpy"] = legacy
+    torch.save(state, last)
+    resumed = Trainer(small_config(tmp_path / "b"), model=toy(), sequences=sessions(), quiet=True)
+    resumed.run()
+    for key, value in straight.model.state_dict().items():
+        assert torch.equal(resumed.model.state_dict()[key], value), key
