@@ -21,7 +21,9 @@ URI: ``arvc:ROOT`` with options:
 - ``sensor=os1_128``, ``nonfinite=drop|raise``, ``time_unit=auto|s|ms|us|ns``.
 
 Positions are linearly interpolated to each scan stamp; stamps of file names and of the GPS column are
-epoch stamps whose unit (s, ms, us, ns) is told by magnitude. No orientation ground truth exists.
+epoch stamps whose unit (s, ms, us, ns) is told by magnitude. GPS fixes holding NaN (dropouts) are left out
+and the rest sorted by time; scan stamps must strictly increase in file order. No orientation ground truth
+exists.
 """
 
 from __future__ import annotations
@@ -32,19 +34,22 @@ from pathlib import Path
 import numpy as np
 
 from loopclosure.errors import ConfigError, DataError, EmptyScanError, FileFormatError
+from loopclosure.files import decode_text, reading
 from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.common import (
     column_index,
+    fields_option,
     frame_from_fields,
     is_number,
     list_option,
+    name_stamps_checked,
     nonfinite_option,
     numeric_columns,
-    parse_stamp,
     read_csv_table,
     sensor_option,
     sort_by_name,
+    stamp_column,
     stamp_from_name,
     time_unit_option,
 )
@@ -55,6 +60,8 @@ _TIME_NAMES = ("timestamp", "time", "stamp", "utime")
 _METRIC_NAMES = (("x", "easting", "utm_x", "east"), ("y", "northing", "utm_y", "north"), ("z", "altitude", "alt"))
 _LATLON_NAMES = (("latitude", "lat"), ("longitude", "lon", "lng"), ("altitude", "alt", "height"))
 
+OPTIONS = frozenset({"fields", "scans", "gps", "gps_columns", "outside", "sensor", "nonfinite", "time_unit"})
+
 
 def _first(header: list[str], names: tuple[str, ...]) -> int | None:
     return next((header.index(n) for n in names if n in header), None)
@@ -62,7 +69,7 @@ def _first(header: list[str], names: tuple[str, ...]) -> int | None:
 
 def read_gps(path: Path, columns: tuple[str, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
     """(stamps in seconds, positions (M, 3) in metres) of a GPS CSV, sorted by time."""
-    header, rows = read_csv_table(path)
+    header, rows, lines = read_csv_table(path)
     if not rows:
         raise FileFormatError("GPS CSV has no row", path=path)
     latlon = False
@@ -82,15 +89,26 @@ def read_gps(path: Path, columns: tuple[str, ...] = ()) -> tuple[np.ndarray, np.
         if None in index:
             raise FileFormatError(f"cannot find time and position columns in {header}; use gps_columns=", path=path)
         index += [] if height is None else [height]
-    stamps = np.asarray([parse_stamp(row[index[0]]) for row in rows])
-    values = numeric_columns([[row[k] for k in index[1:]] for row in rows], path)
+    if max(index) >= len(rows[0]):
+        raise FileFormatError(f"no column {max(index)}: the rows hold {len(rows[0])} values", path=path)
+    stamps = stamp_column([row[index[0]] for row in rows], lines, path)
+    values = numeric_columns([[row[k] for k in index[1:]] for row in rows], lines, path)
     if values.shape[1] == 2:
         values = np.column_stack([values, np.zeros(len(values))])
-    if latlon:
-        values = latlon_to_local(values)
     keep = np.isfinite(stamps) & np.isfinite(values).all(axis=1)
-    order = np.argsort(stamps[keep], kind="stable")
-    return stamps[keep][order], values[keep][order]
+    if not keep.any():
+        raise FileFormatError("GPS CSV holds no fix with a finite time and position", path=path)
+    stamps, values, kept_lines = stamps[keep], values[keep], np.asarray(lines)[keep]
+    if latlon:
+        bad = np.flatnonzero((np.abs(values[:, 0]) > 90) | (np.abs(values[:, 1]) > 180))
+        if len(bad):
+            raise FileFormatError(
+                f"line {kept_lines[bad[0]]}: latitude {values[bad[0], 0]} / longitude {values[bad[0], 1]} out of range",
+                path=path,
+            )
+        values = latlon_to_local(values)
+    order = np.argsort(stamps, kind="stable")
+    return stamps[order], values[order]
 
 
 def latlon_to_local(lat_lon_alt: np.ndarray) -> np.ndarray:
@@ -105,13 +123,15 @@ def read_scan_csv(path: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
     """Named columns of one scan CSV (numpy's C parser: an OS1-128 scan has 131,072 lines)."""
     if not path.is_file():
         raise DataError("scan file does not exist", path=path)
-    with open(path) as handle:
-        first = handle.readline().strip()
+    with reading(path, "scan CSV"), open(path, "rb") as handle:
+        first = decode_text(handle.readline(), path, "scan CSV").strip()
     if not first:
         raise EmptyScanError("scan file is empty", path=path)
     delimiter = "," if "," in first else None
     parts = [v.strip() for v in first.split(delimiter)]
     header = None if all(is_number(v) for v in parts) else [v.lower() for v in parts]
+    if header is not None and len(set(header)) != len(header):
+        raise FileFormatError(f"header {first!r} names a column twice", path=path)
     names = fields or tuple(header or ("x", "y", "z", "intensity"))
     try:
         with warnings.catch_warnings():  # a header-only file is an empty scan, reported below
@@ -119,6 +139,8 @@ def read_scan_csv(path: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
             table = np.loadtxt(path, delimiter=delimiter, skiprows=0 if header is None else 1, ndmin=2)
     except ValueError as err:
         raise FileFormatError(f"not a numeric CSV scan: {err}", path=path) from None
+    except OSError as err:
+        raise DataError(f"cannot read the scan CSV: {err.strerror or err}", path=path) from None
     if table.size == 0:
         table = np.zeros((0, len(names)))
     if table.shape[1] != len(names):
@@ -181,7 +203,7 @@ def open_arvc(uri: SequenceURI) -> ArvcSequence:
     sensor = sensor_option(uri, "os1_128")
     named = [stamp_from_name(p.stem) for p in files]
     stamps = (
-        np.asarray(named, dtype=np.float64)
+        name_stamps_checked(np.asarray(named, dtype=np.float64), files)
         if all(s is not None for s in named)
         else np.arange(len(files), dtype=np.float64) / sensor.rate_hz
     )
@@ -209,7 +231,7 @@ def open_arvc(uri: SequenceURI) -> ArvcSequence:
         positions,
         sensor,
         name=f"arvc-{root.name}",
-        fields=list_option(uri, "fields", ()),
+        fields=fields_option(uri),
         nonfinite=nonfinite_option(uri),
         time_unit=time_unit_option(uri),
     )

@@ -17,11 +17,13 @@ in a z-up world whose x axis is NCLT's.
 
 Ground truth (``groundtruth_<date>.csv``, no header): ``utime, x, y, z, roll, pitch, yaw`` in metres and
 radians, the body pose in NCLT's local frame with R = Rz(yaw) Ry(pitch) Rx(roll) (the devkit's
-``ssc_to_homo``). Rows holding NaN are dropped. Poses are interpolated in SE(3) (slerp + linear) to each
-scan stamp with `loopclosure.geometry.interpolate_poses`, never the nearest row. Scans outside the
-ground-truth time span are dropped (``outside=drop``, the default when there is ground truth, so that
-every frame has a pose) or kept with ``gt_pose=None`` (``outside=keep``; `gt_poses` is then None unless
-every scan is covered, and ``gt_valid`` says which are).
+``ssc_to_homo``). Rows holding NaN are dropped, the rest sorted by time (a repeated time kept once). Scan
+stamps are the file names' utimes and must differ (``0001.bin`` and ``1.bin`` are the same stamp).
+Poses are interpolated in SE(3) (slerp + linear) to each scan stamp with
+`loopclosure.geometry.interpolate_poses`, never the nearest row. Scans outside the ground-truth time span
+are dropped (``outside=drop``, the default when there is ground truth, so that every frame has a pose) or
+kept with ``gt_pose=None`` (``outside=keep``; `gt_poses` is then None unless every scan is covered, and
+``gt_valid`` says which are).
 
 Calibration: ``T_body_velodyne`` from the NCLT paper and devkit (``x_body_vel``): translation
 (0.002, -0.004, -0.957) m, roll/pitch/yaw (0.807, 0.166, -90.703) degrees, same Euler convention, as the
@@ -37,10 +39,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from loopclosure.errors import ConfigError, DataError, FileFormatError
+from loopclosure.files import reading
 from loopclosure.geometry import interpolate_poses
 from loopclosure.sensors import SensorProfile
 from odometry.datasets import SequenceURI
-from odometry.datasets.common import nonfinite_option, sensor_option
+from odometry.datasets.common import name_stamps_checked, nonfinite_option, sensor_option
 from odometry.frame import FileSequence, Frame, NonFinitePolicy, make_frame
 
 RECORD = np.dtype([("x", "<u2"), ("y", "<u2"), ("z", "<u2"), ("intensity", "u1"), ("laser", "u1")])
@@ -48,6 +51,8 @@ SCALE, OFFSET = 0.005, -100.0
 FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
 #: x, y, z (m), roll, pitch, yaw (deg) of the Velodyne in the body frame (NCLT paper / devkit x_body_vel).
 BODY_VELODYNE_XYZ_RPY_DEG = (0.002, -0.004, -0.957, 0.807, 0.166, -90.703)
+
+OPTIONS = frozenset({"date", "gt", "outside", "calib", "sensor", "nonfinite"})
 
 
 def ssc_to_pose(xyz: np.ndarray, rpy: np.ndarray) -> np.ndarray:
@@ -76,7 +81,8 @@ def read_nclt_scan(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise FileFormatError(
             f"size {size} bytes is not a multiple of the {RECORD.itemsize}-byte NCLT record: truncated?", path=path
         )
-    records = np.fromfile(path, dtype=RECORD)
+    with reading(path, "scan file"):
+        records = np.fromfile(path, dtype=RECORD)
     raw = np.column_stack([records["x"], records["y"], records["z"]]).astype(np.float64) * SCALE + OFFSET
     return raw @ FLIP[:3, :3].T, records["intensity"], records["laser"]
 
@@ -134,7 +140,7 @@ class NcltSequence(FileSequence):
         self.files = scan_files
         self.sensor = sensor
         self.name = name
-        self._stamps = np.asarray([int(p.stem) * 1e-6 for p in scan_files], dtype=np.float64)
+        self._stamps = name_stamps_checked(np.asarray([int(p.stem) * 1e-6 for p in scan_files]), scan_files)
         self._gt = gt
         self.gt_valid = np.ones(len(scan_files), bool) if gt_valid is None else gt_valid
         self.nonfinite = nonfinite
