@@ -20,7 +20,9 @@ it is steadier than the wall time, which waits for the CPU.
 ``flop_efficiency_full_23k``: the full network's multiply-adds on the 23k scan (counted from its kernel maps,
 ``gmac_full_23k``) per second of its forward, over the dense GEMM rate measured in the same run at the same
 thread count (2048^3 products, ``dense_gemm_gflops``). ``fixed_cost_share_full``: the full network's 4k-point
-forward over its 23k-point forward (what does not scale with the work).
+forward over its 23k-point forward (what does not scale with the work). ``ratio_2t_vs_1t_busy_{full,shipped}``:
+ms per scan at 2 threads over 1 thread while another process keeps a core busy, in an interpreter without any
+``OMP_*`` / ``MKL_*`` variable.
 
 Peak memory: ``peak_mb_23k_full`` is the growth of the peak resident set (``VmHWM``; ``ru_maxrss`` elsewhere) over one
 forward pass, measured in a fresh subprocess after the model and the voxels are in memory (tracemalloc does not
@@ -199,6 +201,47 @@ def _measure_memory(spec: str) -> None:
     print(json.dumps({"forward_mb": forward, "total_mb": total}))
 
 
+BUSY_LOOP = "while True: pass"
+
+
+def threads_beside_busy(model: str, repeats: int) -> dict[str, float]:
+    """Median ms per scan of ``model`` ("full" or "shipped") at 1 and at 2 threads while another process keeps
+    one core busy, measured in a fresh interpreter whose environment has no ``OMP_*`` / ``MKL_*`` variable
+    (the library alone decides how it uses threads)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("OMP_", "MKL_"))}
+    busy = subprocess.Popen([sys.executable, "-c", BUSY_LOOP])
+    try:
+        command = [sys.executable, "-m", "eval.bench.descriptor", "--threads-probe", f"{model},{repeats}"]
+        result = subprocess.run(command, capture_output=True, text=True, check=True, env=env)
+    finally:
+        busy.kill()
+        busy.wait()
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def _measure_threads(spec: str) -> None:
+    model, repeats = spec.split(",")
+    points, intensity = kitti_scan() or synthetic_scan()
+    if model == "full":
+        desc, scan = untrained(MinkUNeXtConfig(), "cpu"), subsets(points, intensity)["23k"]
+    else:
+        desc, scan = load_descriptor("minkunext-si", sensor=SENSOR), (points, intensity)
+    times: dict[int, list[float]] = {1: [], 2: []}
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        desc.describe(*scan)
+    for _ in range(int(repeats)):
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            start = time.perf_counter()
+            desc.describe(*scan)
+            times[threads].append(time.perf_counter() - start)
+    one, two = (float(np.median(times[t])) * 1e3 for t in (1, 2))
+    print(
+        json.dumps({f"ms_busy_1t_{model}": one, f"ms_busy_2t_{model}": two, f"ratio_2t_vs_1t_busy_{model}": two / one})
+    )
+
+
 def scancontext_ms(scan, repeats: int) -> tuple[float, float]:
     sc = load_descriptor("scancontext", lidar_height=1.73)
     desc = sc.describe(scan[0])
@@ -272,6 +315,8 @@ def run(quick: bool, threads: int) -> tuple[dict, list, str]:
         )
         figures["fixed_cost_share_full"] = figures["ms_4k_full_network"] / figures["ms_23k_full_network"]
         bar.advance(task)
+        for model in ("full", "shipped"):
+            figures.update(threads_beside_busy(model, 3 if quick else 7))
         describe, distance = scancontext_ms(scans["23k"], 3 if quick else 20)
         figures["ms_23k_scancontext"] = describe
         figures["ms_scancontext_distance"] = distance
@@ -290,7 +335,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads(), help="torch intra-op threads")
     parser.add_argument("--memory-probe", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--threads-probe", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.threads_probe:
+        _measure_threads(args.threads_probe)
+        return
     if args.memory_probe:
         _measure_memory(args.memory_probe)
         return
