@@ -126,12 +126,11 @@ class MinkUNeXtDescriptor(Descriptor):
 
         from loopclosure import sparse as ME
 
-        coordinates = ME.batched_coordinates([v.coordinates for v in voxels])
-        features = torch.from_numpy(np.concatenate([v.features for v in voxels]))
-        with torch.inference_mode():
+        with ME.engine_threads(), torch.inference_mode():  # every op of the pass single-threaded but the engine's
+            coordinates = ME.batched_coordinates([v.coordinates for v in voxels])
+            features = torch.from_numpy(np.concatenate([v.features for v in voxels]))
             x = ME.SparseTensor(features.to(self.device), coordinates.to(self.device))
-            out = self.model(x)
-        return out.float().cpu().numpy()
+            return self.model(x).float().cpu().numpy()
 
     def describe(self, points, intensity=None, sensor=None) -> np.ndarray:
         return self.describe_many([(points, intensity)], sensor)[0]
