@@ -1,12 +1,12 @@
 """Sparse convolution with ME's weight layout and sparsity rules: per output row, the sum over kernel offsets.
 
-On CPU the output rows are cut into blocks (sizes set by the layer's shape and pair count) shared between the
-engine's workers (``parallel``); a block of a narrow layer runs one compiled kernel over its rows
-(``kernels.convolve_rows``), a block of a wider one gathers the input rows of all its pairs at once, multiplies
-each offset's slice of them by that offset's kernel (BLAS), and adds the products onto its output rows in
-offset order. Measured alternatives on 25k LiDAR voxels: one im2col GEMM is 3-4x slower (it multiplies the
-missing neighbours too; ``eval.bench.sparse`` keeps timing it). On CUDA each offset is a gather, a product
-and a collision-free scatter (``gather_mm_scatter``).
+A narrow layer on CPU runs one compiled kernel over blocks of output rows shared between the engine's
+workers (``kernels.convolve_rows``: per row, the sum over its neighbours). A wider one, and every layer on
+CUDA, goes offset by offset (``gather_mm_scatter``): gather the offset's source rows, multiply by its kernel
+slice (BLAS), add onto its target rows; on CPU in chunks shared between the workers. Measured on 25k LiDAR
+voxels: output-row blocks for wide layers too cut each offset's product into ~20-row pieces that BLAS runs
+badly (1.5x spconv's time at 32 -> 32 against 0.8x); one im2col GEMM is 3-4x slower (it multiplies the
+missing neighbours too; ``eval.bench.sparse`` keeps timing it).
 
 Determinism: every output row is summed by one thread in a fixed order (offsets ascending), and the kernel
 gradient sums each offset's pairs in fixed row blocks (``deterministic``), so results are bit-identical run
@@ -41,62 +41,52 @@ def runs_direct(kernel_map: KernelMap, c_in: int, c_out: int) -> bool:
 
 def convolve(features: torch.Tensor, kernel: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
     """``out[o] = sum_k features[in(o, k)] @ kernel[k]`` over the pairs of ``kernel_map`` (outside autograd)."""
-    if features.device.type != "cpu":
-        return gather_mm_scatter(features, kernel, kernel_map)
     c_in, c_out = kernel.shape[1], kernel.shape[2]
+    if features.device.type != "cpu" or not runs_direct(kernel_map, c_in, c_out):
+        return gather_mm_scatter(features, kernel, kernel_map)
     out = features.new_empty(kernel_map.n_out, c_out)
     if kernel_map.n_out == 0:
         return out
-    features, kernel = features.detach().contiguous(), kernel.detach().contiguous()
-    spans = _row_blocks(kernel_map, c_in * c_out)
-    if runs_direct(kernel_map, c_in, c_out):
-        table, f, w, o = kernel_map.neighbors, features.numpy(), kernel.numpy(), out.numpy()
-        run_blocks(spans, lambda start, stop: kernels.convolve_rows(f, w, table, o, start, stop))
-        return out
-    slices = kernel.unbind(0)
-
-    def block(start: int, stop: int) -> None:
-        sources, targets, bounds = kernel_map.block_pairs(start, stop)
-        gathered = features.index_select(0, torch.from_numpy(sources))
-        products = features.new_empty(len(sources), c_out)
-        bounds = bounds.tolist()
-        for k, w in enumerate(slices):
-            if bounds[k + 1] > bounds[k]:
-                torch.mm(gathered[bounds[k] : bounds[k + 1]], w, out=products[bounds[k] : bounds[k + 1]])
-        rows = out[start:stop]
-        rows.zero_()
-        kernels.scatter_add_rows(rows.numpy(), targets, products.numpy())
-
-    run_blocks(spans, block)
+    f, w, o = features.detach().contiguous().numpy(), kernel.detach().contiguous().numpy(), out.numpy()
+    table = kernel_map.neighbors
+    run_blocks(
+        _row_blocks(kernel_map, c_in * c_out), lambda start, stop: kernels.convolve_rows(f, w, table, o, start, stop)
+    )
     return out
 
 
 def kernel_gradient(features: torch.Tensor, grad_out: torch.Tensor, kernel_map: KernelMap, shape) -> torch.Tensor:
-    """``dL/dW[k] = sum over the pairs (i, o) of offset k of outer(features[i], grad_out[o])``."""
+    """``dL/dW[k] = sum over the pairs (i, o) of offset k of outer(features[i], grad_out[o])``.
+
+    Narrow layers on CPU: one partial sum per block of output rows (compiled), added in block order. Otherwise
+    offset by offset, each offset's sum in fixed row blocks (``outer_sum``); on CPU the offsets are shared
+    between the workers (each one is summed whole by one of them).
+    """
     volume, c_in, c_out = shape
-    if features.device.type != "cpu":
-        return _kernel_gradient_by_offset(features, grad_out, kernel_map, shape)
-    grad = features.new_zeros(shape)
-    if kernel_map.n_out == 0:
-        return grad
     features, grad_out = features.contiguous(), grad_out.contiguous()
-    table = kernel_map.neighbors
-    if runs_direct(kernel_map, c_in, c_out):
+    if features.device.type == "cpu" and runs_direct(kernel_map, c_in, c_out):
+        if kernel_map.n_out == 0:
+            return features.new_zeros(shape)
         spans = _row_blocks(kernel_map, c_in * c_out)
         partial = features.new_empty(len(spans), volume, c_in, c_out)
-        f, g, p = features.numpy(), grad_out.numpy(), partial.numpy()
+        f, g, p, table = features.numpy(), grad_out.numpy(), partial.numpy(), kernel_map.neighbors
         size = spans[0][1]
         run_blocks(spans, lambda start, stop: kernels.kernel_gradient_rows(f, g, table, p[start // size], start, stop))
         return row_sum(partial.view(len(spans), -1)).view(shape)
+    grad = features.new_zeros(shape)
 
     def offsets(first: int, last: int) -> None:
         for k in range(first, last):
-            sources, targets = kernels.offset_pairs(table, k)
-            if len(sources):
-                rows_in = features.index_select(0, torch.from_numpy(sources))
-                grad[k] = outer_sum(rows_in, grad_out.index_select(0, torch.from_numpy(targets)))
+            if k == kernel_map.identity:
+                grad[k] = outer_sum(features, grad_out)
+            elif kernel_map.in_maps[k].numel():
+                rows_in = features.index_select(0, kernel_map.in_maps[k])
+                grad[k] = outer_sum(rows_in, grad_out.index_select(0, kernel_map.out_maps[k]))
 
-    run_blocks(blocks(volume, 1), offsets)
+    if features.device.type == "cpu":
+        run_blocks(blocks(volume, 1), offsets)
+    else:
+        offsets(0, volume)
     return grad
 
 
@@ -106,8 +96,10 @@ def _row_blocks(kernel_map: KernelMap, macs_per_pair: int) -> list[tuple[int, in
 
 
 def gather_mm_scatter(source: torch.Tensor, kernel: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
-    """The per-offset form (CUDA): ``out[t] += source[s] @ W[k]`` over the pairs (s, t) of every offset k, the
-    identity offset first, then the others in offset order."""
+    """The per-offset form: ``out[t] += source[s] @ W[k]`` over the pairs (s, t) of every offset k, the identity
+    offset first, then the others in offset order. On CPU each offset's pairs are cut into chunks (sizes set by
+    the shape) shared between the engine's workers: within an offset every target row appears once, so the
+    chunks never add onto the same row."""
     identity = kernel_map.identity
     slices = kernel.unbind(0)  # one call instead of a select per offset
     # The identity offset covers every row, so starting from its product saves a zero fill and one pass.
@@ -115,21 +107,24 @@ def gather_mm_scatter(source: torch.Tensor, kernel: torch.Tensor, kernel_map: Ke
         out = mm(source, slices[identity])
     else:
         out = source.new_zeros(kernel_map.n_out, kernel.shape[2])
+    on_cpu = source.device.type == "cpu"
+    if on_cpu:
+        source, out_rows = source.contiguous(), out.numpy()
     for k, w in enumerate(slices):
-        if k != identity and kernel_map.in_maps[k].numel():
-            out.index_add_(0, kernel_map.out_maps[k], mm(source.index_select(0, kernel_map.in_maps[k]), w))
+        sources, targets = kernel_map.in_maps[k], kernel_map.out_maps[k]
+        if k == identity or not sources.numel():
+            continue
+        if not on_cpu:
+            out.index_add_(0, targets, mm(source.index_select(0, sources), w))
+            continue
+        chunk = block_rows(len(sources), kernel.shape[1] * kernel.shape[2])
+
+        def product(start: int, stop: int, sources=sources, targets=targets.numpy(), w=w) -> None:
+            values = (source.index_select(0, sources[start:stop]) @ w).numpy()
+            kernels.scatter_add_rows(out_rows, targets[start:stop], values)
+
+        run_blocks(blocks(len(sources), chunk), product)
     return out
-
-
-def _kernel_gradient_by_offset(features, grad_out, kernel_map: KernelMap, shape) -> torch.Tensor:
-    grad = features.new_zeros(shape)
-    if kernel_map.identity is not None:
-        grad[kernel_map.identity] = outer_sum(features, grad_out)
-    for k in range(shape[0]):
-        if k != kernel_map.identity and kernel_map.in_maps[k].numel():
-            rows_out = grad_out.index_select(0, kernel_map.out_maps[k])
-            grad[k] = outer_sum(features.index_select(0, kernel_map.in_maps[k]), rows_out)
-    return grad
 
 
 class SparseConvolutionFunction(torch.autograd.Function):

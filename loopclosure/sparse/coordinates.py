@@ -159,7 +159,6 @@ class KernelMap:
         self._neighbors = neighbors
         self._in_maps, self._out_maps = in_maps, out_maps
         self._transposed: KernelMap | None = None
-        self._block_pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     @property
     def kernel_volume(self) -> int:
@@ -179,17 +178,11 @@ class KernelMap:
 
     def _pairs(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         if self._in_maps is None:
-            in_maps, out_maps = [], []
+            sources, targets, bounds = (torch.from_numpy(a) for a in kernels.offset_pairs(self._neighbors))
             empty = torch.zeros(0, dtype=torch.int64)
-            for k in range(self._volume):
-                if k == self.identity:
-                    in_maps.append(empty)
-                    out_maps.append(empty)
-                    continue
-                sources, targets = kernels.offset_pairs(self._neighbors, k)
-                in_maps.append(torch.from_numpy(sources).to(self.device))
-                out_maps.append(torch.from_numpy(targets).to(self.device))
-            self._in_maps, self._out_maps = in_maps, out_maps
+            spans = [(int(bounds[k]), int(bounds[k + 1])) for k in range(self._volume)]
+            self._in_maps = [empty if k == self.identity else sources[a:b] for k, (a, b) in enumerate(spans)]
+            self._out_maps = [empty if k == self.identity else targets[a:b] for k, (a, b) in enumerate(spans)]
         return self._in_maps, self._out_maps
 
     @property
@@ -210,13 +203,6 @@ class KernelMap:
         if self._neighbors is not None:
             return [int(c) for c in (self._neighbors >= 0).sum(0)]
         return [self.n_out if k == self.identity else int(m.numel()) for k, m in enumerate(self.in_maps)]
-
-    def block_pairs(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The pairs of output rows [start, stop), by offset: (input rows, local output rows, offset bounds)."""
-        cached = self._block_pairs.get((start, stop))
-        if cached is None:
-            cached = self._block_pairs[(start, stop)] = kernels.block_pairs(self.neighbors, start, stop)
-        return cached
 
     def transposed(self) -> KernelMap:
         """The map of the transposed operation (input and output swapped), built once."""
@@ -354,8 +340,16 @@ def build_neighbor_map(index: SortedIndex, in_coordinates: torch.Tensor, out_coo
     if n_in and n_out:
         keys, rows, shift = index.hash_table
         deltas = index.linearizer.delta(offsets).numpy()
+        # Within one set, row j is row i's neighbour at -d exactly when i is j's at d: look up one of each pair.
+        mirror = _mirror(offsets) if same_set else None
+        columns = np.array([k for k in range(volume) if mirror is None or k <= mirror[k]], dtype=np.int64)
         spans = parallel.blocks(n_out, _MAP_BLOCK_ROWS)
-        parallel.run_blocks(spans, lambda a, b: kernels.neighbor_table(keys, rows, shift, query, deltas, table, a, b))
+        parallel.run_blocks(
+            spans, lambda a, b: kernels.neighbor_table(keys, rows, shift, query, deltas, columns, table, a, b)
+        )
+        if mirror is not None:
+            pairs = np.array([(k, mirror[k]) for k in columns if mirror[k] != k], dtype=np.int64).reshape(-1, 2)
+            kernels.mirror_columns(table, pairs)
     return KernelMap(n_in, n_out, volume, identity, neighbors=table)
 
 

@@ -217,7 +217,7 @@ def test_negative_coordinates_floor_parents():
 def test_the_per_offset_cuda_form_matches_the_cpu_tables(size, stride):
     """The GPU code path (per-offset pairs from sorted keys, gather / product / scatter per offset) run on CPU
     tensors gives the CPU kernels' results, forward and both gradients."""
-    from loopclosure.sparse.conv import _kernel_gradient_by_offset, convolve, gather_mm_scatter, kernel_gradient
+    from loopclosure.sparse.conv import convolve, gather_mm_scatter, kernel_gradient
     from loopclosure.sparse.coordinates import build_kernel_map, kernel_offsets
 
     x = _input(6, seed=21 + size)
@@ -240,6 +240,6 @@ def test_the_per_offset_cuda_form_matches_the_cpu_tables(size, stride):
         convolve(grad, kernel.transpose(1, 2), table_map.transposed()),
     )
     assert torch.allclose(
-        _kernel_gradient_by_offset(features, grad, pair_map, kernel.shape),
+        kernel_gradient(features, grad, pair_map, kernel.shape),
         kernel_gradient(features, grad, table_map, kernel.shape),
     )
