@@ -5,13 +5,27 @@ from __future__ import annotations
 import typer
 
 from eval import commands
+from loopclosure.cli import version_option
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
+EXAMPLES = """Examples:
+
+  loopclosure-eval trajectory --gt results/latest/gt_poses_kitti.txt --est results/latest/poses_kitti.txt
+
+  loopclosure-eval loops results/latest --gt-poses results/latest/gt_poses_kitti.txt
+
+  loopclosure-eval report results/latest
+
+  loopclosure-eval recall "sim:campus?sessions=3" --protocol pnv --descriptor scancontext
+
+  loopclosure-eval sim preview "sim:town?seed=1" out/preview
+"""
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, epilog=EXAMPLES)
 
 
 @app.callback()
-def main() -> None:
-    """Keeps typer in command-group mode whatever the number of commands."""
+def main(version: bool = version_option("loopclosure-eval")) -> None:
+    """Trajectory error, loop-closure precision/recall, retrieval recall, reports, baselines, the simulator."""
 
 
 # trajectory, loops, recall, report, compare, paper-tables (eval/commands.py).

@@ -13,8 +13,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from loopclosure.errors import LoopClosureError
-from loopclosure.geometry import atomic_write
+from odometry.base.errors import LoopClosureError
+from odometry.base.files import write_json
 
 console = Console()
 
@@ -39,13 +39,11 @@ def _fmt(value) -> str:
     return str(value)
 
 
-def write_json(path: Path | None, figures: dict) -> None:
+def save_figures(path: Path | None, figures: dict) -> None:
+    """``--json PATH``: the figures as strict JSON (NaN as null)."""
     if path is None:
         return
-    from eval.report import _json_default
-
-    with atomic_write(path) as handle:
-        json.dump(figures, handle, indent=2, default=_json_default)
+    write_json(path, figures)
     console.print(f"wrote {path}")
 
 
@@ -62,37 +60,35 @@ def trajectory(
     plot: Path = typer.Option(None, "--plot", help="write a PNG of both trajectories (aligned) and the error"),
 ) -> None:
     """ATE (after alignment), RPE (1 frame, 100 m) and the KITTI devkit segment error of an estimate."""
-    from eval.metrics.trajectory import align_trajectory, associate, ate, kitti_segment_error, rpe
-    from loopclosure.geometry import read_trajectory
+    from odometry.base.pose_files import read_trajectory
+    from odometry.base.trajectory_metrics import align_trajectory, associate, rpe, trajectory_figures
 
     try:
         gt_stamps, gt_poses = read_trajectory(gt, fmt)
         est_stamps, est_poses = read_trajectory(est, fmt)
+        pair = associate(gt_poses, est_poses, gt_stamps, est_stamps, max_diff)
+        figures = {**trajectory_figures(pair.gt, pair.est, align), "align": align, "poses": len(pair.gt)}
         stamps = {"gt_stamps": gt_stamps, "est_stamps": est_stamps, "max_diff": max_diff}
-        figures = {"ate": ate(gt_poses, est_poses, align, **stamps)}
         figures["rpe_1_frame"] = rpe(gt_poses, est_poses, 1, "frames", **stamps)
         figures["rpe_100_m"] = rpe(gt_poses, est_poses, 100.0, "m", **stamps) if _long_enough(gt_poses) else None
-        pair = associate(gt_poses, est_poses, gt_stamps, est_stamps, max_diff)
-        kitti = kitti_segment_error(pair.gt, pair.est)
-        figures["kitti"] = {k: kitti[k] for k in ("t_pct", "r_deg_per_100m", "segments")}
     except LoopClosureError as err:
         fail(err)
-    a, k = figures["ate"], figures["kitti"]
+    f = figures
     rows = [
-        [f"ATE ({align})", a["rmse"], a["mean"], a["median"], a["max"], f"{a['poses']} poses"],
-        ["ATE rotation (deg)", a["rotation_rmse_deg"], "", "", "", ""],
+        [f"ATE ({align})", f["ate_rmse_m"], f["ate_mean_m"], f["ate_median_m"], f["ate_max_m"], f"{f['poses']} poses"],
+        ["ATE rotation (deg)", f["ate_rotation_rmse_deg"], "", "", "", ""],
         ["RPE 1 frame (m)", *(figures["rpe_1_frame"][s] for s in ("rmse", "mean", "median", "max")), ""],
     ]
     if figures["rpe_100_m"]:
         r = figures["rpe_100_m"]
         rows.append(["RPE 100 m (m)", r["rmse"], r["mean"], r["median"], r["max"], f"{r['pairs']} pairs"])
-    rows.append(["KITTI t %", k["t_pct"], "", "", "", f"{k['segments']} segments"])
-    rows.append(["KITTI deg/100 m", k["r_deg_per_100m"], "", "", "", ""])
+    rows.append(["KITTI t %", f["kitti_t_pct"], "", "", "", f"{f['kitti_segments']} segments"])
+    rows.append(["KITTI deg/100 m", f["kitti_r_deg_per_100m"], "", "", "", ""])
     show(f"{est.name} vs {gt.name}", ["metric", "rmse / value", "mean", "median", "max", "over"], rows)
-    write_json(json_path, figures)
+    save_figures(json_path, figures)
     if plot is not None:
         from eval import plots
-        from eval.metrics.trajectory import absolute_errors
+        from odometry.base.trajectory_metrics import absolute_errors
 
         aligned = align_trajectory(pair.gt, pair.est, align)[0]
         plots.plot_trajectories({"ground truth": pair.gt, f"estimate ({align})": aligned}, plot, title=est.name)
@@ -105,7 +101,7 @@ def trajectory(
 
 
 def _long_enough(poses: np.ndarray) -> bool:
-    from loopclosure.geometry import path_length
+    from odometry.base.geometry import path_length
 
     return path_length(poses) > 200.0
 
@@ -125,8 +121,8 @@ def loops(
     from eval.groundtruth import LoopParams, loop_ground_truth
     from eval.metrics.loops import binary_pr_curve, loop_precision_recall
     from eval.runfiles import read_loops_csv
-    from loopclosure.errors import DataError
-    from loopclosure.geometry import read_kitti_poses, read_tum_poses
+    from odometry.base.errors import DataError
+    from odometry.base.pose_files import read_kitti_poses, read_tum_poses
 
     try:
         csv_path = run / "loops.csv" if run.is_dir() else run
@@ -164,7 +160,7 @@ def loops(
     if candidates:
         rows += [["candidates F1max (distance)", candidates["f1max"]], ["candidates AP", candidates["ap"]]]
     show(f"loop closures of {csv_path}", ["figure", "value"], rows)
-    write_json(json_path, figures)
+    save_figures(json_path, figures)
 
 
 # ----------------------------------------------------------------------------------------------- recall
@@ -289,7 +285,7 @@ def recall(
             raise typer.BadParameter(f"unknown protocol {protocol!r}: use pnv, kitti or loops")
     except LoopClosureError as err:
         fail(err)
-    write_json(json_path, figures)
+    save_figures(json_path, figures)
     if plot is not None and curve is not None:
         plots.plot_recall_at_n(curve, plot, protocol)
     if plot is not None:
@@ -303,7 +299,7 @@ def _scheme(uri: str) -> str:
 
 
 def _positions(sequence) -> np.ndarray:
-    from loopclosure.errors import DataError
+    from odometry.base.errors import DataError
 
     positions = sequence.positions
     if positions is None:
@@ -328,7 +324,7 @@ def report(
         fail(err)
     figures = json.loads((path.parent / "figures.json").read_text())
     rows = [
-        [name.split("/", 1)[1], f["ate_se3"]["rmse"], f["kitti"]["t_pct"]]
+        [name.split("/", 1)[1], f["ate_rmse_m"], f["kitti_t_pct"]]
         for name, f in figures.items()
         if name.startswith("trajectory/")
     ]
@@ -389,7 +385,7 @@ def paper_tables(
             ["trained on", "evaluated on", "Recall@1% %", "Recall@1 %", "note"],
             [[m, d, c.recall_at_1_percent, c.recall_at_1, c.note] for (m, d), c in tables.others.items()],
         )
-    write_json(json_path, tables.as_dict())
+    save_figures(json_path, tables.as_dict())
 
 
 def register(app: typer.Typer) -> None:
@@ -432,7 +428,7 @@ def compare(
         [
             [
                 n,
-                f.get("ate_se3_m", float("nan")),
+                f.get("ate_rmse_m", float("nan")),
                 f.get("kitti_t_pct", float("nan")),
                 *("" if f[key] is None else f[key] for key in ("closures", "seconds", "fps", "ate_ratio", "fps_ratio")),
                 f["note"][:60],
@@ -440,5 +436,5 @@ def compare(
             for n, f in figures.items()
         ],
     )
-    write_json(json_path, figures)
+    save_figures(json_path, figures)
     console.print(f"wrote {path}")

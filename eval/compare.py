@@ -12,18 +12,18 @@ above 1 are in our favour.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from eval import plots
-from eval.metrics.trajectory import ate, kitti_segment_error
-from eval.report import Report, _json_default
-from loopclosure.errors import LoopClosureError
+from eval.report import Report
+from loopclosure.descriptor import DESCRIPTORS
+from loopclosure.slam.timing import FRAME_STAGES
+from odometry.base.errors import LoopClosureError
+from odometry.base.trajectory_metrics import trajectory_figures
 
-DESCRIPTORS = ("scancontext", "minkunext-si")
 #: The report's columns; ``time s`` is the whole run's wall time.
 TABLE_HEADER = (
     "method",
@@ -55,27 +55,23 @@ class MethodRow:
         if self.poses is None or self.gt is None:
             return out
         try:
-            out["ate_se3_m"] = ate(self.gt, self.poses, "se3")["rmse"]
-            kitti = kitti_segment_error(self.gt, self.poses)
-            out["kitti_t_pct"], out["kitti_r_deg_per_100m"] = kitti["t_pct"], kitti["r_deg_per_100m"]
+            out.update(trajectory_figures(self.gt, self.poses))
         except LoopClosureError as err:
             out["note"] = f"{self.note} {err}".strip()
         return out
 
 
 def _ours(uri: str, out: Path, descriptors, max_frames: int | None) -> list[MethodRow]:
-    from loopclosure.slam import resolve_descriptor, run_slam
+    from loopclosure.slam import choose_descriptor, run_slam
     from odometry.datasets import open_sequence
 
     rows: list[MethodRow] = []
     sequence = open_sequence(uri)
     for name in descriptors:
         try:
-            chosen, notice = resolve_descriptor(name, None)
+            choose_descriptor(name)
         except LoopClosureError as err:
-            chosen, notice = None, f"skipped: {err}"
-        if chosen != name:
-            rows.append(MethodRow(f"ours + {name}", None, None, note=notice or f"{name} unavailable"))
+            rows.append(MethodRow(f"ours + {name}", None, None, note=f"skipped: {err}"))
             continue
         result = run_slam(sequence, out_dir=out / f"slam_{name}", descriptor=name, max_frames=max_frames)
         gt = sequence.gt_poses[: len(result.poses)] if sequence.gt_poses is not None else None
@@ -84,13 +80,9 @@ def _ours(uri: str, out: Path, descriptors, max_frames: int | None) -> list[Meth
             odometry_fps = _fps(len(result.odometry_poses), timings, ("odometry",))
             rows.insert(0, MethodRow("KISS-ICP odometry", result.odometry_poses, gt, 0, fps=odometry_fps))
         seconds = result.summary.get("wall_s")
-        fps = _fps(len(result.poses), timings, OUR_STAGES)
+        fps = _fps(len(result.poses), timings, FRAME_STAGES)
         rows.append(MethodRow(f"ours + {name}", result.poses, gt, len(result.accepted_loops), seconds, fps=fps))
     return rows
-
-
-#: The top-level stages of our pipeline's timer that process frames (the nested ones lie inside these).
-OUR_STAGES = ("odometry", "loop_closure", "final_optimisation")
 
 
 def _fps(frames: int, timings: dict, stages) -> float | None:
@@ -131,7 +123,7 @@ def _baselines(uri: str, out: Path, names, create_venv: bool) -> list[MethodRow]
 
 def reference_row(rows: list[MethodRow], figures: dict[str, dict]) -> str | None:
     """Our run the ratios divide: the last scored ``ours + ...`` row (MinkUNeXt-SI when it ran, else Scan Context)."""
-    ours = [r.name for r in rows if r.name.startswith("ours") and "ate_se3_m" in figures[r.name]]
+    ours = [r.name for r in rows if r.name.startswith("ours") and "ate_rmse_m" in figures[r.name]]
     return ours[-1] if ours else None
 
 
@@ -139,7 +131,7 @@ def add_ratios(figures: dict[str, dict], reference: str | None) -> None:
     """``ate_ratio`` (ours / row) and ``fps_ratio`` (ours / row) into every row's figures where both exist."""
     ref = figures.get(reference, {})
     for f in figures.values():
-        for key, ratio in (("ate_se3_m", "ate_ratio"), ("fps", "fps_ratio")):
+        for key, ratio in (("ate_rmse_m", "ate_ratio"), ("fps", "fps_ratio")):
             mine, theirs = ref.get(key), f.get(key)
             f[ratio] = mine / theirs if mine is not None and theirs else None
 
@@ -169,7 +161,7 @@ def compare(
         table.append(
             [
                 row.name,
-                f.get("ate_se3_m", float("nan")),
+                f.get("ate_rmse_m", float("nan")),
                 f.get("kitti_t_pct", float("nan")),
                 f.get("kitti_r_deg_per_100m", float("nan")),
                 _opt(row.closures),
@@ -180,8 +172,8 @@ def compare(
                 f["note"],
             ]
         )
-        if "ate_se3_m" in f:
-            ates[row.name] = f["ate_se3_m"]
+        if "ate_rmse_m" in f:
+            ates[row.name] = f["ate_rmse_m"]
     report.table(list(TABLE_HEADER), table)
     if reference:
         report.text(f"Ratios are {reference} divided by each row (ATE < 1 and fps > 1 favour ours).")
@@ -194,7 +186,7 @@ def compare(
     }
     if ours:
         gt = next(r.gt for r in rows if r.name in ours)
-        from eval.metrics.trajectory import align_trajectory
+        from odometry.base.trajectory_metrics import align_trajectory
 
         drawn = {"ground truth": gt, **{k: align_trajectory(gt, v, "se3")[0] for k, v in ours.items()}}
         report.image(
@@ -202,7 +194,6 @@ def compare(
             "trajectories",
         )
     report.write()
-    (out / "figures.json").write_text(json.dumps(report.figures, indent=2, default=_json_default))
     return out / "report.md", rows
 
 
@@ -210,4 +201,4 @@ def _opt(value):
     return "" if value is None else value
 
 
-__all__ = ["BASELINES", "DESCRIPTORS", "TABLE_HEADER", "MethodRow", "add_ratios", "compare", "reference_row"]
+__all__ = ["BASELINES", "TABLE_HEADER", "MethodRow", "add_ratios", "compare", "reference_row"]

@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from loopclosure.errors import DataError, FileFormatError, LoopClosureError
-from loopclosure.files import read_text
-from loopclosure.geometry import atomic_write, cumulative_distance
+from odometry.base.errors import DataError, FileFormatError, LoopClosureError
+from odometry.base.files import atomic_write, read_text, write_json
+from odometry.base.geometry import cumulative_distance
 from odometry.datasets.npy import load_npz
 
 SCHEMA_VERSION = 1
@@ -228,9 +228,7 @@ def save_ground_truth(path: str | PathLike[str], gt: RetrievalGroundTruth | Loop
     schema = _to_schema(gt)
     header = {"schema": SCHEMA_VERSION, "kind": schema.kind, "params": schema.params}
     if path.suffix == ".json":
-        body = {**header, "arrays": {k: v.tolist() for k, v in schema.arrays.items()}}
-        with atomic_write(path) as handle:
-            json.dump(body, handle)
+        write_json(path, {**header, "arrays": schema.arrays}, indent=None)
     elif path.suffix == ".npz":
         with atomic_write(path, "wb") as handle:
             np.savez_compressed(handle, header=np.array(json.dumps(header)), **schema.arrays)

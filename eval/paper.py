@@ -22,7 +22,7 @@ import numpy as np
 from eval.protocols.describe import describe_sequence, descriptor_ranker
 from eval.protocols.kitti import KittiProtocol, evaluate_kitti, kitti_split
 from eval.protocols.pnv import PAPER_RADII, Run, evaluate_runs
-from loopclosure.errors import DataError
+from odometry.base.errors import DataError
 
 #: PointNetVLAD Oxford test boxes (northing, easting), +-150 m.
 OXFORD_BOXES: tuple[tuple[float, float, float], ...] = (

@@ -14,7 +14,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from eval.metrics.loops import PRCurve
-from loopclosure.errors import DataError
+from odometry.base.errors import DataError
 
 DPI = 120
 

@@ -11,7 +11,6 @@ Each writes ``report.md`` and ``figures.json`` (every number in the tables) into
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from collections.abc import Sequence as Seq
 from dataclasses import dataclass, field
@@ -23,9 +22,9 @@ import numpy as np
 from eval import plots
 from eval.groundtruth import LoopParams, loop_ground_truth
 from eval.metrics.loops import loop_precision_recall
-from eval.metrics.trajectory import ate, kitti_segment_error
 from eval.runfiles import read_run
-from loopclosure.geometry import atomic_write
+from odometry.base.files import atomic_write, write_json
+from odometry.base.trajectory_metrics import align_trajectory, ate, trajectory_figures
 
 
 @dataclass
@@ -56,8 +55,7 @@ class Report:
     def write(self) -> Path:
         with atomic_write(self.folder / "report.md") as handle:
             handle.write("\n".join([f"# {self.title}", "", *self.lines]))
-        with atomic_write(self.folder / "figures.json") as handle:
-            json.dump(self.figures, handle, indent=2, default=_json_default)
+        write_json(self.folder / "figures.json", self.figures)
         return self.folder / "report.md"
 
 
@@ -67,23 +65,7 @@ def _cell(value) -> str:
     return str(value)
 
 
-def _json_default(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"cannot write {type(value).__name__} to JSON")
-
-
 # ----------------------------------------------------------------------------------------------- SLAM run
-
-
-def trajectory_figures(gt: np.ndarray, est: np.ndarray) -> dict:
-    """ATE (se3, sim3) and the KITTI segment error of one estimate (same frame count as ``gt``)."""
-    out = {f"ate_{a}": ate(gt, est, a) for a in ("se3", "sim3")}
-    kitti = kitti_segment_error(gt, est)
-    out["kitti"] = {k: kitti[k] for k in ("t_pct", "r_deg_per_100m", "segments")}
-    return out
 
 
 def run_report(
@@ -123,7 +105,6 @@ def _align_for_plot(gt: np.ndarray | None, poses: np.ndarray) -> np.ndarray:
     # Drawn in the ground truth's frame: an SE(3)-aligned estimate overlays the reference.
     if gt is None or poses is gt or len(gt) != len(poses):
         return poses
-    from eval.metrics.trajectory import align_trajectory
 
     return align_trajectory(gt, poses, "se3")[0]
 
@@ -133,15 +114,17 @@ def _trajectory_section(report: Report, gt: np.ndarray, estimates: dict[str, np.
     rows = []
     for name, est in estimates.items():
         figures = trajectory_figures(gt, est)
+        # Sim(3) shows what a scale error would add (none for a LiDAR, which measures metres).
+        figures["ate_sim3_rmse_m"] = ate(gt, est, "sim3")["rmse"]
         report.figures[f"trajectory/{name}"] = figures
         rows.append(
             [
                 name,
-                figures["ate_se3"]["rmse"],
-                figures["ate_sim3"]["rmse"],
-                figures["ate_se3"]["rotation_rmse_deg"],
-                figures["kitti"]["t_pct"],
-                figures["kitti"]["r_deg_per_100m"],
+                figures["ate_rmse_m"],
+                figures["ate_sim3_rmse_m"],
+                figures["ate_rotation_rmse_deg"],
+                figures["kitti_t_pct"],
+                figures["kitti_r_deg_per_100m"],
             ]
         )
     report.table(["trajectory", "ATE SE(3) m", "ATE Sim(3) m", "rot RMSE deg", "KITTI t %", "KITTI deg/100 m"], rows)
@@ -212,7 +195,7 @@ def sequence_report(
     folder.mkdir(parents=True, exist_ok=True)
     report = Report(f"Loop detection on {sequence.name}", folder)
     if sequence.positions is None:
-        from loopclosure.errors import DataError
+        from odometry.base.errors import DataError
 
         raise DataError(f"{sequence.name} has no ground-truth positions: loop detection cannot be scored")
     indices = np.arange(0, len(sequence), every) if frames is None else np.unique(np.asarray(frames, dtype=int))
@@ -296,4 +279,4 @@ def sessions_report(
     return report.write()
 
 
-__all__ = ["Report", "run_report", "sequence_report", "sessions_report", "trajectory_figures"]
+__all__ = ["Report", "run_report", "sequence_report", "sessions_report"]

@@ -1,7 +1,8 @@
 """Reading a SLAM run folder (what ``loopclosure slam`` writes) for evaluation.
 
 Layout: ``poses_kitti.txt``, ``poses_tum.txt``, ``loops.csv`` (query_keyframe, match_keyframe, query_frame,
-match_frame, descriptor_distance, fitness, inlier_ratio, accepted, reason, then T_match_query as t00..t23),
+match_frame, descriptor_distance, rmse, inlier_ratio, accepted, reason, then T_match_query as t00..t23; the
+``rmse`` column is read under its older name ``fitness`` too),
 ``graph.g2o``, ``map.ply``, ``summary.json``, ``trajectory.png`` and, when available, ``gt_poses_kitti.txt``.
 An odometry-only trajectory (before loop closure) is read from ``odometry_poses_kitti.txt`` when present.
 """
@@ -17,13 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import FileFormatError
-from loopclosure.files import read_text
-from loopclosure.geometry import read_kitti_poses, read_tum_poses
-from loopclosure.outputs import LOOP_COLUMNS
+from loopclosure.slam.outputs import LOOP_COLUMNS
+from odometry.base.errors import FileFormatError
+from odometry.base.files import read_text
+from odometry.base.pose_files import read_kitti_poses, read_tum_poses
 
 _INT_COLUMNS = ("query_keyframe", "match_keyframe", "query_frame", "match_frame")
-_FLOAT_COLUMNS = ("descriptor_distance", "fitness", "inlier_ratio")
+_FLOAT_COLUMNS = ("descriptor_distance", "rmse", "inlier_ratio")
+#: Column names of older run folders -> today's.
+_RENAMED = {"fitness": "rmse"}
 _TRUE = {"1", "true", "True", "yes"}
 _FALSE = {"0", "false", "False", "no"}
 
@@ -37,7 +40,7 @@ class LoopTable:
     query_frame: np.ndarray
     match_frame: np.ndarray
     descriptor_distance: np.ndarray
-    fitness: np.ndarray
+    rmse: np.ndarray
     inlier_ratio: np.ndarray
     accepted: np.ndarray
     reason: list[str]
@@ -62,7 +65,7 @@ def read_loops_csv(path: str | PathLike[str]) -> LoopTable:
         header = next(reader, None)
         if header is None:
             raise FileFormatError("loops file is empty (no header)", path=path)
-        header = [h.strip() for h in header]
+        header = [_RENAMED.get(h.strip(), h.strip()) for h in header]
         missing = [c for c in LOOP_COLUMNS if c not in header]
         if missing:
             raise FileFormatError(f"loops file lacks columns {', '.join(missing)} (header: {header})", path=path)

@@ -1,4 +1,4 @@
-"""``loopclosure``: SLAM with loop closure, sequence info, training and map tools."""
+"""``loopclosure``: LiDAR SLAM with loop closure, sequence info, relocalisation, saved maps and training."""
 
 from __future__ import annotations
 
@@ -8,21 +8,44 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from loopclosure.errors import LoopClosureError
+from loopclosure import __version__
+from odometry.base.errors import LoopClosureError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
+EXAMPLES = """Examples:
 
+  loopclosure slam                                      # the simulated town (VLP-16), outputs in results/latest/
 
-@app.callback()
-def main() -> None:
-    """Keeps typer in command-group mode whatever the number of commands."""
+  loopclosure slam "kitti:/data/kitti?seq=00" --descriptor scancontext --out results/kitti00
 
+  loopclosure info "nclt:/data/nclt/2012-01-15"
 
+  loopclosure dump-config slam.yaml && loopclosure slam "sim:town" --config slam.yaml
+
+  loopclosure localize results/latest/map.lcmap "sim:campus?sessions=2&session=1"
+"""
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, epilog=EXAMPLES)
 console = Console()
 
 #: The demo: the simulated town through a VLP-16, whose sweeps render and register fast enough for the whole
-#: 1.2 km drive (revisits included) to run in minutes on a laptop-class CPU.
+#: 1.2 km drive (revisits included) to run in minutes on a laptop-class CPU. (``sim:town`` alone is an HDL-64E.)
 DEMO_URI = "sim:town?sensor=vlp16"
+
+
+def version_option(program: str):
+    """A ``--version`` option that prints ``program`` and the library's version, then exits."""
+
+    def show(value: bool) -> None:
+        if value:
+            typer.echo(f"{program} {__version__}")
+            raise typer.Exit()
+
+    return typer.Option(False, "--version", callback=show, is_eager=True, help="print the version and exit")
+
+
+@app.callback()
+def main(version: bool = version_option("loopclosure")) -> None:
+    """LiDAR SLAM with loop closure, sequence info, relocalisation, saved maps and training."""
 
 
 def fail(err: LoopClosureError) -> None:
@@ -36,7 +59,7 @@ def info(
     max_frames: int = typer.Option(None, help="read at most this many frames, spread over the sequence"),
 ) -> None:
     """Print a summary table of a sequence."""
-    from loopclosure.progress import progress_bar
+    from odometry.base.progress import progress_bar
     from odometry.datasets import open_sequence
     from odometry.summary import summarize
 
@@ -60,32 +83,36 @@ def _slam_config(path: Path | None):
     return SlamConfig() if path is None else SlamConfig.from_yaml(path)
 
 
-@app.command()
+@app.command(epilog='Example: loopclosure slam "kitti:/data/kitti?seq=00" --descriptor minkunext-si --weights model.pt')
 def slam(
     uri: str = typer.Argument(
         DEMO_URI, help="sequence URI; default: the built-in simulated town seen by a VLP-16 (fast to render)"
     ),
-    out: Path = typer.Option(Path("results"), "--out", help="outputs folder"),
+    out: Path = typer.Option(
+        None, "--out", help="outputs folder; default: a new results/<date>_<time>, linked as results/latest"
+    ),
     descriptor: str = typer.Option(
         None,
-        help="minkunext-si or scancontext (default: scancontext; the shipped MinkUNeXt-SI weights are a placeholder)",
+        help="scancontext or minkunext-si (default: scancontext; the shipped MinkUNeXt-SI weights retrieve worse)",
     ),
     weights: Path = typer.Option(None, help="MinkUNeXt-SI checkpoint"),
     config: Path = typer.Option(None, "--config", help="YAML config (see dump-config)"),
     max_frames: int = typer.Option(None, help="process only the first N frames"),
 ) -> None:
     """Run LiDAR SLAM with loop closure and write poses, loops, pose graph, map and summary."""
-    from loopclosure.outputs import summary_rows
-    from loopclosure.slam import resolve_descriptor, run_slam
+    from loopclosure.slam import run_slam
+    from loopclosure.slam.descriptors import slam_descriptor
+    from loopclosure.slam.outputs import new_run_folder
+    from loopclosure.slam.summary import summary_rows
+    from odometry.datasets import open_sequence
 
     try:
         cfg = _slam_config(config)
-        name, notice = resolve_descriptor(descriptor, weights)
-        if notice:
-            console.print(f"[yellow]note:[/] {notice}")
-        chosen = "scancontext" if name == "scancontext" else "minkunext-si"
-        console.print(f"SLAM on [bold]{uri}[/] with {chosen}; outputs in {out}/")
-        result = run_slam(uri, cfg, out, descriptor=chosen, weights=weights, max_frames=max_frames)
+        sequence = open_sequence(uri)
+        chosen = slam_descriptor(descriptor, weights, sequence.sensor)
+        out = new_run_folder() if out is None else out
+        console.print(f"SLAM on [bold]{uri}[/] with {chosen.name}; outputs in {out}/")
+        result = run_slam(sequence, cfg, out, descriptor=chosen, max_frames=max_frames)
     except LoopClosureError as err:
         fail(err)
     except KeyboardInterrupt:
@@ -100,8 +127,8 @@ def slam(
 @app.command("dump-config")
 def dump_config(path: Path = typer.Argument(None, help="YAML file to write; default: print it")) -> None:
     """Write the full default SLAM configuration as YAML (every option with its default)."""
-    from loopclosure.geometry import atomic_write
     from loopclosure.slam import SlamConfig
+    from odometry.base.files import atomic_write
 
     text = SlamConfig().to_yaml()
     if path is None:
@@ -116,19 +143,23 @@ def dump_config(path: Path = typer.Argument(None, help="YAML file to write; defa
 def localize(
     map_file: Path = typer.Argument(..., metavar="MAP", help="map file saved by `loopclosure slam` (map.lcmap)"),
     uri: str = typer.Argument(..., help="sequence URI to relocalise"),
-    out: Path = typer.Option(Path("localize"), "--out", help="outputs folder"),
+    out: Path = typer.Option(
+        None, "--out", help="outputs folder; default: a new results/localize/<date>_<time>, linked as latest"
+    ),
     config: Path = typer.Option(None, "--config", help="YAML config (front end settings are used)"),
     max_frames: int = typer.Option(None, help="process only the first N frames"),
 ) -> None:
     """Relocalise a new sequence against a saved map; prints one row per keyframe attempt, writes poses."""
     from loopclosure.slam import run_localize
+    from loopclosure.slam.outputs import new_run_folder
 
     try:
+        out = new_run_folder(Path("results") / "localize") if out is None else out
         result = run_localize(map_file, uri, _slam_config(config), out, max_frames=max_frames)
     except LoopClosureError as err:
         fail(err)
     table = Table(title=f"localize {uri} in {map_file}")
-    for column in ("frame", "found", "map keyframe", "fitness (m)", "inliers", "x", "y", "z"):
+    for column in ("frame", "found", "map keyframe", "rmse (m)", "inliers", "x", "y", "z"):
         table.add_column(column)
     for frame, found in result.attempts:
         if found is None:
@@ -139,7 +170,7 @@ def localize(
                 str(frame),
                 "[green]yes[/]",
                 str(found.match_id),
-                f"{found.fitness:.3f}",
+                f"{found.rmse:.3f}",
                 f"{found.inlier_ratio:.2f}",
                 f"{x:.2f}",
                 f"{y:.2f}",
@@ -155,10 +186,10 @@ def train(
     epochs: int = typer.Option(None, help="override the config's epoch count"),
 ) -> None:
     """Train MinkUNeXt-SI (resumes from OUT_DIR/last.pt). Multi-GPU/CPU: torchrun -m loopclosure.training."""
-    from loopclosure.training.trainer import train as run_training
+    from loopclosure.training.runner import train as train_from_config
 
     try:
-        results = run_training(str(config), epochs=epochs)
+        results = train_from_config(str(config), epochs=epochs)
     except LoopClosureError as err:
         fail(err)
     if results:
@@ -195,10 +226,11 @@ def map_merge(
 ) -> None:
     """Merge a second session's map into the first (inter-session loops anchor it) and save the result."""
     from loopclosure.closer import LoopCloser
+    from loopclosure.merge import merge_maps
 
     try:
         merged = LoopCloser.load(first)
-        links = merged.merge(LoopCloser.load(second))
+        links = merge_maps(merged, LoopCloser.load(second))
         merged.save(out)
     except LoopClosureError as err:
         fail(err)

@@ -20,12 +20,13 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 
-from loopclosure.errors import ConfigError, LoopClosureError, WeightsError
 from loopclosure.preprocess import PreprocessConfig, Voxels
 from loopclosure.preprocess import preprocess as preprocess_scan
 from loopclosure.scancontext import ScanContextConfig, ring_key, scan_context, scan_context_distance
-from loopclosure.sensors import SensorProfile, get_sensor
+from odometry.base.errors import ConfigError, LoopClosureError, WeightsError
+from odometry.base.sensors import SensorProfile, get_sensor
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "minkunext_si_default.pt"
 CHECKPOINT_SUFFIXES = {".pt", ".pth", ".ckpt"}
@@ -37,11 +38,20 @@ class SensorMismatchWarning(UserWarning):
 
 
 class Descriptor(ABC):
-    """What the loop detector needs from a place descriptor."""
+    """What the loop detector needs from a place descriptor.
+
+    Attributes:
+        name: registry name (``"scancontext"``, ``"minkunext-si"``).
+        dim: length of the descriptor vector; key_dim: length of its retrieval key.
+        loop_threshold: the `distance` below which a retrieved keyframe goes on to ICP verification, the loop
+            detector's default (``DetectorConfig.max_descriptor_distance`` overrides it). Its scale is the
+            descriptor's own, hence it is declared here.
+    """
 
     name: str
     dim: int
     key_dim: int
+    loop_threshold: float
 
     @abstractmethod
     def describe(
@@ -72,8 +82,14 @@ def _in_batch(index: int, size: int, function: Callable, *args):
         raise type(exc)(f"scan {index} of the batch: {exc.reason}", path=exc.path, frame=exc.frame) from exc
 
 
+#: The loop threshold of weights that carry none (an authors' state_dict, an untrained network). The output is
+#: not normalised and its scale depends on the weights, so set ``detector.max_descriptor_distance`` for them.
+UNCALIBRATED_LOOP_THRESHOLD = 1.0
+
+
 class MinkUNeXtDescriptor(Descriptor):
-    """MinkUNeXt(-SI): preprocessing + network; Euclidean distance on the unnormalised 512-d output."""
+    """MinkUNeXt(-SI): preprocessing + network; Euclidean distance on the unnormalised output (``out_channels``
+    long: 512 for the authors' network, 256 for the shipped compact weights)."""
 
     def __init__(
         self,
@@ -86,9 +102,9 @@ class MinkUNeXtDescriptor(Descriptor):
         loop_threshold: float | None = None,
     ):
         self.model = model.to(device).eval()
-        # The scale of the unnormalised output depends on the weights, so the detector's pre-ICP distance
-        # threshold comes with them (the checkpoint header's, calibrated in training).
-        self.loop_threshold = loop_threshold
+        # The scale of the unnormalised output depends on the weights, so the threshold comes with them (the
+        # checkpoint header's, calibrated in training).
+        self.loop_threshold = UNCALIBRATED_LOOP_THRESHOLD if loop_threshold is None else float(loop_threshold)
         self.preprocess = preprocess or PreprocessConfig()
         self.sensor = None if sensor is None else get_sensor(sensor)
         self.trained_sensors = tuple(get_sensor(s).name for s in trained_sensors)
@@ -155,6 +171,9 @@ class ScanContextDescriptor(Descriptor):
     """
 
     name = "scancontext"
+    # The cosine distance lies in [0, 1]; the paper accepts below about 0.2-0.4. ICP verification follows, so a
+    # loose pre-filter costs only time.
+    loop_threshold = 0.4
 
     def __init__(self, config: ScanContextConfig | None = None):
         self.config = config or ScanContextConfig()
@@ -235,13 +254,14 @@ def load_scancontext(
         raise ConfigError("pass either config or individual Scan Context fields, not both")
     try:
         return ScanContextDescriptor(config or ScanContextConfig(**fields))
-    except TypeError as exc:
-        raise ConfigError(f"invalid Scan Context option: {exc}") from exc
+    except ValidationError as exc:
+        raise ConfigError(f"invalid Scan Context option: {exc}") from None
 
 
+#: The descriptors by name, the library's one list of them (Scan Context, the training-free default, first).
 DESCRIPTORS: dict[str, Callable[..., Descriptor]] = {
-    "minkunext-si": load_minkunext_si,
     "scancontext": load_scancontext,
+    "minkunext-si": load_minkunext_si,
 }
 
 

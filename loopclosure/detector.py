@@ -22,29 +22,26 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from loopclosure.index import DescriptorIndex, Exclusion
 from loopclosure.types import Keyframe
-
-# Descriptor-distance thresholds used when the config leaves ``max_descriptor_distance`` unset: Scan Context's
-# cosine distance lies in [0, 1] (the paper accepts below about 0.2-0.4; ICP verification follows, so a loose
-# pre-filter costs only time); MinkUNeXt-SI's Euclidean distance between unit descriptors lies in [0, 2].
-DEFAULT_THRESHOLDS = {"scancontext": 0.4, "minkunext-si": 1.0}
+from odometry.base.config import YamlConfig
+from odometry.base.errors import ConfigError
 
 
-class DetectorConfig(BaseModel):
+class DetectorConfig(YamlConfig):
     """Loop candidate selection."""
 
-    model_config = ConfigDict(extra="forbid")
+    kind = "detector config"
 
     top_k: int = Field(10, ge=1, description="neighbours retrieved from the index before re-ranking")
     max_candidates: int = Field(3, ge=1, description="candidates passed to ICP verification per keyframe")
     max_descriptor_distance: float | None = Field(
         None,
         gt=0,
-        description="re-ranked descriptor distance above which a candidate is dropped; None: the descriptor's "
-        "`loop_threshold` attribute, else a per-descriptor default (scancontext 0.4, minkunext-si 1.0)",
+        description="re-ranked descriptor distance above which a candidate is dropped; None: the descriptor's own "
+        "loop_threshold (Scan Context 0.4; MinkUNeXt-SI: the value calibrated with its weights)",
     )
     exclude_recent_s: float = Field(
         20.0, ge=0, description="keyframes fewer than this many seconds before the query are never candidates"
@@ -80,18 +77,20 @@ class LoopDetector:
     def __init__(self, descriptor, config: DetectorConfig | None = None):
         self.descriptor = descriptor
         self.config = config or DetectorConfig()
+        if self.config.max_descriptor_distance is None and getattr(descriptor, "loop_threshold", None) is None:
+            raise ConfigError(
+                f"descriptor {descriptor.name!r} declares no loop_threshold: set detector.max_descriptor_distance"
+            )
         self.index = DescriptorIndex(descriptor.key_dim, self.config.metric, self.config.backend)
         self._descriptors: dict[int, np.ndarray] = {}
         self._travelled: dict[int, float] = {}
 
     @property
     def threshold(self) -> float:
+        """The config's ``max_descriptor_distance`` when set, else the descriptor's ``loop_threshold``."""
         if self.config.max_descriptor_distance is not None:
             return self.config.max_descriptor_distance
-        own = getattr(self.descriptor, "loop_threshold", None)
-        if own is not None:
-            return float(own)
-        return DEFAULT_THRESHOLDS.get(self.descriptor.name, DEFAULT_THRESHOLDS["minkunext-si"])
+        return float(self.descriptor.loop_threshold)
 
     def add(self, keyframe: Keyframe) -> None:
         """Make a described keyframe searchable (undescribed ones are skipped)."""

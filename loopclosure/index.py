@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from loopclosure.errors import ConfigError, DataError
+from odometry.base.errors import ConfigError, DataError
 
 METRICS = ("l2", "cosine")
 BACKENDS = ("exact", "faiss")

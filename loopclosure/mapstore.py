@@ -1,10 +1,13 @@
 """One-file keyframe maps: save what relocalisation and merging need, load it back or fail clearly.
 
-Layout: the magic bytes ``LCMAP\\0\\0\\1``, a little-endian uint32 header length, a UTF-8 JSON header
+File: the magic bytes ``LCMAP\\0\\0\\1``, a little-endian uint32 header length, a UTF-8 JSON header
 (``format_version``, ``library_version``, ``payload_bytes``, ``sha256`` of the payload) and the payload, an
-``.npz`` archive of plain arrays (no pickles): keyframe ids, frame indices, stamps, travelled distances,
-odometry and optimised poses, descriptors, the downsampled clouds (concatenated, with offsets), the accepted
-loop constraints, and JSON strings for the config and the descriptor name. Files are written atomically.
+``.npz`` archive of plain arrays (no pickles), written atomically (`save_map` / `load_map`).
+
+Arrays (`write_map` / `read_map` turn a `MapContent` into them and back): keyframe ids, frame indices, stamps,
+travelled distances, sessions, odometry and optimised poses, descriptors (with a flag for undescribed
+keyframes), the downsampled clouds (concatenated, with offsets), every verified loop constraint (accepted or
+not, with its reason), and JSON strings for the loop-closer config and the descriptor's name and options.
 A file that is truncated, altered, not a map, or of another format version raises ``MapFileError`` naming it.
 """
 
@@ -16,13 +19,15 @@ import json
 import os
 import struct
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from loopclosure import __version__
-from loopclosure.errors import MapFileError
-from loopclosure.geometry import atomic_write
+from loopclosure.types import Keyframe, LoopConstraint
+from odometry.base.errors import MapFileError
+from odometry.base.files import atomic_write
 
 MAGIC = b"LCMAP\x00\x00\x01"
 FORMAT_VERSION = 1
@@ -80,3 +85,105 @@ def load_map(path: str | os.PathLike[str]) -> tuple[dict, dict[str, np.ndarray]]
     except (ValueError, OSError, zipfile.BadZipFile) as err:
         raise MapFileError(f"map payload cannot be read: {err}", path=path) from None
     return header, arrays
+
+
+@dataclass
+class MapContent:
+    """What a map file holds.
+
+    Attributes:
+        keyframes: in id order; their ``points`` and ``intensity`` are not stored (None when read back).
+        optimized_poses: keyframe id -> (4, 4) optimised ``T_world_sensor``.
+        constraints: every verified loop constraint, accepted or not.
+        config: the loop closer's config as JSON.
+        descriptor: ``{"name": ..., "options": {...}}``, enough to rebuild the descriptor by name.
+        descriptor_dim: length of the descriptor vectors.
+    """
+
+    keyframes: list[Keyframe]
+    optimized_poses: dict[int, np.ndarray]
+    constraints: list[LoopConstraint]
+    config: str
+    descriptor: dict
+    descriptor_dim: int
+
+
+def write_map(path: str | os.PathLike[str], content: MapContent) -> None:
+    """`MapContent` as the arrays of the module docstring, in one checksummed map file."""
+    kfs, cons = content.keyframes, content.constraints
+    descriptors = np.zeros((len(kfs), content.descriptor_dim), dtype=np.float32)
+    for row, k in enumerate(kfs):
+        if k.descriptor is not None:
+            descriptors[row] = k.descriptor
+    clouds = [k.cloud.astype(np.float32) for k in kfs]
+    arrays = {
+        "ids": np.array([k.id for k in kfs], dtype=np.int64),
+        "frame_index": np.array([k.frame_index for k in kfs], dtype=np.int64),
+        "stamps": np.array([k.stamp for k in kfs], dtype=np.float64),
+        "travelled": np.array([k.travelled for k in kfs], dtype=np.float64),
+        "sessions": np.array([k.session for k in kfs], dtype=np.int64),
+        "odometry_poses": np.array([k.pose for k in kfs], dtype=np.float64).reshape(-1, 4, 4),
+        "optimized_poses": np.array([content.optimized_poses[k.id] for k in kfs], dtype=np.float64).reshape(-1, 4, 4),
+        "described": np.array([k.descriptor is not None for k in kfs], dtype=bool),
+        "descriptors": descriptors,
+        "cloud_points": np.concatenate(clouds) if clouds else np.zeros((0, 3), dtype=np.float32),
+        "cloud_offsets": np.cumsum([0] + [len(c) for c in clouds]).astype(np.int64),
+        "loop_ids": np.array([[c.query_id, c.match_id, c.num_inliers] for c in cons], dtype=np.int64).reshape(-1, 3),
+        "loop_poses": np.array([c.relative_pose for c in cons], dtype=np.float64).reshape(-1, 4, 4),
+        "loop_information": np.array([c.information for c in cons], dtype=np.float64).reshape(-1, 6, 6),
+        "loop_scores": np.array(
+            [[c.descriptor_distance, c.rmse, c.inlier_ratio, c.yaw_init] for c in cons], dtype=np.float64
+        ).reshape(-1, 4),
+        "loop_accepted": np.array([c.accepted for c in cons], dtype=bool),
+        "loop_reasons": np.array(json.dumps([c.reason for c in cons])),
+        "config": np.array(content.config),
+        "descriptor": np.array(json.dumps(content.descriptor)),
+    }
+    save_map(path, arrays)
+
+
+def read_map(path: str | os.PathLike[str]) -> MapContent:
+    """The `MapContent` of a file written by `write_map`; ``MapFileError`` when an array is missing or bad."""
+    _, a = load_map(path)
+    try:
+        reasons = json.loads(str(a["loop_reasons"]))
+        descriptor = json.loads(str(a["descriptor"]))
+        offsets = a["cloud_offsets"]
+        keyframes = [
+            Keyframe(
+                id=id,
+                frame_index=int(a["frame_index"][row]),
+                stamp=float(a["stamps"][row]),
+                pose=a["odometry_poses"][row].copy(),
+                points=None,
+                intensity=None,
+                cloud=a["cloud_points"][offsets[row] : offsets[row + 1]].copy(),
+                descriptor=a["descriptors"][row].copy() if a["described"][row] else None,
+                travelled=float(a["travelled"][row]),
+                session=int(a["sessions"][row]),
+            )
+            for row, id in enumerate(a["ids"].tolist())
+        ]
+        optimized = {k.id: a["optimized_poses"][row] for row, k in enumerate(keyframes)}
+        constraints = []
+        for row, reason in enumerate(reasons):
+            query_id, match_id, num_inliers = (int(v) for v in a["loop_ids"][row])
+            scores = a["loop_scores"][row]
+            constraints.append(
+                LoopConstraint(
+                    query_id=query_id,
+                    match_id=match_id,
+                    relative_pose=a["loop_poses"][row].copy(),
+                    information=a["loop_information"][row].copy(),
+                    descriptor_distance=float(scores[0]),
+                    rmse=float(scores[1]),
+                    inlier_ratio=float(scores[2]),
+                    yaw_init=float(scores[3]),
+                    accepted=bool(a["loop_accepted"][row]),
+                    reason=reason,
+                    num_inliers=num_inliers,
+                )
+            )
+        return MapContent(keyframes, optimized, constraints, str(a["config"]), descriptor, a["descriptors"].shape[1])
+    except (KeyError, IndexError, ValueError) as err:
+        raise MapFileError(f"map content is not valid: {err}", path=path) from None

@@ -23,24 +23,23 @@ is used, which keeps the frame's odometry offset from that keyframe.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from typing import Literal
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
-from pydantic import BaseModel, ConfigDict, Field
-from scipy.spatial.transform import Rotation
+from pydantic import Field
 
-from loopclosure.errors import DataError, PoseMismatchError
-from loopclosure.geometry import atomic_write, interpolate_poses, invert, relative
+from odometry.base.config import YamlConfig
+from odometry.base.errors import DataError, PoseMismatchError
+from odometry.base.geometry import interpolate_poses, invert, relative
 
 
-class PoseGraphConfig(BaseModel):
+class PoseGraphConfig(YamlConfig):
     """Noise models and optimiser of the pose graph (sigmas rotation first: radians, then metres)."""
 
-    model_config = ConfigDict(extra="forbid")
+    kind = "pose-graph config"
 
     prior_sigmas: list[float] = Field(
         [1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3], min_length=6, max_length=6, description="prior on the first keyframe"
@@ -228,7 +227,12 @@ class PoseGraph:
         """Every loop factor ever added (``active`` False once removed as inconsistent), queued ones included."""
         return [f for f in self.factors + self._pending_records if f.kind == "loop"]
 
-    # ----------------------------------------------------------------- frames and files
+    @property
+    def active_factors(self) -> list[Factor]:
+        """The factors of the graph as it stands (removed loops left out), queued ones included."""
+        return [f for f in self.factors + self._pending_records if f.active]
+
+    # ----------------------------------------------------------------- frames
     def interpolate(self, stamps: np.ndarray, odometry_poses: np.ndarray) -> np.ndarray:
         """Optimised poses of frames given their stamps and odometry poses (see module docstring)."""
         stamps = np.asarray(stamps, dtype=np.float64)
@@ -242,25 +246,6 @@ class PoseGraph:
         optimised = self.poses()
         corrections = np.stack([optimised[k] @ invert(self._odometry[k]) for k in ids])
         return interpolate_poses(kf_stamps, corrections, stamps) @ odometry_poses
-
-    def write_g2o(self, path: str | os.PathLike[str]) -> None:
-        """g2o file of the current estimate and the active factors, the priors included.
-
-        ``VERTEX_SE3:QUAT`` per keyframe, ``EDGE_SE3:QUAT`` per odometry or loop factor (information in g2o's
-        translation-first order) and ``EDGE_SE3_PRIOR`` per prior (a line gtsam.readG2o skips). Written atomically.
-        """
-        poses = self.poses()
-        with atomic_write(path) as handle:
-            for id in sorted(poses):
-                handle.write(f"VERTEX_SE3:QUAT {id} {_g2o_pose(poses[id])}\n")
-            for f in self.factors + self._pending_records:
-                if not f.active:
-                    continue
-                info = _g2o_information(f.information)
-                if f.kind == "prior":
-                    handle.write(f"EDGE_SE3_PRIOR {f.i} 0 {_g2o_pose(f.T)} {info}\n")
-                else:
-                    handle.write(f"EDGE_SE3:QUAT {f.i} {f.j} {_g2o_pose(f.T)} {info}\n")
 
     # ----------------------------------------------------------------- internals
     def _current(self, id: int) -> np.ndarray:
@@ -363,15 +348,3 @@ def checked_pose(pose: np.ndarray, id: int | None) -> np.ndarray:
     if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
         raise DataError(f"pose must be a finite 4x4 matrix, got shape {pose.shape}", frame=id)
     return pose
-
-
-def _g2o_pose(T: np.ndarray) -> str:
-    qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
-    values = [*T[:3, 3], qx, qy, qz, qw]
-    return " ".join(f"{v:.17g}" for v in values)
-
-
-def _g2o_information(information: np.ndarray) -> str:
-    order = [3, 4, 5, 0, 1, 2]  # GTSAM's rotation-first -> g2o's translation-first
-    info = information[np.ix_(order, order)]
-    return " ".join(f"{info[r, c]:.17g}" for r in range(6) for c in range(r, 6))

@@ -25,9 +25,9 @@ from typing import Literal
 import numba
 import numpy as np
 
-from loopclosure.errors import ConfigError, DataError, EmptyScanError, NonFiniteError
-from loopclosure.sensors import SensorProfile, get_sensor
 from loopclosure.sparse import kernels
+from odometry.base.errors import ConfigError, DataError, EmptyScanError, NonFiniteError
+from odometry.base.sensors import SensorProfile, get_sensor
 
 SPHERICAL_QUANTIZATION: tuple[float, float, float] = (0.1, 2.0, 1.875)
 """[r m, theta deg, phi deg]: the paper's USyd spherical grid, the authors' single global setting."""

@@ -21,36 +21,39 @@ candidate's rolled by ``n = a / sector_deg``; the best roll n therefore gives ``
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
+from pydantic import ConfigDict, Field
 
-from loopclosure.errors import DataError, EmptyScanError
 from loopclosure.preprocess import validate_scan
+from odometry.base.config import YamlConfig
+from odometry.base.errors import DataError, EmptyScanError
 
 
-@dataclass(frozen=True)
-class ScanContextConfig:
-    """Scan Context parameters (paper defaults).
+class ScanContextConfig(YamlConfig):
+    """Scan Context parameters (paper defaults)."""
 
-    Attributes:
-        rings / sectors: bins along the range and the azimuth (20 x 60: 4 m x 6 deg).
-        max_range: metres; points farther away (in the ground plane) are ignored.
-        lidar_height: metres added to z so that heights above the ground are positive (the KITTI HDL-64E is
-            mounted about 1.73 m high; the paper's code uses 2.0).
-        ring_key: ``"occupancy"`` (the paper) or ``"mean"`` (mean bin height per ring).
-        fast_align: first align the sector keys (column means) to guess the shift, then search only
-            ``search_ratio`` of the shifts around it (the faster variant); False searches every shift.
-        search_ratio: fraction of the sectors searched around the sector-key guess when ``fast_align``.
-    """
+    model_config = ConfigDict(frozen=True)
+    kind = "Scan Context config"
 
-    rings: int = 20
-    sectors: int = 60
-    max_range: float = 80.0
-    lidar_height: float = 2.0
-    ring_key: str = "occupancy"
-    fast_align: bool = False
-    search_ratio: float = 0.1
+    rings: int = Field(20, ge=1, description="bins along the range (20 x 60 sectors: 4 m x 6 deg)")
+    sectors: int = Field(60, ge=1, description="bins along the azimuth")
+    max_range: float = Field(80.0, gt=0, description="metres; points farther away in the ground plane are ignored")
+    lidar_height: float = Field(
+        2.0,
+        description="metres added to z so that heights above the ground are positive (the KITTI HDL-64E is "
+        "mounted about 1.73 m high; the paper's code uses 2.0)",
+    )
+    ring_key: Literal["occupancy", "mean"] = Field(
+        "occupancy", description="occupancy (the paper) or mean (mean bin height per ring)"
+    )
+    fast_align: bool = Field(
+        False,
+        description="first align the sector keys (column means) to guess the shift, then search only "
+        "search_ratio of the shifts around it (the faster variant); false searches every shift",
+    )
+    search_ratio: float = Field(0.1, gt=0, le=1, description="share of the sectors searched around the guess")
 
     @property
     def sector_deg(self) -> float:

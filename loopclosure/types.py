@@ -24,11 +24,14 @@ class Keyframe:
             pose graph, see ``LoopCloser.optimized_poses``).
         points: (N, 3) scan in the sensor frame kept for the descriptor, or None once it is no longer kept.
         intensity: (N,) intensity aligned with ``points``, or None.
-        cloud_ds: (M, 3) voxel-downsampled scan in the sensor frame used for ICP verification.
+        cloud: (M, 3) float32 the scan voxel-downsampled once (``Verifier.downsample``: voxel centroids) in the
+            sensor frame: what ICP verification registers, the map file stores and a SLAM run's map is made of.
         descriptor: the place descriptor vector, or None when the scan could not be described (empty, all
             returns out of range): such a keyframe stays in the pose graph but is never a loop candidate.
         travelled: odometry distance (metres) travelled from the first keyframe of its session to this one.
         session: which recording session the keyframe comes from (0, then 1, 2... for maps merged in).
+        cloud_intensity: (M,) float32 mean intensity of the scan's points in each voxel of ``cloud``, or None
+            (no intensity given, or a keyframe read back from a map file, which stores geometry only).
     """
 
     id: int
@@ -37,10 +40,11 @@ class Keyframe:
     pose: np.ndarray
     points: np.ndarray | None
     intensity: np.ndarray | None
-    cloud_ds: np.ndarray
+    cloud: np.ndarray
     descriptor: np.ndarray | None
     travelled: float = 0.0
     session: int = 0
+    cloud_intensity: np.ndarray | None = None
 
 
 @dataclass
@@ -54,8 +58,8 @@ class LoopConstraint:
         information: (6, 6) information matrix of ``relative_pose``, rotation first (GTSAM order); derived
             from the GICP Hessian of the final fit; zeros for a rejected constraint that never registered.
         descriptor_distance: the descriptor's distance between query and match (lower is more similar).
-        fitness: RMSE (metres) of the distances of inlier query points to their nearest match points after
-            the fine registration pass; lower is better; NaN when registration never ran.
+        rmse: RMSE (metres) of the inlier query points' point-to-plane distances to the match cloud after the
+            fine registration pass (lower is better); NaN when registration never ran.
         inlier_ratio: share of the query's downsampled points within the inlier distance of the match cloud.
         yaw_init: the yaw (radians) of the initial hypothesis whose registration won.
         accepted: True when the constraint passed verification and the pose graph kept it.
@@ -69,7 +73,7 @@ class LoopConstraint:
     relative_pose: np.ndarray
     information: np.ndarray
     descriptor_distance: float
-    fitness: float
+    rmse: float
     inlier_ratio: float
     yaw_init: float
     accepted: bool

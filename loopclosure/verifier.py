@@ -17,10 +17,11 @@ so ``H`` needs no reordering. It is scaled by ``information_scale``: GICP treats
 independent with plane-normalised covariances, which on a few thousand points claims millimetre accuracy; the
 default scale brings a typical keyframe to a few centimetres and about half a degree.
 
-Each keyframe keeps only its voxel-downsampled cloud. The GICP preparation (covariances, normals, KdTree, and
-the same for the coarse copy) is made when a verification first needs the cloud and kept in a cache of the
-``prepared_cache_size`` most recently used ones: most keyframes never take part in a verification, and a
-prepared HDL-64E keyframe holds about 3.5 MB (4 GB over the 1,200 keyframes of a KITTI 00 length run).
+Each keyframe keeps only its voxel-downsampled cloud (`downsample`). The GICP preparation (covariances,
+normals, KdTree, and the same for the coarse copy) is made when a verification first needs the cloud and kept
+in a cache of the ``prepared_cache_size`` most recently used ones: most keyframes never take part in a
+verification, and a prepared HDL-64E keyframe holds about 3.5 MB (4 GB over the 1,200 keyframes of a KITTI 00
+length run).
 
 small_gicp's voxel grid packs each voxel coordinate in 21 bits, so it cannot place a point more than
 ``2**20 - 1`` voxels from the origin (about 524 km at 0.5 m) and prints a line to stderr for each such point.
@@ -35,20 +36,21 @@ from dataclasses import dataclass
 
 import numpy as np
 import small_gicp
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from loopclosure.errors import DroppedPointsWarning
-from loopclosure.geometry import transform_points, yaw_pose
 from loopclosure.types import LoopConstraint
+from odometry.base.config import YamlConfig
+from odometry.base.errors import DroppedPointsWarning
+from odometry.base.geometry import transform_points, yaw_pose
 
 #: Voxels from the origin that small_gicp's 21-bit voxel coordinates reach.
 VOXEL_GRID_HALF_WIDTH = 2**20 - 1
 
 
-class VerifierConfig(BaseModel):
+class VerifierConfig(YamlConfig):
     """ICP verification of loop candidates."""
 
-    model_config = ConfigDict(extra="forbid")
+    kind = "verifier config"
 
     voxel_size: float = Field(0.5, gt=0, description="voxel size (m) of the downsampled cloud used for ICP")
     num_neighbors: int = Field(10, ge=5, description="neighbours for the per-point GICP covariances")
@@ -133,46 +135,55 @@ class Verifier:
         self._clouds: dict[int, np.ndarray] = {}
         self._prepared: OrderedDict[int, PreparedCloud] = OrderedDict()
 
-    def voxelize(self, points: np.ndarray) -> np.ndarray:
-        """The (M, 3) voxel-downsampled finite points of a raw scan (float32: what a keyframe keeps and saves)."""
-        points = self._usable_xyz(points)
-        if len(points) < self.config.min_points:
-            return points.astype(np.float32)
-        cloud = small_gicp.voxelgrid_sampling(points, self.config.voxel_size, self.config.num_threads)
-        return np.asarray(cloud.points())[:, :3].astype(np.float32)
+    def downsample(
+        self, points: np.ndarray, intensity: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """A raw scan's keyframe cloud: the (M, 3) float32 centroids of small_gicp's voxel grid over its finite
+        points and, with ``intensity``, the (M,) float32 mean intensity of the points in each voxel.
 
-    def downsample(self, points: np.ndarray) -> PreparedCloud:
-        """Voxel-downsample a raw scan and prepare it (covariances, normals, KdTree, coarse copy)."""
-        return self.prepare(self.voxelize(points))
+        The one voxelisation of a keyframe: ICP registers it, the map file stores it, a SLAM map draws it.
+        """
+        usable = self._usable_rows(points)
+        xyz = _xyz(points)[usable]
+        values = None if intensity is None else np.asarray(intensity, dtype=np.float64).reshape(-1)[usable]
+        if len(xyz) < self.config.min_points:
+            return xyz.astype(np.float32), None if values is None else values.astype(np.float32)
+        grid = small_gicp.voxelgrid_sampling(xyz, self.config.voxel_size, self.config.num_threads)
+        centroids = np.asarray(grid.points())[:, :3]
+        if values is not None:
+            values = voxel_means(xyz, values, centroids, self.config.voxel_size).astype(np.float32)
+        return centroids.astype(np.float32), values
 
-    def prepare(self, cloud_ds: np.ndarray) -> PreparedCloud:
-        """Prepare an already downsampled cloud (a keyframe's ``cloud_ds``, e.g. from a saved map)."""
-        fine = _prepare_one(self._usable_xyz(cloud_ds), self.config)
+    def prepare(self, cloud: np.ndarray) -> PreparedCloud:
+        """Prepare a downsampled cloud (`downsample`'s, a keyframe's ``cloud``) for GICP: covariances, normals,
+        KdTree and the coarse copy."""
+        fine = _prepare_one(_xyz(cloud)[self._usable_rows(cloud)], self.config)
         if fine.usable:
             coarse = small_gicp.voxelgrid_sampling(fine.points, self.config.coarse_voxel_size, self.config.num_threads)
             fine.coarse = _prepare_one(np.asarray(coarse.points())[:, :3], self.config)
         return fine
 
-    def _usable_xyz(self, points: np.ndarray) -> np.ndarray:
+    def _usable_rows(self, points: np.ndarray) -> np.ndarray:
         """The finite points that fit small_gicp's voxel grid at both voxel sizes (see the module docstring)."""
-        points = _finite_xyz(points)
+        xyz = _xyz(points)
+        usable = np.all(np.isfinite(xyz), axis=1)
         limit = VOXEL_GRID_HALF_WIDTH * min(self.config.voxel_size, self.config.coarse_voxel_size)
-        if len(points) == 0 or max(points.max(), -points.min()) < limit:  # the whole-array bound is cheap
-            return points
-        inside = np.abs(points).max(axis=1) < limit
-        if not inside.all():
+        finite = xyz[usable]
+        if len(finite) == 0 or max(finite.max(), -finite.min()) < limit:  # the whole-array bound is cheap
+            return usable
+        inside = np.abs(xyz).max(axis=1) < limit
+        if not inside[usable].all():
             warnings.warn(
-                f"dropped {int((~inside).sum())} of {len(points)} points farther than {limit:.0f} m from the "
-                "sensor: outside the ICP voxel grid",
+                f"dropped {int((usable & ~inside).sum())} of {int(usable.sum())} points farther than {limit:.0f} m "
+                "from the sensor: outside the ICP voxel grid",
                 DroppedPointsWarning,
                 stacklevel=3,
             )
-            points = points[inside]
-        return points
+        return usable & inside
 
-    def add(self, id: int, cloud_ds: np.ndarray) -> None:
-        """Keep keyframe ``id``'s downsampled cloud (from `voxelize`); it is prepared when first verified."""
-        self._clouds[id] = cloud_ds
+    def add(self, id: int, cloud: np.ndarray) -> None:
+        """Keep keyframe ``id``'s downsampled cloud (from `downsample`); it is prepared when first verified."""
+        self._clouds[id] = cloud
         self._prepared.pop(id, None)
 
     def get(self, id: int) -> PreparedCloud:
@@ -242,25 +253,18 @@ class Verifier:
         descriptor_distance: float = float("nan"),
         yaw: float | None = None,
         guess: np.ndarray | None = None,
+        query: PreparedCloud | None = None,
     ) -> LoopConstraint:
-        """Register cached keyframe ``query_id`` to ``match_id`` and judge the result."""
-        reg = self.register(self.get(query_id), self.get(match_id), self.initial_guesses(yaw, guess))
+        """Register keyframe ``query_id`` to keyframe ``match_id`` and judge the result.
+
+        ``query``: the query's prepared cloud when it is not one of this verifier's keyframes (a keyframe of
+        another map, a scan to relocalise); ``query_id`` then only labels the constraint.
+        """
+        query = self.get(query_id) if query is None else query
+        reg = self.register(query, self.get(match_id), self.initial_guesses(yaw, guess))
         if reg is None:
-            return _rejected(query_id, match_id, descriptor_distance, "too few points")
-        reason = self.judge(reg)
-        return LoopConstraint(
-            query_id=query_id,
-            match_id=match_id,
-            relative_pose=reg.T_match_query,
-            information=reg.information,
-            descriptor_distance=float(descriptor_distance),
-            fitness=reg.rmse,
-            inlier_ratio=reg.inlier_ratio,
-            yaw_init=reg.yaw_init,
-            accepted=reason == "accepted",
-            reason=reason,
-            num_inliers=reg.num_inliers,
-        )
+            return _constraint(query_id, match_id, descriptor_distance, None, "too few points")
+        return _constraint(query_id, match_id, descriptor_distance, reg, self.judge(reg))
 
     def judge(self, reg: Registration) -> str:
         """``"accepted"`` or why the registration does not prove a loop."""
@@ -309,18 +313,35 @@ class Verifier:
         return (vectors * np.maximum(values, self.config.min_information)) @ vectors.T
 
 
-def _rejected(query_id: int, match_id: int, descriptor_distance: float, reason: str) -> LoopConstraint:
+def _constraint(
+    query_id: int, match_id: int, descriptor_distance: float, reg: Registration | None, reason: str
+) -> LoopConstraint:
+    """The one place a `LoopConstraint` is made from a registration (None: it never registered)."""
+    if reg is None:
+        return LoopConstraint(
+            query_id=query_id,
+            match_id=match_id,
+            relative_pose=np.eye(4),
+            information=np.zeros((6, 6)),
+            descriptor_distance=float(descriptor_distance),
+            rmse=float("nan"),
+            inlier_ratio=0.0,
+            yaw_init=0.0,
+            accepted=False,
+            reason=reason,
+        )
     return LoopConstraint(
         query_id=query_id,
         match_id=match_id,
-        relative_pose=np.eye(4),
-        information=np.zeros((6, 6)),
+        relative_pose=reg.T_match_query,
+        information=reg.information,
         descriptor_distance=float(descriptor_distance),
-        fitness=float("nan"),
-        inlier_ratio=0.0,
-        yaw_init=0.0,
-        accepted=False,
+        rmse=reg.rmse,
+        inlier_ratio=reg.inlier_ratio,
+        yaw_init=reg.yaw_init,
+        accepted=reason == "accepted",
         reason=reason,
+        num_inliers=reg.num_inliers,
     )
 
 
@@ -349,12 +370,39 @@ def _prepare_one(points: np.ndarray, config: VerifierConfig) -> PreparedCloud:
     return PreparedCloud(points, cloud, tree, np.asarray(cloud.normals())[:, :3].copy())
 
 
-def _finite_xyz(points: np.ndarray) -> np.ndarray:
+def _xyz(points: np.ndarray) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
     if points.size == 0:
         return np.zeros((0, 3))
-    points = points.reshape(len(points), -1)[:, :3]
-    return np.ascontiguousarray(points[np.all(np.isfinite(points), axis=1)])
+    return np.ascontiguousarray(points.reshape(len(points), -1)[:, :3])
+
+
+def voxel_means(points: np.ndarray, values: np.ndarray, centroids: np.ndarray, voxel_size: float) -> np.ndarray:
+    """The mean of ``values`` over the points of each voxel that a centroid of ``centroids`` lies in.
+
+    The voxel of a point is ``floor(p * (1 / voxel_size))``, small_gicp's own rule, so the cells are those its
+    voxel grid averaged. A centroid that rounding puts just across a cell face takes its nearest point's cell.
+    """
+    inverse = 1.0 / voxel_size
+    cells = np.floor(points * inverse).astype(np.int64)
+    wanted = np.floor(centroids * inverse).astype(np.int64)
+    low = np.minimum(cells.min(axis=0), wanted.min(axis=0))
+    extent = np.maximum(cells.max(axis=0), wanted.max(axis=0)) - low + 1
+
+    def key(c: np.ndarray) -> np.ndarray:
+        c = c - low
+        return (c[:, 0] * extent[1] + c[:, 1]) * extent[2] + c[:, 2]
+
+    unique, group = np.unique(key(cells), return_inverse=True)
+    means = np.bincount(group, weights=values, minlength=len(unique)) / np.bincount(group, minlength=len(unique))
+    queries = key(wanted)
+    found = np.minimum(np.searchsorted(unique, queries), len(unique) - 1)
+    missing = unique[found] != queries
+    if missing.any():
+        from scipy.spatial import cKDTree
+
+        found[missing] = group[cKDTree(points).query(centroids[missing])[1]]
+    return means[found]
 
 
 def _angle_gap(a: float, b: float) -> float:

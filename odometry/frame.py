@@ -11,9 +11,9 @@ from typing import Literal
 
 import numpy as np
 
-from loopclosure.errors import DataError, DroppedPointsWarning, EmptyScanError, NonFiniteError
-from loopclosure.geometry import path_length
-from loopclosure.sensors import SensorProfile
+from odometry.base.errors import DataError, DroppedPointsWarning, EmptyScanError, NonFiniteError
+from odometry.base.geometry import path_length
+from odometry.base.sensors import SensorProfile
 
 NonFinitePolicy = Literal["drop", "raise"]
 

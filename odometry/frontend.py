@@ -20,11 +20,12 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 from scipy.spatial.transform import Rotation
 
-from loopclosure.geometry import relative, rotation_angle
-from loopclosure.sensors import SensorProfile
+from odometry.base.config import YamlConfig
+from odometry.base.geometry import relative, rotation_angle
+from odometry.base.sensors import SensorProfile
 from odometry.frame import Frame
 
 
@@ -37,10 +38,10 @@ def warn_skipped(index: int, reason: str) -> None:
     warnings.warn(f"frame {index} skipped: {reason}", SkippedFrameWarning, stacklevel=3)
 
 
-class FrontendConfig(BaseModel):
+class FrontendConfig(YamlConfig):
     """KISS-ICP odometry and keyframe selection settings; every default is documented below."""
 
-    model_config = ConfigDict(extra="forbid")
+    kind = "front-end config"
 
     max_range: float | None = Field(
         None, gt=0, description="metres; points farther away are dropped. None: the sensor profile's max_range"
@@ -48,21 +49,18 @@ class FrontendConfig(BaseModel):
     min_range: float | None = Field(
         None, ge=0, description="metres; points closer are dropped (ego vehicle). None: the sensor profile's min_range"
     )
+    # KISS-ICP's own rule, max_range / 100, cost 1.7x the CPU time at the same ATE on 500 frames of sim:town.
     voxel_size: float | None = Field(
         None,
         gt=0,
         description="KISS-ICP map voxel (m); the scan is downsampled at 0.5x for the map and 1.5x for registration. "
-        "None: max_range / 80, 1.5 m for an HDL-64E's 120 m (KISS-ICP's own rule, /100, cost 1.7x the CPU time "
-        "at the same ATE on 500 frames of sim:town)",
+        "None: max_range / 80, 1.5 m for an HDL-64E's 120 m",
     )
-    max_points_per_voxel: int = Field(
-        10, gt=0, description="KISS-ICP local-map points per voxel (KISS-ICP's default is 20; 10 halves its search)"
-    )
+    # KISS-ICP's default is 20; 10 halves its correspondence search.
+    max_points_per_voxel: int = Field(10, gt=0, description="KISS-ICP local-map points per voxel")
+    # KISS-ICP's default is 1e-4; 1e-3 cost 19 % less CPU at the same drift on 420 frames of sim:town HDL-64E.
     convergence_criterion: float = Field(
-        1e-3,
-        gt=0,
-        description="KISS-ICP stops iterating once an update is smaller than this (its default is 1e-4; 1e-3 cost "
-        "19 % less CPU at the same drift on 420 frames of sim:town HDL-64E)",
+        1e-3, gt=0, description="KISS-ICP stops iterating once an update is smaller than this"
     )
     deskew: bool = Field(True, description="motion-compensate scans that carry per-point times")
     max_threads: int = Field(
@@ -75,9 +73,6 @@ class FrontendConfig(BaseModel):
     keyframe_rotation_deg: float = Field(
         20.0, gt=0, description="... or once the rotation since the last keyframe reaches this (degrees)"
     )
-    keyframe_voxel_size: float = Field(
-        0.5, gt=0, description="voxel (m) of the downsampled keyframe cloud (xyz + intensity) kept for the map"
-    )
 
     def ranges(self, sensor: SensorProfile) -> tuple[float, float]:
         """(min_range, max_range) in metres for this sensor."""
@@ -88,17 +83,15 @@ class FrontendConfig(BaseModel):
 
 @dataclass
 class FrontendKeyframe:
-    """A keyframe as the front end produces it (the loop closer adds its id, descriptor and optimised pose).
+    """A keyframe as the front end produces it (the loop closer downsamples it and adds its id, descriptor and
+    optimised pose).
 
     Attributes:
         frame_index: index of the frame in the sequence.
         stamp: seconds.
         pose: (4, 4) odometry ``T_world_sensor`` at the end of the sweep.
-        points: (N, 3) float64 deskewed, range-filtered scan in the sensor frame, for the descriptor.
+        points: (N, 3) float64 deskewed, range-filtered scan in the sensor frame.
         intensity: (N,) float32 aligned with ``points`` (raw sensor scale), or None.
-        cloud_ds: (M, 3) float64 ``points`` voxel-downsampled at ``keyframe_voxel_size`` (the first point of
-            each voxel), for the map and a caller's ICP.
-        cloud_ds_intensity: (M,) intensity of ``cloud_ds``, or None.
     """
 
     frame_index: int
@@ -106,8 +99,6 @@ class FrontendKeyframe:
     pose: np.ndarray
     points: np.ndarray
     intensity: np.ndarray | None
-    cloud_ds: np.ndarray
-    cloud_ds_intensity: np.ndarray | None
 
 
 @dataclass
@@ -208,7 +199,8 @@ class Frontend:
         self.poses.append(pose)
         step = OdometryStep(frame.index, frame.stamp, pose)
         if self.selector.update(pose):
-            step.keyframe = self._make_keyframe(frame, pose, points, intensity)
+            self.keyframe_count += 1
+            step.keyframe = FrontendKeyframe(frame.index, frame.stamp, pose, points, intensity)
         return step
 
     def skip(self, index: int, stamp: float, reason: str) -> OdometryStep:
@@ -221,14 +213,6 @@ class Frontend:
         pose = self.odometry.last_pose.copy()
         self.poses.append(pose)
         return OdometryStep(index, stamp, pose, skipped=True, reason=reason)
-
-    def _make_keyframe(
-        self, frame: Frame, pose: np.ndarray, points: np.ndarray, intensity: np.ndarray | None
-    ) -> FrontendKeyframe:
-        self.keyframe_count += 1
-        keep = voxel_first_indices(points, self.config.keyframe_voxel_size)
-        kept_intensity = None if intensity is None else intensity[keep]
-        return FrontendKeyframe(frame.index, frame.stamp, pose, points, intensity, points[keep], kept_intensity)
 
 
 def deskew_points(points: np.ndarray, times: np.ndarray, delta: np.ndarray) -> np.ndarray:
@@ -273,15 +257,3 @@ class _AlreadyPreprocessed:
 
     def preprocess(self, frame: np.ndarray, timestamps: np.ndarray, relative_motion: np.ndarray) -> np.ndarray:
         return frame
-
-
-def voxel_first_indices(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Indices (ascending) of the first point in each occupied voxel (floor division, negatives included)."""
-    if len(points) == 0:
-        return np.zeros(0, dtype=np.int64)
-    cells = np.floor(points / voxel_size).astype(np.int64)
-    cells -= cells.min(axis=0)
-    extent = cells.max(axis=0) + 1
-    keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
-    _, first = np.unique(keys, return_index=True)
-    return np.sort(first)

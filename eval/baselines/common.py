@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import LoopClosureError
+from odometry.base.errors import LoopClosureError
 
 #: Lines of a failing tool's output kept in the skip reason.
 TAIL_LINES = 15

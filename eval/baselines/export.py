@@ -5,7 +5,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from loopclosure.geometry import atomic_write, read_kitti_poses
+from odometry.base.files import atomic_write
+from odometry.base.pose_files import read_kitti_poses
 from odometry.datasets import open_sequence, parse_uri
 
 #: Written next to an export: the URI it holds.

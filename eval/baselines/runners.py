@@ -9,8 +9,9 @@ import numpy as np
 
 from eval.baselines import venv
 from eval.baselines.common import BaselineResult, BaselineUnavailable, newest, progress_seconds, run_tool
-from loopclosure.errors import FileFormatError, LoopClosureError
-from loopclosure.geometry import invert, read_kitti_poses
+from odometry.base.errors import FileFormatError, LoopClosureError
+from odometry.base.geometry import invert
+from odometry.base.pose_files import read_kitti_poses
 from odometry.datasets.kitti import read_calib_tr
 
 #: Longest run allowed per tool (s).

@@ -5,7 +5,6 @@ The JSON has the form ``{"machine": {"cpu", "threads", "gpu"}, "figures": {name:
 
 from __future__ import annotations
 
-import json
 import platform
 import statistics
 import time
@@ -15,6 +14,8 @@ from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
+
+from odometry.base.files import write_json
 
 
 def cpu_name() -> str:
@@ -109,10 +110,9 @@ def print_table(title: str, headers: Sequence[str], rows: Sequence[Sequence[obje
     Console(width=max(Console().width, 120)).print(table)  # no wrapped rows when piped to a file
 
 
-def write_json(path: str | Path | None, figures: dict, machine: dict) -> None:
-    """Write the benchmark JSON (nothing when ``path`` is None)."""
+def save_benchmark(path: str | Path | None, figures: dict, machine: dict, **extra) -> None:
+    """Write the benchmark JSON, ``{"machine", "figures"}`` and any ``extra`` keys (nothing when ``path`` is
+    None): atomically, keys sorted, a figure that could not be measured (NaN) as null."""
     if path is None:
         return
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"machine": machine, "figures": figures}, indent=2, sort_keys=True) + "\n")
+    write_json(path, {"machine": machine, "figures": figures, **extra}, sort_keys=True)

@@ -44,12 +44,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from eval.bench.common import dense_gemm_rate, machine_info, median_time, print_table, write_json
+from eval.bench.common import dense_gemm_rate, machine_info, median_time, print_table, save_benchmark
 from loopclosure.descriptor import MinkUNeXtDescriptor, load_descriptor
 from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
 from loopclosure.preprocess import prepare_points
-from loopclosure.progress import progress_bar
-from loopclosure.sensors import get_sensor
+from odometry.base.progress import progress_bar
+from odometry.base.sensors import get_sensor
 
 KITTI_SCAN = Path("kitti/sequences/00/velodyne/000000.bin")
 SIZES = {"4k": 4096, "23k": 23000, "120k": None}  # None: the whole scan
@@ -351,7 +351,7 @@ def main(argv: list[str] | None = None) -> None:
         f"{figures['peak_mb_23k_full_with_model']:.0f} MB with the weights); "
         f"paper anchor: < {PAPER_ANCHOR_MS_23K:.0f} ms for 23k points on an RTX 3090"
     )
-    write_json(args.json, figures, machine_info(args.threads))
+    save_benchmark(args.json, figures, machine_info(args.threads))
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import yaml
 
-from eval.bench.common import machine_info, median_time, print_table, write_json
+from eval.bench.common import machine_info, median_time, print_table, save_benchmark
 from eval.bench.descriptor import synthetic_scan
 
 CAMPAIGN_CONFIG = Path(__file__).resolve().parents[2] / "loopclosure" / "configs" / "campaign_sim_multisensor.yaml"
@@ -113,7 +113,9 @@ def full_width_timing(device: str, repeats: int = 10) -> dict[str, float]:
 
 def train(config_path: Path, out: Path, cache: Path, device: str, minutes: float, workers: int) -> dict[str, float]:
     from loopclosure.training.config import TrainConfig
-    from loopclosure.training.trainer import Trainer, export_weights
+    from loopclosure.training.export import export_weights
+    from loopclosure.training.runner import run_training
+    from loopclosure.training.trainer import Trainer
 
     raw = yaml.safe_load(config_path.read_text())
     raw.update(device=device, threads=None, out_dir=str(out / "run"))
@@ -122,7 +124,7 @@ def train(config_path: Path, out: Path, cache: Path, device: str, minutes: float
     resumed_samples = trainer.progress.samples  # of the epoch under way, when last.pt was resumed
     trainer.fill_caches()
     start = time.monotonic()
-    results = trainer.run(deadline=start + 60.0 * minutes)
+    results = run_training(trainer, deadline=start + 60.0 * minutes)
     seconds = time.monotonic() - start
     samples = sum(r.samples for r in results) + trainer.progress.samples - resumed_samples
     if (out / "run" / "last.pt").is_file():
@@ -152,7 +154,7 @@ def main(argv: list[str] | None = None) -> None:
         figures.update(train(args.config, args.out, cache, args.device, args.minutes, workers))
     print_table(f"GPU session ({args.device})", ["figure", "value"], [[k, f"{v:.4g}"] for k, v in figures.items()])
     for path in {args.out / "gpu.json", args.json} - {None}:
-        write_json(path, figures, machine_info())
+        save_benchmark(path, figures, machine_info())
 
 
 if __name__ == "__main__":

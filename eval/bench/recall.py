@@ -24,12 +24,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from eval.bench.common import machine_info, print_table, write_json
+from eval.bench.common import machine_info, print_table, save_benchmark
 from eval.protocols.describe import descriptor_ranker
 from eval.protocols.pnv import PAPER_RADII, Run, evaluate_runs
 from loopclosure.descriptor import load_descriptor
-from loopclosure.progress import progress_bar
 from loopclosure.training.data import ScanSet, scan_set
+from odometry.base.progress import progress_bar
 from odometry.datasets import open_sequence
 
 SENSORS = ("vlp16", "hdl32", "hdl64", "os1_128")
@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> None:
     ]
     title = "Recall (%) on the held-out campus (seed 201), PNV cross-session, 10 m" + (" [quick]" if args.quick else "")
     print_table(title, ["sensor", "MinkUNeXt R@1", "MinkUNeXt R@1%", "SC R@1", "SC R@1%", "queries"], rows)
-    write_json(args.json, figures, machine_info())
+    save_benchmark(args.json, figures, machine_info())
 
 
 if __name__ == "__main__":

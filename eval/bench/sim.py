@@ -15,11 +15,12 @@ import time
 
 import numpy as np
 
-from eval.bench.common import machine_info, print_table, write_json
-from loopclosure.progress import progress_bar
+from eval.bench.common import machine_info, print_table, save_benchmark
+from odometry.base.progress import progress_bar
 from odometry.datasets import open_sequence
 
-DEMO_URI = "sim:town"  # what `loopclosure slam` runs by default
+# The town with its default HDL-64E (`loopclosure slam` without argument renders it with a VLP-16).
+DEMO_URI = "sim:town"
 SENSORS = ("hdl64", "vlp16", "hdl32", "os1_128")
 
 
@@ -36,14 +37,15 @@ def seconds_per_scan(sensor: str, frames: int) -> tuple[float, int]:
 
 
 def kiss_icp_run(uri: str, frames: int | None) -> dict:
-    """Generate the frames and run KISS-ICP (default config, max range of the sensor) on them."""
+    """Generate the frames and run KISS-ICP (default config, max range of the sensor) on them.
+
+    The first frame builds the world, so ``generate_s`` includes the build when nothing rendered this world
+    before in the process (`main` runs this first).
+    """
     from kiss_icp.config import load_config
     from kiss_icp.kiss_icp import KissICP
     from kiss_icp.metrics import sequence_error
 
-    from odometry.sim.sequence import _SCENES
-
-    _SCENES.clear()  # time the world build too
     seq = open_sequence(uri if frames is None else f"{uri}?frames={frames}")
     config = load_config(None)
     config.data.max_range = seq.sensor.max_range
@@ -84,6 +86,8 @@ def main() -> None:
     parser.add_argument("--json", default=None, help="write the figures here")
     args = parser.parse_args()
 
+    # First, in a process that has rendered nothing yet: its time includes building the world.
+    demo = kiss_icp_run(DEMO_URI, 250 if args.quick else None)
     figures: dict[str, float] = {}
     rows = []
     for sensor in SENSORS:
@@ -91,7 +95,6 @@ def main() -> None:
         figures[f"s_per_scan_{sensor}"] = seconds
         rows.append((f"s_per_scan_{sensor}", seconds, f"{rays} rays"))
 
-    demo = kiss_icp_run(DEMO_URI, 250 if args.quick else None)
     full = open_sequence(DEMO_URI)
     if args.quick:
         figures["demo_sequence_s"] = demo["generate_s"] / demo["frames"] * len(full)
@@ -115,7 +118,7 @@ def main() -> None:
         ("kiss_icp_s_per_frame", figures["kiss_icp_s_per_frame"], ""),
     ]
     print_table("simulator", ["figure", "value", "note"], rows)
-    write_json(args.json, figures, machine_info())
+    save_benchmark(args.json, figures, machine_info())
 
 
 if __name__ == "__main__":

@@ -24,20 +24,17 @@ environment) is null, with the reason under ``skipped``.
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
-from eval.bench.common import machine_info, print_table, write_json
+from eval.bench.common import machine_info, print_table, save_benchmark
 from eval.metrics.loop_bound import perfect_loop_poses
-from eval.metrics.trajectory import ate, kitti_segment_error
 from loopclosure.descriptor import DEFAULT_WEIGHTS
-from loopclosure.geometry import read_kitti_poses
 from loopclosure.slam import SlamConfig, SlamResult, run_slam
+from odometry.base.pose_files import read_kitti_poses
+from odometry.base.trajectory_metrics import trajectory_figures
 
 URI = "sim:town?seed=1&sensor=hdl64&deskewed=1"
 QUICK_FRAMES = 300
@@ -53,6 +50,11 @@ def _metrics(result: SlamResult, which: str) -> dict:
     return result.summary.get("metrics", {}).get(which, {})
 
 
+def _trajectory(system: str, figures: dict) -> dict:
+    """A system's ATE and KITTI error (`trajectory_figures` names) under the benchmark's figure names."""
+    return {f"ate_{system}_m": figures.get("ate_rmse_m"), f"kitti_t_{system}_pct": figures.get("kitti_t_pct")}
+
+
 def _perfect_loops(result: SlamResult, config: SlamConfig) -> dict:
     gt = read_kitti_poses(result.out_dir / "gt_poses_kitti.txt")
     bound = perfect_loop_poses(
@@ -64,12 +66,7 @@ def _perfect_loops(result: SlamResult, config: SlamConfig) -> dict:
         exclude_recent_m=config.loop_closer.detector.exclude_recent_m,
         final_iterations=config.final_iterations,
     )
-    return {
-        "ate_m": ate(gt, bound.poses, align="se3")["rmse"],
-        "kitti_t_pct": kitti_segment_error(gt, bound.poses)["t_pct"],
-        "loops": len(bound.loops),
-        "rejected": len(bound.rejected),
-    }
+    return {**trajectory_figures(gt, bound.poses), "loops": len(bound.loops), "rejected": len(bound.rejected)}
 
 
 def _kiss_slam(root: Path, seq: str, work: Path):
@@ -82,8 +79,7 @@ def _kiss_slam(root: Path, seq: str, work: Path):
     gt = kitti_ground_truth(root, seq)
     n = min(len(gt), len(result.poses))
     return {
-        "ate_m": ate(gt[:n], result.poses[:n], align="se3")["rmse"],
-        "kitti_t_pct": kitti_segment_error(gt[:n], result.poses[:n])["t_pct"],
+        **trajectory_figures(gt[:n], result.poses[:n]),
         "closures": len(result.closures),
         "fps": result.fps,
         "seconds": result.seconds,
@@ -115,10 +111,8 @@ def main() -> None:
     sc, sc_wall = _ours(kitti_uri, "scancontext", work / "ours-scancontext")
     odo, opt = _metrics(sc, "odometry"), _metrics(sc, "optimised")
     figures.update(
-        ate_odometry_m=odo.get("ate_rmse_m"),
-        kitti_t_odometry_pct=odo.get("kitti_t_pct"),
-        ate_scancontext_m=opt.get("ate_rmse_m"),
-        kitti_t_scancontext_pct=opt.get("kitti_t_pct"),
+        **_trajectory("odometry", odo),
+        **_trajectory("scancontext", opt),
         loops_scancontext=sc.summary["loops_accepted"],
         false_loops_scancontext=sc.summary.get("loops_false"),
         fps_ours=len(sc.poses) / sc_wall,
@@ -137,19 +131,19 @@ def main() -> None:
     )
     bound = _perfect_loops(sc, SlamConfig())
     figures.update(
-        ate_perfect_loops_m=bound["ate_m"],
-        kitti_t_perfect_loops_pct=bound["kitti_t_pct"],
+        **_trajectory("perfect_loops", bound),
         perfect_loops=bound["loops"],
         perfect_loops_rejected=bound["rejected"],
     )
-    rows.append(["ours, perfect loop at every revisit", bound["ate_m"], bound["kitti_t_pct"], bound["loops"], 0, "-"])
+    rows.append(
+        ["ours, perfect loop at every revisit", bound["ate_rmse_m"], bound["kitti_t_pct"], bound["loops"], 0, "-"]
+    )
 
     if DEFAULT_WEIGHTS.is_file():
         mk, mk_wall = _ours(kitti_uri, "minkunext-si", work / "ours-minkunext")
         m = _metrics(mk, "optimised")
         figures.update(
-            ate_minkunext_m=m.get("ate_rmse_m"),
-            kitti_t_minkunext_pct=m.get("kitti_t_pct"),
+            **_trajectory("minkunext", m),
             loops_minkunext=mk.summary["loops_accepted"],
             false_loops_minkunext=mk.summary.get("loops_false"),
             fps_minkunext=len(mk.poses) / mk_wall,
@@ -183,12 +177,13 @@ def main() -> None:
             rows.append(["kiss-slam 0.0.2", "skipped", reason[:60], "", "", ""])
         else:
             figures.update(
-                ate_kiss_slam_m=kiss["ate_m"],
-                kitti_t_kiss_slam_pct=kiss["kitti_t_pct"],
+                **_trajectory("kiss_slam", kiss),
                 closures_kiss_slam=kiss["closures"],
                 fps_kiss_slam=kiss["fps"],
             )
-            rows.append(["kiss-slam 0.0.2", kiss["ate_m"], kiss["kitti_t_pct"], kiss["closures"], "n/a", kiss["fps"]])
+            rows.append(
+                ["kiss-slam 0.0.2", kiss["ate_rmse_m"], kiss["kitti_t_pct"], kiss["closures"], "n/a", kiss["fps"]]
+            )
 
     odometry_ate = figures["ate_odometry_m"]
     for system in ("scancontext", "minkunext", "perfect_loops", "kiss_slam"):
@@ -204,13 +199,9 @@ def main() -> None:
     print_table("figures", ["figure", "value"], [[k, v] for k, v in sorted(figures.items())])
     for name, reason in skipped.items():
         print(f"skipped {name}: {reason}")
-    figures = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in figures.items()}
     machine = machine_info(threads=SlamConfig().frontend.max_threads)
-    write_json(args.json, figures, machine)
-    if args.json:  # why a figure is null, and what was measured, beside the figures
-        data = json.loads(Path(args.json).read_text())
-        data.update(skipped=skipped, uri=uri)
-        Path(args.json).write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    # why a figure is null, and what was measured, beside the figures
+    save_benchmark(args.json, figures, machine, skipped=skipped, uri=uri)
 
 
 if __name__ == "__main__":

@@ -32,10 +32,10 @@ from eval.bench.common import (
     interleaved_times,
     machine_info,
     print_table,
-    write_json,
+    save_benchmark,
 )
 from loopclosure import sparse as ME
-from loopclosure.progress import progress_bar
+from odometry.base.progress import progress_bar
 
 KITTI_SCAN = Path("kitti/sequences/00/velodyne/000000.bin")
 VOXEL_SIZE = 0.1
@@ -306,7 +306,7 @@ def main(argv: list[str] | None = None) -> dict:
         ["case", "CPU ms (or value)", "wall ms", "ours/spconv (CPU)"],
         rows,
     )
-    write_json(args.json, figures, machine_info(args.threads))
+    save_benchmark(args.json, figures, machine_info(args.threads))
     return figures
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 import yaml
 
-from eval.bench.common import machine_info, print_table, write_json
+from eval.bench.common import machine_info, print_table, save_benchmark
 from loopclosure.training.config import TrainConfig
 from loopclosure.training.trainer import Trainer
 
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> None:
     figures["threads"] = args.threads
     rows = [[name, f"{value:.4g}"] for name, value in figures.items()]
     print_table(f"Training throughput ({args.config.name}, {steps} steps)", ["figure", "value"], rows)
-    write_json(args.json, figures, machine_info(args.threads))
+    save_benchmark(args.json, figures, machine_info(args.threads))
 
 
 if __name__ == "__main__":

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from loopclosure.errors import PoseMismatchError
-from loopclosure.geometry import cumulative_distance, invert
 from loopclosure.posegraph import PoseGraph, PoseGraphConfig
+from odometry.base.errors import PoseMismatchError
+from odometry.base.geometry import cumulative_distance, invert
 
 #: Loop sigmas (rotation rad, then metres) of a perfect loop: tight enough that the loop holds, finite so that
 #: the information stays well conditioned.

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from loopclosure.errors import DataError
+from odometry.base.errors import DataError
 
 
 @dataclass(frozen=True)

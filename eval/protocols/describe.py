@@ -7,7 +7,7 @@ from collections.abc import Sequence as Seq
 import numpy as np
 
 from loopclosure.descriptor import Descriptor
-from loopclosure.progress import progress_bar
+from odometry.base.progress import progress_bar
 from odometry.frame import Sequence
 
 #: Ring-key candidates Scan Context re-ranks with its column-shift distance (the Scan Context paper's 10).
@@ -30,13 +30,13 @@ def describe_sequence(
 
 
 def descriptor_ranker(descriptor: Descriptor | None):
-    """A `eval.metrics.recall.Ranker` for ``descriptor``.
+    """A `loopclosure.recall.Ranker` for ``descriptor``.
 
     Learned descriptors (and None): Euclidean k-d tree on the descriptors. Descriptors whose retrieval key
     differs from the descriptor (Scan Context): k-d tree on the keys for candidates, re-ranked by
     ``descriptor.distance``, as a loop detector would use them.
     """
-    from eval.metrics.recall import euclidean_ranker
+    from loopclosure.recall import euclidean_ranker
 
     if descriptor is None or descriptor.key_dim == descriptor.dim:
         return euclidean_ranker

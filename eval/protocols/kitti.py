@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from eval.groundtruth import neighbours_within
-from eval.metrics.recall import Ranker, RecallResult, euclidean_ranker, recall_at_n
-from loopclosure.errors import DataError
+from loopclosure.recall import Ranker, RecallResult, euclidean_ranker, recall_at_n
+from odometry.base.errors import DataError
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,8 @@ import numpy as np
 from eval.groundtruth import LoopGroundTruth
 from eval.metrics.loops import LoopQueries, PRCurve, loop_detection_curve, recall_at_1
 from eval.protocols.describe import pairwise_distances
-from loopclosure.errors import DataError
-from loopclosure.progress import progress_bar
+from odometry.base.errors import DataError
+from odometry.base.progress import progress_bar
 
 #: Queries whose distance rows are computed at once (bounds memory at ~chunk x frames floats).
 CHUNK = 256

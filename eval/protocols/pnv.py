@@ -1,7 +1,7 @@
 """PointNetVLAD-style cross-session retrieval over runs (Oxford, USyd, NCLT, ARVC, simulated multi-session worlds).
 
 Every run is both a database and a query set. For each ordered pair of different runs (m, n) the queries of
-run n search the whole of run m (`eval.metrics.recall.recall_at_n`); the reported Recall@N and Recall@1%
+run n search the whole of run m (`loopclosure.recall.recall_at_n`); the reported Recall@N and Recall@1%
 are the unweighted means over those pairs. The true neighbours either come from positions (a radius: the
 paper's 25 m Oxford, 10 m USyd, 5 m ARVC) or from the benchmark's own evaluation pickles (`load_pnv_pickles`).
 """
@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from eval.groundtruth import neighbours_within
-from eval.metrics.recall import NUM_NEIGHBOURS, Ranker, RecallResult, euclidean_ranker, recall_at_n
-from loopclosure.errors import DataError, FileFormatError
-from loopclosure.progress import progress_bar
+from loopclosure.recall import NUM_NEIGHBOURS, Ranker, RecallResult, euclidean_ranker, recall_at_n
+from odometry.base.errors import DataError, FileFormatError
+from odometry.base.progress import progress_bar
 
 #: True-positive radius (m) per dataset, as the paper evaluates (spec D.4).
 PAPER_RADII: dict[str, float] = {

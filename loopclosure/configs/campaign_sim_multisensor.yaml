@@ -16,6 +16,7 @@ final_weights: null
 resume: true
 init_weights: default
 checkpoint_every_steps: 20
+shuffle_points: true       # shuffle each scan before quantisation, as the authors do
 data:
   train:
     - "sim:campus?seed=101&sessions=4&session=0&sensor=vlp16&length_m=400"
@@ -86,7 +87,6 @@ preprocess:
   coordinates: spherical
   feature: intensity
   quantization: [1.0, 4.0, 3.75]    # paper: [0.1 m, 2.0 deg, 1.875 deg]; coarser = ~10x fewer voxels
-  shuffle: true
   max_range: 60.0
   equalize: always          # one intensity scale for all four sensors
 augment:

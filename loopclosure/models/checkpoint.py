@@ -28,10 +28,10 @@ import numpy as np
 import torch
 
 from loopclosure import __version__
-from loopclosure.errors import WeightsError
-from loopclosure.geometry import atomic_write
 from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
 from loopclosure.preprocess import PreprocessConfig
+from odometry.base.errors import WeightsError
+from odometry.base.files import atomic_write
 
 FORMAT = "loopclosure-descriptor"
 FORMAT_VERSION = 1

@@ -21,12 +21,12 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from loopclosure.errors import ConfigError, DataError
 from loopclosure.sparse import kernels
 from loopclosure.sparse.coordinates import KernelMap, as_tuple
 from loopclosure.sparse.deterministic import linear, mm, outer_sum, row_sum, scale_shift
 from loopclosure.sparse.parallel import block_rows, blocks, engine_threads, run_blocks
 from loopclosure.sparse.tensor import SparseTensor
+from odometry.base.errors import ConfigError, DataError
 
 # Layers with at most this many multiply-adds per pair, or this many in all, run the compiled row kernel:
 # BLAS needs wider products to beat it, and below this much work handing each offset's product to BLAS

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from loopclosure.errors import ConfigError, DataError
 from loopclosure.sparse import kernels, parallel
+from odometry.base.errors import ConfigError, DataError
 
 _INT64_KEY_LIMIT = 2**62  # headroom below 2**63 so that key + offset delta never overflows
 # Margin (in units of the tensor stride) around a set's box in its sorted index: kernels up to 2*8+1 wide and

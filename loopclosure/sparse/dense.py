@@ -6,9 +6,9 @@ from collections.abc import Sequence
 
 import torch
 
-from loopclosure.errors import DataError
 from loopclosure.sparse.coordinates import as_tuple
 from loopclosure.sparse.tensor import SparseTensor
+from odometry.base.errors import DataError
 
 
 def to_dense(x: SparseTensor, shape: Sequence[int] | None = None, min_coordinate: torch.Tensor | None = None):

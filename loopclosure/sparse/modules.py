@@ -9,9 +9,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from loopclosure.errors import ConfigError, DataError
 from loopclosure.sparse.deterministic import linear, row_sum, scale_shift
 from loopclosure.sparse.tensor import SparseTensor
+from odometry.base.errors import ConfigError, DataError
 
 POOLING_MODES = ("avg", "max", "sum", "gem")
 

@@ -7,8 +7,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from loopclosure.errors import ConfigError, DataError
 from loopclosure.sparse.coordinates import unique_rows
+from odometry.base.errors import ConfigError, DataError
 
 QUANTIZATION_MODES = ("first", "mean")
 

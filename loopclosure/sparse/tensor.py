@@ -6,8 +6,8 @@ from collections.abc import Sequence
 
 import torch
 
-from loopclosure.errors import ConfigError, DataError
 from loopclosure.sparse.coordinates import CoordinateKey, CoordinateManager, as_tuple
+from odometry.base.errors import ConfigError, DataError
 
 
 class SparseTensor:

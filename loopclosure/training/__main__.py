@@ -2,7 +2,7 @@
 
 import sys
 
-from loopclosure.training.trainer import train
+from loopclosure.training.runner import train
 
 if __name__ == "__main__":
     if len(sys.argv) != 2:

@@ -15,13 +15,15 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from odometry.base.config import YamlConfig
 
 
-class AugmentConfig(BaseModel):
+class AugmentConfig(YamlConfig):
     """Parameters of the augmentations; the defaults are the authors' values (C.5)."""
 
-    model_config = ConfigDict(extra="forbid")
+    kind = "augmentation config"
 
     enabled: bool = True
     space: Literal["cartesian", "spherical"] = Field("cartesian", description="where the transforms apply")

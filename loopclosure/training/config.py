@@ -1,27 +1,31 @@
-"""Training configuration (YAML <-> pydantic); every default is the paper's recipe (spec C.1) unless noted."""
+"""Training configuration (YAML <-> pydantic); every default is the paper's recipe (spec C.1) unless noted.
+
+The network and its input are configured by their own configs, embedded as they are: ``model`` is a
+`loopclosure.models.minkunext.MinkUNeXtConfig` and ``preprocess`` a `loopclosure.preprocess.PreprocessConfig`
+(a section lists the fields it changes; the others keep those configs' defaults).
+"""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field, field_validator
 
-from loopclosure.config import YamlConfig
+from loopclosure.models.minkunext import MinkUNeXtConfig
+from loopclosure.preprocess import PreprocessConfig
 from loopclosure.training.augment import AugmentConfig
+from odometry.base.config import YamlConfig
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class TestRegionConfig(_Strict):
+class TestRegionConfig(YamlConfig):
     """A held-out rectangle; ``world`` limits it to one world (e.g. ``sim:campus?seed=101``), None: all."""
 
     box: tuple[float, float, float, float] = Field(description="x_min, y_min, x_max, y_max in metres")
     world: str | None = None
 
 
-class DataConfig(_Strict):
+class DataConfig(YamlConfig):
     """Where the training scans come from and how tuples are built."""
 
     train: list[str] = Field(
@@ -47,37 +51,13 @@ class DataConfig(_Strict):
     cache_workers: int = Field(1, ge=1, description="processes that render / read scans into the cache")
 
 
-class ModelConfig(_Strict):
-    """The network: `loopclosure.models.minkunext.MinkUNeXtConfig` fields."""
-
-    width: float = Field(1.0, description="channel multiplier (1.0: the authors' network)")
-    decoder_stages: int = Field(3, description="3: the authors' (pool at stride 2); fewer is cheaper")
-    out_channels: int = Field(512, description="descriptor length")
-    keep_unused: bool = Field(True, description="build the authors' unused modules (their weights then load)")
-
-
-class PreprocessSettings(_Strict):
-    """`loopclosure.preprocess.PreprocessConfig` fields the trainer exposes."""
-
-    coordinates: Literal["spherical", "cartesian"] = "spherical"
-    feature: Literal["intensity", "ones"] = "intensity"
-    quantization: tuple[float, float, float] | None = Field(
-        None, description="voxel sizes; None: the sensor profile's or [0.1 m, 2 deg, 1.875 deg]"
-    )
-    shuffle: bool = Field(True, description="shuffle points before picking each voxel's first (the authors')")
-    max_range: float | None = Field(None, description="metres; None: the sensor profile's")
-    equalize: Literal["auto", "always", "never"] = Field(
-        "auto", description="histogram-equalise intensity (auto: unless the sensor reports it in [0, 1])"
-    )
-
-
-class LossConfig(_Strict):
+class LossConfig(YamlConfig):
     tau: float = 0.01
     positives_per_query: int = 4
     similarity: Literal["euclidean", "cosine"] = "euclidean"
 
 
-class OptimConfig(_Strict):
+class OptimConfig(YamlConfig):
     lr: float = 1e-3
     weight_decay: float = Field(1e-4, description="coupled L2 (Adam, not AdamW), as the authors")
     milestones: list[int] = Field(default_factory=lambda: [250, 350], description="MultiStepLR epochs")
@@ -108,9 +88,28 @@ class TrainConfig(YamlConfig):
     checkpoint_every_steps: int = Field(
         0, ge=0, description="also save last.pt every this many steps (0: at the end of each epoch only)"
     )
+    shuffle_points: bool = Field(
+        True,
+        description="shuffle each training scan (its own seed) before picking each voxel's first point, as the "
+        "authors do; validation and the exported weights keep the input order",
+    )
     data: DataConfig = Field(default_factory=DataConfig)
-    model: ModelConfig = Field(default_factory=ModelConfig)
-    preprocess: PreprocessSettings = Field(default_factory=PreprocessSettings)
+    model: MinkUNeXtConfig = Field(default_factory=MinkUNeXtConfig, description="the network (MinkUNeXtConfig)")
+    preprocess: PreprocessConfig = Field(
+        default_factory=PreprocessConfig, description="scan -> network input (PreprocessConfig)"
+    )
     augment: AugmentConfig = Field(default_factory=AugmentConfig)
     loss: LossConfig = Field(default_factory=LossConfig)
     optim: OptimConfig = Field(default_factory=OptimConfig)
+
+    def preprocessing(self, shuffle: bool) -> PreprocessConfig:
+        """``preprocess``; with ``shuffle`` (training batches) and ``shuffle_points``, shuffled (the batcher draws
+        each scan's seed)."""
+        return replace(self.preprocess, shuffle_seed=0 if (shuffle and self.shuffle_points) else None)
+
+    @field_validator("preprocess")
+    @classmethod
+    def _no_fixed_shuffle(cls, value: PreprocessConfig) -> PreprocessConfig:
+        if value.shuffle_seed is not None:
+            raise ValueError("training draws a shuffle seed per scan: set shuffle_points, not preprocess.shuffle_seed")
+        return value

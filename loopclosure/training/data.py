@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from loopclosure.errors import DataError
-from loopclosure.geometry import atomic_write
 from loopclosure.preprocess import PreprocessConfig, Voxels, prepare_points
-from loopclosure.sensors import SensorProfile
 from loopclosure.training.augment import Augmenter
 from loopclosure.training.tuples import sequence_positions
+from odometry.base.errors import DataError
+from odometry.base.files import atomic_write
+from odometry.base.sensors import SensorProfile
 
 
 @dataclass

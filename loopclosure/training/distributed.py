@@ -92,13 +92,3 @@ def local_rows(n_global: int, info: DistInfo) -> slice:
     """The rows of a global batch of n_global elements that this rank embeds (contiguous, equal sizes)."""
     per_rank = n_global // info.world_size
     return slice(info.rank * per_rank, (info.rank + 1) * per_rank)
-
-
-def all_reduce_mean(value: float) -> float:
-    """Average a Python number over ranks (for logging)."""
-    info = current()
-    if not info.enabled:
-        return value
-    tensor = torch.tensor([value], dtype=torch.float64)
-    dist.all_reduce(tensor)
-    return float(tensor.item()) / info.world_size

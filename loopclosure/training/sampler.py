@@ -13,8 +13,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from loopclosure.errors import ConfigError
 from loopclosure.training.tuples import TrainingTuples
+from odometry.base.errors import ConfigError
 
 
 class _IndexPool:

@@ -3,7 +3,8 @@
 Launch with ``loopclosure train CONFIG`` on one process, or ``torchrun --nproc_per_node=K -m
 loopclosure.training CONFIG`` for DDP (gloo on CPU, nccl on GPU): each rank embeds its contiguous share of
 every global batch, the embeddings are all-gathered and the loss is over the global batch; only rank 0
-writes checkpoints and logs.
+writes checkpoints and logs. The final descriptor weights are `loopclosure.training.export`'s (`runner` writes
+them once the last epoch is done).
 
 Exact resumption: every random choice of an epoch (batches, augmentations, point shuffles) derives from
 (seed, epoch, step, element) rather than from a running generator, and ``last.pt`` holds the model,
@@ -30,10 +31,6 @@ import numpy as np
 import torch
 from rich.console import Console
 
-from loopclosure.errors import ConfigError, WeightsError
-from loopclosure.geometry import atomic_write
-from loopclosure.preprocess import PreprocessConfig
-from loopclosure.progress import progress_bar
 from loopclosure.training import distributed
 from loopclosure.training.augment import Augmenter
 from loopclosure.training.config import TrainConfig
@@ -42,16 +39,16 @@ from loopclosure.training.loss import TruncatedSmoothAP
 from loopclosure.training.multistage import embed, multistaged_step
 from loopclosure.training.sampler import PositivePairBatchSampler
 from loopclosure.training.tuples import RegionSplit, TestRegion, build_tuples, split_test_regions
-from loopclosure.training.validation import cross_session_recall, true_match_distances
+from loopclosure.training.validation import cross_session_recall
+from odometry.base.errors import ConfigError, WeightsError
+from odometry.base.files import atomic_write
+from odometry.base.progress import progress_bar
 
 LOG_FIELDS = [
     "epoch", "steps", "samples", "loss", "ap", "batch_recall1", "val_recall1", "val_recall1pct", "lr",
     "epoch_s", "samples_per_s",
 ]  # fmt: skip
 console = Console()
-
-#: The share of the validation set's true matches that the shipped loop threshold lets through to ICP.
-LOOP_THRESHOLD_QUANTILE = 0.95
 
 
 def open_sources(uris: list[str]) -> list:
@@ -83,22 +80,9 @@ def pick_device(name: str) -> str:
 
 
 def build_model(config: TrainConfig) -> torch.nn.Module:
-    from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
+    from loopclosure.models.minkunext import MinkUNeXt
 
-    channels = 1
-    return MinkUNeXt(MinkUNeXtConfig(in_channels=channels, **config.model.model_dump()), seed=config.seed)
-
-
-def preprocess_config(config: TrainConfig, shuffle: bool) -> PreprocessConfig:
-    p = config.preprocess
-    return PreprocessConfig(
-        coordinates=p.coordinates,
-        feature=p.feature,
-        quantization=p.quantization,
-        shuffle_seed=0 if (shuffle and p.shuffle) else None,
-        max_range=p.max_range,
-        equalize=p.equalize,
-    )
+    return MinkUNeXt(config.model, seed=config.seed)
 
 
 # The global numpy / python generators are saved and seeded because user code and libraries may draw from
@@ -200,10 +184,8 @@ class Trainer:
             self.tuples, config.batch_size, seed=config.seed, multiple_of=2 * self.dist.world_size
         )
         augmenter = Augmenter(config.augment) if config.augment.enabled else None
-        self.batcher = VoxelBatcher(self.train_set, preprocess_config(config, shuffle=True), augmenter)
-        self.val_batcher = (
-            VoxelBatcher(self.val_set, preprocess_config(config, shuffle=False)) if self.val_set else None
-        )
+        self.batcher = VoxelBatcher(self.train_set, config.preprocessing(shuffle=True), augmenter)
+        self.val_batcher = VoxelBatcher(self.val_set, config.preprocessing(shuffle=False)) if self.val_set else None
         self.loss_fn = TruncatedSmoothAP(config.loss.tau, config.loss.positives_per_query, config.loss.similarity)
 
         self.model = (model if model is not None else build_model(config)).to(self.device)
@@ -350,7 +332,7 @@ class Trainer:
             out.append(embed(self.model, collate(batcher.batch(part), self.device)).float().cpu().numpy())
         return np.concatenate(out)
 
-    def _validation_inputs(self) -> tuple:
+    def validation_inputs(self) -> tuple:
         """(embeddings, positions, sessions, radius, groups) of the validation set, for `validation` functions."""
         groups = self.val_set.sensor_labels() if self.config.data.positives_same_sensor else None
         return (
@@ -364,14 +346,7 @@ class Trainer:
     def validate(self) -> dict[str, float]:
         if self.val_batcher is None or not self.dist.is_main:
             return {}
-        return cross_session_recall(*self._validation_inputs())
-
-    def loop_threshold(self) -> float | None:
-        """The LOOP_THRESHOLD_QUANTILE of the validation true-match descriptor distances (None without them)."""
-        if self.val_batcher is None:
-            return None
-        distances = true_match_distances(*self._validation_inputs())
-        return float(np.quantile(distances, LOOP_THRESHOLD_QUANTILE)) if len(distances) else None
+        return cross_session_recall(*self.validation_inputs())
 
     def run(self, max_epochs: int | None = None, deadline: float | None = None) -> list[EpochResult]:
         """Train until ``config.epochs`` (or ``max_epochs`` more epochs, or until ``deadline`` on
@@ -394,9 +369,12 @@ class Trainer:
                 self.log(result, val)
                 self.save_state(self.out_dir / "last.pt")
             results.append(result)
-        if self.epoch >= self.config.epochs and self.dist.is_main:
-            self.save_final()
         return results
+
+    @property
+    def finished(self) -> bool:
+        """Every epoch of the config is done."""
+        return self.epoch >= self.config.epochs
 
     # outputs ------------------------------------------------------------------------------------------
     def log(self, result: EpochResult, val: dict) -> None:
@@ -476,75 +454,3 @@ class Trainer:
             self.model.load_state_dict(checkpoint.model.state_dict())
         except RuntimeError as err:
             raise WeightsError(f"these weights do not fit the configured model: {err}", path=path) from err
-
-    def save_final(self) -> None:
-        """``final.pt`` in out_dir (and ``final_weights``): a descriptor checkpoint with its header."""
-        from loopclosure.models.minkunext import MinkUNeXt
-
-        targets = [self.out_dir / "final.pt"] + ([Path(self.config.final_weights)] if self.config.final_weights else [])
-        sensors = sorted(
-            {self.train_set.sensor(i).name for i in np.unique(self.train_set.source, return_index=True)[1]}
-        )
-        threshold = self.loop_threshold() if isinstance(self.model, MinkUNeXt) else None
-        for target in targets:
-            if isinstance(self.model, MinkUNeXt):
-                from loopclosure.models.checkpoint import save_checkpoint
-
-                save_checkpoint(
-                    target,
-                    self.model,
-                    preprocess_config(self.config, shuffle=False),
-                    sensors,
-                    self.describe_data(),
-                    threshold,
-                )
-            else:
-                with atomic_write(target, "wb") as handle:
-                    torch.save(self.model.state_dict(), handle)
-
-    def describe_data(self) -> str:
-        names = sorted({getattr(s, "name", "?") for s in self.train_set.sequences})
-        return (
-            f"{len(self.train_set)} scans from {len(names)} sequences ({', '.join(names[:8])}"
-            f"{', ...' if len(names) > 8 else ''}); {self.config.epochs} epochs, batch {self.config.batch_size}, "
-            f"positives {self.config.data.positive_radius_m} m, "
-            f"non-negatives {self.config.data.non_negative_radius_m} m"
-        )
-
-
-def export_weights(state_path: str | Path, out: str | Path, config: TrainConfig | None = None) -> None:
-    """Write the model of a training checkpoint (``last.pt``) as descriptor weights with their header.
-
-    For a run stopped before its last epoch; the header's training text records how many epochs it had.
-    """
-    from loopclosure.models.checkpoint import read_torch_file, save_checkpoint
-    from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
-
-    state = read_torch_file(state_path, "cpu", "training checkpoint")
-    try:
-        config = config or TrainConfig.model_validate(state["config"])
-        model = MinkUNeXt(MinkUNeXtConfig(**config.model.model_dump()))
-        model.load_state_dict(state["model"])
-    except (OSError, KeyError, RuntimeError, ValueError, TypeError) as err:
-        raise WeightsError(f"not a training checkpoint of this trainer: {err!r}", path=state_path) from err
-    sensors = sorted({_uri_sensor(uri) for uri in config.data.train} - {None})
-    text = (
-        f"{len(config.data.train)} sequences ({', '.join(config.data.train[:2])}, ...); "
-        f"{state['epoch']} of {config.epochs} epochs, batch {config.batch_size}"
-    )
-    save_checkpoint(out, model, preprocess_config(config, shuffle=False), sensors, text)
-
-
-def _uri_sensor(uri: str) -> str | None:
-    for part in uri.split("?", 1)[-1].split("&"):
-        if part.startswith("sensor="):
-            return part.split("=", 1)[1]
-    return None
-
-
-def train(config_path: str, epochs: int | None = None) -> list[EpochResult]:
-    """`loopclosure train CONFIG`: train as the YAML says (resuming from out_dir/last.pt when present)."""
-    config = TrainConfig.from_yaml(config_path)
-    if epochs is not None:
-        config = config.model_copy(update={"epochs": epochs})
-    return Trainer(config).run()

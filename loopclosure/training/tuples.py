@@ -17,10 +17,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from loopclosure.errors import ConfigError, DataError
-
-#: Radii (positive, non-negative) of the paper's protocols, metres.
-RADII = {"usyd": (10.0, 25.0), "oxford": (10.0, 50.0), "nclt": (10.0, 50.0), "arvc": (5.0, 25.0)}
+from odometry.base.errors import ConfigError, DataError
 
 
 class HasPositions(Protocol):

@@ -2,8 +2,8 @@
 
 The PointNetVLAD protocol in small (spec D.2-D.3): every session is in turn the database and every other
 session the queries; a query counts if it has a true neighbour (within ``radius``) in the database, and
-Recall@1 / Recall@1% are averaged over the ordered (database, query) session pairs. `eval.metrics.recall`
-holds the full benchmark version; this one lives here because training (layer 1) may not import eval.
+Recall@1 / Recall@1% (`loopclosure.recall.recall_at_n`, the benchmark's own definition) are averaged over the
+ordered (database, query) session pairs.
 """
 
 from __future__ import annotations
@@ -12,6 +12,8 @@ from collections.abc import Iterator
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+from loopclosure.recall import recall_at_n
 
 
 def cross_session_recall(
@@ -28,17 +30,11 @@ def cross_session_recall(
     """
     r1, r1pct = [], []
     for db_ids, q_ids in _session_pairs(sessions, groups):
-        k = max(int(round(len(db_ids) / 100.0)), 1)
         truth = cKDTree(positions[db_ids]).query_ball_point(positions[q_ids], r=radius)
-        evaluated = [i for i, t in enumerate(truth) if t]
-        if not evaluated:
-            continue
-        _, ranked = cKDTree(embeddings[db_ids]).query(embeddings[q_ids[evaluated]], k=k)
-        ranked = ranked.reshape(len(evaluated), k)
-        hits1 = [ranked[j, 0] in truth[i] for j, i in enumerate(evaluated)]
-        hitsk = [bool(set(ranked[j]) & set(truth[i])) for j, i in enumerate(evaluated)]
-        r1.append(100.0 * np.mean(hits1))
-        r1pct.append(100.0 * np.mean(hitsk))
+        result = recall_at_n(embeddings[db_ids], embeddings[q_ids], [np.asarray(t, dtype=np.int64) for t in truth])
+        if result.evaluated:
+            r1.append(result.recall_at_1)
+            r1pct.append(result.one_percent)
     if not r1:
         return {"recall1": float("nan"), "recall1pct": float("nan")}
     return {"recall1": float(np.mean(r1)), "recall1pct": float(np.mean(r1pct))}

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import parse_qsl
 
-from loopclosure.errors import ConfigError, UnknownSchemeError
+from odometry.base.errors import ConfigError, UnknownSchemeError
 from odometry.frame import Sequence
 
 #: scheme -> "module:factory"; each factory takes a `SequenceURI` and returns a `Sequence`.

@@ -33,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import ConfigError, DataError, EmptyScanError, FileFormatError
-from loopclosure.files import decode_text, reading
-from loopclosure.sensors import SensorProfile
+from odometry.base.errors import ConfigError, DataError, EmptyScanError, FileFormatError
+from odometry.base.files import decode_text, reading
+from odometry.base.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.common import (
     column_index,

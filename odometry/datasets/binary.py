@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import DataError, FileFormatError
-from loopclosure.files import reading
+from odometry.base.errors import DataError, FileFormatError
+from odometry.base.files import reading
 
 
 def read_float_records(path: Path, dtype: type[np.floating], fields: int) -> np.ndarray:

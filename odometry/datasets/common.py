@@ -23,10 +23,10 @@ from typing import NamedTuple, get_args
 
 import numpy as np
 
-from loopclosure.errors import ConfigError, DataError, FileFormatError
-from loopclosure.files import numbered_lines, read_text
-from loopclosure.geometry import check_stamps
-from loopclosure.sensors import SensorProfile, get_sensor
+from odometry.base.errors import ConfigError, DataError, FileFormatError
+from odometry.base.files import numbered_lines, read_text
+from odometry.base.pose_files import check_stamps
+from odometry.base.sensors import SensorProfile, get_sensor
 from odometry.datasets import SequenceURI
 from odometry.frame import DEFAULT_NONFINITE_POLICY, Frame, NonFinitePolicy, make_frame
 

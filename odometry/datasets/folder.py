@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import ConfigError, DataError, FileFormatError, PoseMismatchError
-from loopclosure.geometry import read_trajectory
-from loopclosure.sensors import SensorProfile
+from odometry.base.errors import ConfigError, DataError, FileFormatError, PoseMismatchError
+from odometry.base.pose_files import read_trajectory
+from odometry.base.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.binary import read_float_records
 from odometry.datasets.common import (

@@ -18,10 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import DataError, FileFormatError, PoseMismatchError
-from loopclosure.files import read_text
-from loopclosure.geometry import invert, read_kitti_poses
-from loopclosure.sensors import SensorProfile
+from odometry.base.errors import DataError, FileFormatError, PoseMismatchError
+from odometry.base.files import read_text
+from odometry.base.geometry import invert
+from odometry.base.pose_files import read_kitti_poses
+from odometry.base.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.binary import read_float_records
 from odometry.datasets.common import bool_option, nonfinite_option, read_stamp_file, sensor_option

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import DataError, FileFormatError
-from loopclosure.geometry import check_stamps
-from loopclosure.sensors import SensorProfile
+from odometry.base.errors import DataError, FileFormatError
+from odometry.base.pose_files import check_stamps
+from odometry.base.sensors import SensorProfile
 from odometry.datasets.binary import read_float_records
 from odometry.datasets.common import (
     column_index,

@@ -38,10 +38,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from loopclosure.errors import ConfigError, DataError, FileFormatError
-from loopclosure.files import reading
-from loopclosure.geometry import interpolate_poses
-from loopclosure.sensors import SensorProfile
+from odometry.base.errors import ConfigError, DataError, FileFormatError
+from odometry.base.files import reading
+from odometry.base.geometry import interpolate_poses
+from odometry.base.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.common import name_stamps_checked, nonfinite_option, sensor_option
 from odometry.frame import FileSequence, Frame, NonFinitePolicy, make_frame

@@ -17,8 +17,8 @@ from typing import BinaryIO
 import numpy as np
 from numpy.lib import format as npy_format
 
-from loopclosure.errors import DataError, FileFormatError, LoopClosureError
-from loopclosure.files import reading
+from odometry.base.errors import DataError, FileFormatError, LoopClosureError
+from odometry.base.files import reading
 
 # Format 3.0 has the 2.0 layout with a UTF-8 header (only UTF-8 field names need it; numpy reads them then).
 _HEADER_READERS = {

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import ConfigError, DataError, FileFormatError
+from odometry.base.errors import ConfigError, DataError, FileFormatError
 from odometry.datasets import SequenceURI
 from odometry.datasets.common import int_option, nonfinite_option, sensor_option
 from odometry.datasets.located import LocatedScanSequence, read_locations

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import DataError, FileFormatError
-from loopclosure.files import read_bytes
+from odometry.base.errors import DataError, FileFormatError
+from odometry.base.files import read_bytes
 from odometry.datasets.common import structured_to_fields
 
 _PLY_TYPES = {

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from loopclosure.errors import ConfigError, DataError, FileFormatError, StampError
-from loopclosure.sensors import SensorProfile
+from odometry.base.errors import ConfigError, DataError, FileFormatError, StampError
+from odometry.base.sensors import SensorProfile
 from odometry.datasets import SequenceURI
 from odometry.datasets.common import frame_from_fields, nonfinite_option, sensor_option, time_unit_option
 from odometry.frame import Frame, NonFinitePolicy, Sequence

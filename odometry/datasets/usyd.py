@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import DataError
+from odometry.base.errors import DataError
 from odometry.datasets import SequenceURI
 from odometry.datasets.common import nonfinite_option, sensor_option
 from odometry.datasets.located import LocatedScanSequence, read_locations

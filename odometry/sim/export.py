@@ -17,9 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.errors import DataError
-from loopclosure.geometry import atomic_write, invert, write_kitti_poses
-from loopclosure.progress import progress_bar
+from odometry.base.errors import DataError
+from odometry.base.files import atomic_write
+from odometry.base.geometry import invert
+from odometry.base.pose_files import write_kitti_poses
+from odometry.base.progress import progress_bar
 from odometry.frame import Sequence
 
 #: velodyne -> cam0 of KITTI odometry sequence 00 (as published; its rotation is orthonormal to 1e-7 only).

@@ -15,7 +15,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from loopclosure.sensors import SensorProfile
+from odometry.base.sensors import SensorProfile
 
 
 class Material(IntEnum):

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from loopclosure.errors import ConfigError
-from loopclosure.geometry import interpolate_poses
+from odometry.base.errors import ConfigError
+from odometry.base.geometry import interpolate_poses
 from odometry.sim.layout import Terrain, TownLayout
 from odometry.sim.sensors import MOUNT_HEIGHT_M
 

@@ -21,7 +21,7 @@ from functools import partial
 
 import numpy as np
 
-from loopclosure.errors import ConfigError
+from odometry.base.errors import ConfigError
 from odometry.sim.agents import AgentBoxes, town_agents
 from odometry.sim.layout import CAMPUS, TOWN, TownLayout, TownStyle
 from odometry.sim.routes import Route, drive_through

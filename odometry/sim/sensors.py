@@ -13,8 +13,8 @@ from functools import cached_property
 
 import numpy as np
 
-from loopclosure.errors import ConfigError
-from loopclosure.sensors import SensorProfile, get_sensor
+from odometry.base.errors import ConfigError
+from odometry.base.sensors import SensorProfile, get_sensor
 
 #: Sensors the simulator can render (the spinning ones; 2-D push-brooms are not simulated).
 SIM_SENSORS: tuple[str, ...] = ("vlp16", "hdl32", "hdl64", "os1_128")

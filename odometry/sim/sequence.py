@@ -18,7 +18,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from loopclosure.errors import ConfigError
+from odometry.base.errors import ConfigError
 from odometry.datasets import SequenceURI
 from odometry.frame import Frame, Sequence, make_frame
 from odometry.sim.raycast import WorldScene, render_sweep

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from loopclosure.errors import ConfigError, DataError, FileFormatError
-from loopclosure.geometry import read_trajectory
+from odometry.base.errors import ConfigError, DataError, FileFormatError
+from odometry.base.pose_files import read_trajectory
 from odometry.sim.layout import TOWN
 from odometry.sim.materials import Material
 from odometry.sim.routes import RecordedRoute

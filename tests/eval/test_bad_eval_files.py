@@ -13,8 +13,8 @@ import pytest
 from eval.groundtruth import RetrievalParams, load_ground_truth, retrieval_ground_truth, save_ground_truth
 from eval.protocols.pnv import load_pnv_pickles
 from eval.runfiles import read_loops_csv, read_run
-from loopclosure.errors import FileFormatError
-from loopclosure.geometry import write_kitti_poses
+from odometry.base.errors import FileFormatError
+from odometry.base.pose_files import write_kitti_poses
 
 BINARY = bytes(range(256)) * 2
 

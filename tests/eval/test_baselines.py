@@ -13,7 +13,7 @@ from eval.baselines import export, venv
 from eval.baselines.common import BaselineUnavailable, progress_seconds
 from eval.baselines.runners import TOOLS, run_baseline
 from eval.compare import MethodRow, add_ratios, reference_row
-from loopclosure.geometry import invert, yaw_pose
+from odometry.base.geometry import invert, yaw_pose
 
 #: The tqdm lines kiss_slam_pipeline printed (\r-separated, then the local-map bar without a total).
 KISS_SLAM_BARS = (
@@ -160,10 +160,10 @@ def test_an_export_is_redone_for_another_uri(tmp_path, monkeypatch):
 def test_ratios_divide_our_last_scored_run_by_each_row():
     rows = [MethodRow(n, None, None) for n in ("KISS-ICP odometry", "ours + scancontext", "ours + minkunext-si", "b")]
     figures = {
-        "KISS-ICP odometry": {"ate_se3_m": 2.0, "fps": 40.0},
-        "ours + scancontext": {"ate_se3_m": 0.5, "fps": 10.0},
+        "KISS-ICP odometry": {"ate_rmse_m": 2.0, "fps": 40.0},
+        "ours + scancontext": {"ate_rmse_m": 0.5, "fps": 10.0},
         "ours + minkunext-si": {"fps": None, "note": "skipped"},
-        "b": {"ate_se3_m": 0.25, "fps": 5.0},
+        "b": {"ate_rmse_m": 0.25, "fps": 5.0},
     }
     reference = reference_row(rows, figures)
     add_ratios(figures, reference)

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from eval.metrics.loop_bound import perfect_loop_poses, true_revisits
-from eval.metrics.trajectory import ate
-from loopclosure.errors import PoseMismatchError
-from loopclosure.geometry import cumulative_distance, invert, yaw_pose
+from odometry.base.errors import PoseMismatchError
+from odometry.base.geometry import cumulative_distance, invert, yaw_pose
+from odometry.base.trajectory_metrics import ate
 
 
 def square_laps(laps: int, side: float = 40.0, step: float = 1.0) -> np.ndarray:

@@ -14,7 +14,7 @@ from eval.baselines.runners import read_g2o_closures, read_map_closures, run_bas
 from eval.cli import app
 from eval.paper import OXFORD_BOXES, in_boxes, paper_tables
 from eval.protocols.pnv import Run, evaluate_runs
-from loopclosure.errors import FileFormatError
+from odometry.base.errors import FileFormatError
 
 sys.path.insert(0, str(Path(__file__).parent))
 from toy_descriptor import HistogramDescriptor  # noqa: E402
@@ -128,8 +128,8 @@ def test_compare_wires_our_runs_and_skips_missing_baselines(tmp_path, monkeypatc
     import types
 
     from eval import compare as compare_module
-    from eval.metrics.trajectory import ate
-    from loopclosure.geometry import yaw_pose
+    from odometry.base.geometry import yaw_pose
+    from odometry.base.trajectory_metrics import ate
 
     gt = np.stack([yaw_pose(0.01 * i, [i * 1.0, np.sin(i / 5.0), 0.0]) for i in range(60)])
     odometry = gt.copy()
@@ -142,12 +142,11 @@ def test_compare_wires_our_runs_and_skips_missing_baselines(tmp_path, monkeypatc
     )
     monkeypatch.setattr("odometry.datasets.open_sequence", lambda uri: sequence)
     monkeypatch.setattr("loopclosure.slam.run_slam", lambda *a, **k: result)
-    monkeypatch.setattr("loopclosure.slam.resolve_descriptor", lambda name, weights: (name, None))
     monkeypatch.setenv("LOOPCLOSURE_BASELINES_VENV", str(tmp_path / "no-venv"))
     path, rows = compare_module.compare("sim:fake", tmp_path / "cmp", descriptors=("scancontext",))
     by_name = {r.name: r.figures() for r in rows}
-    assert by_name["KISS-ICP odometry"]["ate_se3_m"] == pytest.approx(ate(gt, odometry)["rmse"])
-    assert by_name["ours + scancontext"]["ate_se3_m"] == pytest.approx(ate(gt, optimised)["rmse"])
+    assert by_name["KISS-ICP odometry"]["ate_rmse_m"] == pytest.approx(ate(gt, odometry)["rmse"])
+    assert by_name["ours + scancontext"]["ate_rmse_m"] == pytest.approx(ate(gt, optimised)["rmse"])
     assert by_name["ours + scancontext"]["closures"] == 2
     assert by_name["kiss-slam"]["note"].startswith("skipped:") and not (tmp_path / "cmp" / "kitti").exists()
     report = path.read_text()

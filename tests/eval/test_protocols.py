@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from eval.groundtruth import LoopParams, loop_ground_truth
-from eval.metrics.recall import recall_at_n
 from eval.protocols.kitti import KittiProtocol, evaluate_kitti, kitti_split, spatial_subsample
 from eval.protocols.loops import best_candidates, evaluate_loops
 from eval.protocols.pnv import Run, evaluate_pickles, evaluate_runs, load_pnv_pickles, pickle_positions
-from loopclosure.errors import DataError, FileFormatError
+from loopclosure.recall import recall_at_n
+from odometry.base.errors import DataError, FileFormatError
 
 
 def _runs(count=3, size=60, seed=0):

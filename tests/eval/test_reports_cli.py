@@ -10,11 +10,12 @@ from typer.testing import CliRunner
 
 from eval.cli import app
 from eval.groundtruth import LoopParams, loop_ground_truth
-from eval.metrics.trajectory import ate
 from eval.report import run_report, sequence_report, sessions_report
 from eval.runfiles import LOOP_COLUMNS, read_loops_csv
-from loopclosure.errors import FileFormatError
-from loopclosure.geometry import write_kitti_poses, write_tum_poses, yaw_pose
+from odometry.base.errors import FileFormatError
+from odometry.base.geometry import yaw_pose
+from odometry.base.pose_files import write_kitti_poses, write_tum_poses
+from odometry.base.trajectory_metrics import ate
 
 sys.path.insert(0, str(Path(__file__).parent))
 from toy_descriptor import HistogramDescriptor  # noqa: E402
@@ -83,11 +84,9 @@ def test_run_report_writes_tables_and_plots(tmp_path):
     gt, odometry, optimised = _write_run(tmp_path / "run")
     path = run_report(tmp_path / "run")
     figures = json.loads((path.parent / "figures.json").read_text())
-    assert figures["trajectory/odometry only"]["ate_se3"]["rmse"] == pytest.approx(ate(gt, odometry)["rmse"])
-    assert (
-        figures["trajectory/with loop closure"]["ate_se3"]["rmse"]
-        < figures["trajectory/odometry only"]["ate_se3"]["rmse"]
-    )
+    assert figures["trajectory/odometry only"]["ate_rmse_m"] == pytest.approx(ate(gt, odometry)["rmse"])
+    assert figures["trajectory/odometry only"]["ate_sim3_rmse_m"] == pytest.approx(ate(gt, odometry, "sim3")["rmse"])
+    assert figures["trajectory/with loop closure"]["ate_rmse_m"] < figures["trajectory/odometry only"]["ate_rmse_m"]
     truth = loop_ground_truth(gt[:, :3, 3], np.arange(len(gt)) * 0.5, LoopParams())
     closures = figures["loops"]["against_ground_truth"]
     gaps = [np.linalg.norm(gt[q, :3, 3] - gt[m, :3, 3]) for q, m in ((160, 10), (200, 50), (260, 20))]
@@ -118,7 +117,8 @@ def test_cli_trajectory_loops_and_report(tmp_path):
     )
     assert out.exit_code == 0, out.output
     figures = json.loads((tmp_path / "t.json").read_text())
-    assert figures["ate"]["rmse"] == pytest.approx(ate(gt, optimised, "sim3")["rmse"])
+    assert figures["ate_rmse_m"] == pytest.approx(ate(gt, optimised, "sim3")["rmse"])
+    assert figures["align"] == "sim3" and figures["poses"] == len(gt)
     assert "KITTI t %" in out.output and (tmp_path / "t.png").stat().st_size > 10_000
 
     out = runner.invoke(
@@ -199,3 +199,31 @@ def test_sessions_report_on_a_simulated_campus(tmp_path):
     assert len(figures["retrieval/scancontext"]["pairs"]) == 2
     assert 0 < figures["retrieval/scancontext"]["recall_at_1"] <= 100
     _assert_pngs(path.parent, ["recall_at_n.png", "sessions.png"])
+
+
+def test_cli_trajectory_json_is_strict_for_a_path_without_kitti_segments(tmp_path):
+    gt = _square_loop(count=40, side=10.0)  # 80 m: shorter than the shortest KITTI segment
+    est = gt.copy()
+    est[:, 0, 3] += np.linspace(0.0, 0.5, len(gt))
+    write_kitti_poses(tmp_path / "gt.txt", gt)
+    write_kitti_poses(tmp_path / "est.txt", est)
+    out = runner.invoke(
+        app,
+        [
+            "trajectory",
+            "--gt",
+            str(tmp_path / "gt.txt"),
+            "--est",
+            str(tmp_path / "est.txt"),
+            "--json",
+            str(tmp_path / "t.json"),
+        ],
+    )
+    assert out.exit_code == 0, out.output
+
+    def refuse(constant):
+        raise ValueError(f"not strict JSON: {constant}")
+
+    figures = json.loads((tmp_path / "t.json").read_text(), parse_constant=refuse)
+    assert figures["kitti_segments"] == 0 and figures["kitti_t_pct"] is None
+    assert figures["ate_rmse_m"] == pytest.approx(ate(gt, est)["rmse"])

@@ -11,6 +11,7 @@ class HistogramDescriptor(Descriptor):
     name = "histogram"
     dim = 64
     key_dim = 64
+    loop_threshold = 1.0
 
     def describe(self, points, intensity=None, sensor=None):
         ranges = np.linalg.norm(points[:, :2], axis=1)

@@ -10,7 +10,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from loopclosure.geometry import invert, transform_points, yaw_pose
+from odometry.base.geometry import invert, transform_points, yaw_pose
 
 GROUND_Z_OFFSET = 1.8  # the sensor rides this high above the ground plane
 

@@ -3,8 +3,8 @@ import pytest
 from _loop_world import ate, closed_drive, drive
 
 from loopclosure.closer import LoopCloser, LoopCloserConfig
-from loopclosure.errors import ConfigError, DataError, NonFiniteError
-from loopclosure.geometry import invert, rotation_angle
+from odometry.base.errors import ConfigError, DataError, NonFiniteError
+from odometry.base.geometry import invert, rotation_angle
 
 
 def relative_error(con, gt):
@@ -35,7 +35,7 @@ def test_keyframes_and_returned_constraints():
     assert all(c.query_id == i for i, calls in enumerate(returned) for c in calls)
     kf = closer.keyframes[5]
     assert kf.points is None and kf.descriptor.shape == (closer.descriptor.dim,)
-    assert 0 < len(kf.cloud_ds) < len(scans[5])
+    assert 0 < len(kf.cloud) < len(scans[5])
     np.testing.assert_allclose(kf.travelled, np.linalg.norm(np.diff(odo[:6, :3, 3], axis=0), axis=1).sum())
     np.testing.assert_array_equal(closer.describe(scans[5]), kf.descriptor)
 
@@ -115,7 +115,7 @@ def sim_town():
     revisit and the place it revisits, sparse elsewhere, so that the test stays short."""
     datasets = pytest.importorskip("odometry.datasets")
     pytest.importorskip("odometry.sim")
-    from loopclosure.geometry import cumulative_distance
+    from odometry.base.geometry import cumulative_distance
 
     seq = datasets.open_sequence("sim:town?seed=1&sensor=vlp16&length_m=500&deskewed=1")
     xyz, travelled = seq.gt_poses[:, :3, 3], cumulative_distance(seq.gt_poses)

@@ -12,10 +12,10 @@ from loopclosure.descriptor import (
     SensorMismatchWarning,
     load_descriptor,
 )
-from loopclosure.errors import ConfigError, DataError, EmptyScanError, NonFiniteError, WeightsError
 from loopclosure.models.checkpoint import save_checkpoint
 from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
 from loopclosure.preprocess import PreprocessConfig
+from odometry.base.errors import ConfigError, DataError, EmptyScanError, NonFiniteError, WeightsError
 
 TINY = MinkUNeXtConfig(width=0.125)  # tests only check plumbing and determinism: the smallest sensible width
 

@@ -4,8 +4,8 @@ from _loop_world import scan, square_route, world
 
 from loopclosure.descriptor import load_descriptor
 from loopclosure.detector import DetectorConfig, LoopDetector
-from loopclosure.geometry import cumulative_distance
 from loopclosure.types import Keyframe
+from odometry.base.geometry import cumulative_distance
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from loopclosure.errors import ConfigError, DataError
 from loopclosure.index import DescriptorIndex, Exclusion
+from odometry.base.errors import ConfigError, DataError
 
 
 def brute_force(keys, ids, query, k, allowed, metric):

@@ -6,9 +6,10 @@ import pytest
 from _loop_world import closed_drive, drive
 
 from loopclosure.closer import LoopCloser
-from loopclosure.errors import DataError, MapFileError
-from loopclosure.geometry import invert, rotation_angle
 from loopclosure.mapstore import MAGIC, load_map, save_map
+from loopclosure.merge import merge_maps
+from odometry.base.errors import DataError, MapFileError
+from odometry.base.geometry import invert, rotation_angle
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +28,7 @@ def test_save_then_load_gives_the_same_map(saved):
         other = loaded.keyframes[id]
         np.testing.assert_array_equal(other.pose, kf.pose)
         np.testing.assert_array_equal(other.descriptor, kf.descriptor)
-        np.testing.assert_array_equal(other.cloud_ds, kf.cloud_ds)
+        np.testing.assert_array_equal(other.cloud, kf.cloud)
         assert (other.stamp, other.travelled, other.frame_index) == (kf.stamp, kf.travelled, kf.frame_index)
     before, after = closer.optimized_poses(), loaded.optimized_poses()
     for id in before:
@@ -103,7 +104,7 @@ def test_merge_a_second_session_into_the_map(saved):
     for k, i in enumerate(range(10, 26)):
         session.add_keyframe(k, scans[i], None, invert(start) @ gt[i], stamp=100.0 + k)
     before = len(merged.keyframes)
-    links = merged.merge(session)
+    links = merge_maps(merged, session)
     assert links and all(c.accepted for c in links[:1])
     offset = max(range(before)) + 1
     assert len(merged.keyframes) == before + 16
@@ -115,7 +116,7 @@ def test_merge_a_second_session_into_the_map(saved):
         E = invert(expected) @ poses[offset + k]
         assert np.linalg.norm(E[:3, 3]) < 0.5 and np.degrees(rotation_angle(E)) < 2.0
     with pytest.raises(DataError, match="collide"):
-        merged.merge(session, id_offset=0)
+        merge_maps(merged, session, id_offset=0)
 
 
 @pytest.fixture(scope="module")

@@ -6,10 +6,10 @@ import torch
 import torch.nn.functional as F
 
 from loopclosure import sparse as ME
-from loopclosure.errors import WeightsError
 from loopclosure.models.checkpoint import load_checkpoint, save_checkpoint
 from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
 from loopclosure.preprocess import PreprocessConfig, preprocess
+from odometry.base.errors import WeightsError
 
 # Spec A.7: (in_K, p_K) of block1..block8.
 BLOCK_IO = [(32, 32), (32, 64), (64, 128), (128, 256), (320, 192), (256, 192), (160, 128), (160, 128)]

@@ -3,7 +3,7 @@
 import numpy as np
 from _loop_world import ate, drive
 
-from loopclosure.geometry import invert, yaw_pose
+from odometry.base.geometry import invert, yaw_pose
 
 
 def noisy_odometry(gt: np.ndarray, seed: int = 7) -> np.ndarray:

@@ -3,9 +3,10 @@ import numpy as np
 import pytest
 from _loop_world import ate, drifting_odometry, square_route
 
-from loopclosure.errors import DataError
-from loopclosure.geometry import relative, yaw_pose
+from loopclosure.g2o import write_g2o
 from loopclosure.posegraph import PoseGraph, PoseGraphConfig
+from odometry.base.errors import DataError
+from odometry.base.geometry import relative, yaw_pose
 
 LOOP_INFO = np.diag([1 / 0.01**2] * 3 + [1 / 0.05**2] * 3)
 
@@ -80,7 +81,7 @@ def test_g2o_has_priors_and_reads_back_in_gtsam(tmp_path):
     n = len(gt)
     graph.add_loop(0, n - 1, relative(gt[0], gt[n - 1]), LOOP_INFO)
     path = tmp_path / "graph.g2o"
-    graph.write_g2o(path)
+    write_g2o(path, graph)
     text = path.read_text().splitlines()
     assert sum(line.startswith("EDGE_SE3_PRIOR 0 ") for line in text) == 1
     factors, values = gtsam.readG2o(str(path), True)

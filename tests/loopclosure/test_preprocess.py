@@ -4,7 +4,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from loopclosure.errors import ConfigError, DataError, EmptyScanError, NonFiniteError
 from loopclosure.preprocess import (
     CARTESIAN_QUANTIZATION,
     SPHERICAL_QUANTIZATION,
@@ -16,7 +15,8 @@ from loopclosure.preprocess import (
     quantize,
     to_spherical,
 )
-from loopclosure.sensors import get_sensor
+from odometry.base.errors import ConfigError, DataError, EmptyScanError, NonFiniteError
+from odometry.base.sensors import get_sensor
 
 
 def random_scan(n=2000, seed=0, scale=20.0):

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from loopclosure.descriptor import load_descriptor
-from loopclosure.errors import EmptyScanError, NonFiniteError
 from loopclosure.scancontext import ScanContextConfig, ring_key, scan_context, scan_context_distance
+from odometry.base.errors import EmptyScanError, NonFiniteError
 
 
 def rot_z(deg):

@@ -5,15 +5,18 @@ from __future__ import annotations
 import csv
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from loopclosure.errors import ConfigError, EmptyScanError
-from loopclosure.geometry import read_kitti_poses, read_tum_poses
-from loopclosure.outputs import LOOP_COLUMNS
+from loopclosure import __version__
+from loopclosure.closer import LoopCloserConfig
 from loopclosure.slam import SlamConfig, run_slam, torch_threads
+from loopclosure.slam.outputs import LOOP_COLUMNS
+from odometry.base.errors import ConfigError, EmptyScanError
+from odometry.base.pose_files import read_kitti_poses, read_tum_poses
 from odometry.datasets import open_sequence
 from odometry.frame import Sequence
 
@@ -156,6 +159,8 @@ def test_cli_slam_and_dump_config_round_trip(tmp_path):
     dumped = runner.invoke(app, ["dump-config", str(config)])
     assert dumped.exit_code == 0, dumped.output
     assert SlamConfig.from_yaml(config) == SlamConfig()
+    # The plug-in reads its own section of the same file.
+    assert LoopCloserConfig.from_yaml(config, section="loop_closer") == LoopCloserConfig()
     text = config.read_text().replace("read_workers: null", "read_workers: 0")
     assert "read_workers: 0" in text
     config.write_text(text)
@@ -168,6 +173,18 @@ def test_cli_slam_and_dump_config_round_trip(tmp_path):
     assert "loops accepted" in result.output and "ATE RMSE" in result.output
     assert len(read_kitti_poses(out / "poses_kitti.txt")) == 8
     assert (out / "map.lcmap").is_file()
+    version = runner.invoke(app, ["--version"])
+    assert version.exit_code == 0 and version.output.strip() == f"loopclosure {__version__}"
+
+
+def test_runs_without_an_outputs_folder_get_a_new_one_each(tiny, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    first = run_slam(tiny(), _config(), descriptor="scancontext", progress=False, max_frames=6)
+    second = run_slam(tiny(), _config(), descriptor="scancontext", progress=False, max_frames=4)
+    assert first.out_dir != second.out_dir and first.out_dir.parent == second.out_dir.parent == Path("results")
+    assert len(read_kitti_poses(first.out_dir / "poses_kitti.txt")) == 6  # the second run did not overwrite it
+    latest = tmp_path / "results" / "latest"
+    assert latest.is_symlink() and latest.resolve() == (tmp_path / second.out_dir).resolve()
 
 
 def test_bad_config_and_descriptor_are_clear_errors(tmp_path):

@@ -15,10 +15,10 @@ import pytest
 import torch
 
 from eval.protocols.pnv import load_pnv_pickles
-from loopclosure.errors import ConfigError, FileFormatError, StampError, WeightsError
-from loopclosure.geometry import read_trajectory
 from loopclosure.models.checkpoint import load_checkpoint, save_checkpoint
 from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
+from odometry.base.errors import ConfigError, FileFormatError, StampError, WeightsError
+from odometry.base.pose_files import read_trajectory
 
 
 class RunsShell:

@@ -3,10 +3,11 @@ import numpy as np
 import pytest
 import small_gicp
 from _loop_world import scan, world
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from loopclosure.geometry import invert, make_pose, rotation_angle, transform_points, yaw_pose
 from loopclosure.verifier import Verifier, VerifierConfig
+from odometry.base.geometry import invert, make_pose, rotation_angle, transform_points, yaw_pose
 
 
 def read_binary_ply(path) -> np.ndarray:
@@ -29,6 +30,11 @@ def real_pair(test_data):
     return source, target, np.loadtxt(folder / "T_target_source.txt")
 
 
+def prepared(verifier, points):
+    """A raw scan downsampled and prepared for GICP, as the loop closer does for a keyframe."""
+    return verifier.prepare(verifier.downsample(points)[0])
+
+
 def pose_error(A, B):
     E = invert(A) @ B
     return float(np.linalg.norm(E[:3, 3])), float(np.degrees(rotation_angle(E)))
@@ -45,7 +51,7 @@ def test_recovers_the_reference_transform_of_the_real_pair(real_pair, offset):
     # (or a reversed revisit) for a start at identity
     moved_source = transform_points(invert(offset), source)
     verifier = Verifier()
-    reg = verifier.register(verifier.downsample(moved_source), verifier.downsample(target), verifier.initial_guesses())
+    reg = verifier.register(prepared(verifier, moved_source), prepared(verifier, target), verifier.initial_guesses())
     assert verifier.judge(reg) == "accepted"
     t_err, r_err = pose_error(reg.T_match_query, T_ref @ offset)
     assert t_err < 0.05 and r_err < 0.5
@@ -60,7 +66,7 @@ def test_descriptor_yaw_is_tried_first_and_suffices(real_pair):
     guesses = verifier.initial_guesses(yaw=yaw)
     assert len(guesses) == 1
     reg = verifier.register(
-        verifier.downsample(transform_points(invert(offset), source)), verifier.downsample(target), guesses
+        prepared(verifier, transform_points(invert(offset), source)), prepared(verifier, target), guesses
     )
     assert verifier.judge(reg) == "accepted"
     assert pose_error(reg.T_match_query, T_ref @ offset)[0] < 0.05
@@ -71,7 +77,7 @@ def test_rejects_unrelated_scans(real_pair):
     # the target mirrored and shifted is a plausible outdoor scan of another place
     other = target * np.array([-1.0, 1.0, 1.0]) + np.array([30.0, -20.0, 0.0])
     verifier = Verifier()
-    reg = verifier.register(verifier.downsample(source), verifier.downsample(other), verifier.initial_guesses())
+    reg = verifier.register(prepared(verifier, source), prepared(verifier, other), verifier.initial_guesses())
     assert verifier.judge(reg).startswith("low overlap")
 
 
@@ -117,8 +123,8 @@ def synthetic_pair():
 def test_synthetic_reversed_revisit_and_information(synthetic_pair):
     query, match, T_true = synthetic_pair
     verifier = Verifier()
-    verifier.add(1, verifier.voxelize(query))
-    verifier.add(0, verifier.voxelize(match))
+    verifier.add(1, verifier.downsample(query)[0])
+    verifier.add(0, verifier.downsample(match)[0])
     con = verifier.verify(1, 0, descriptor_distance=0.1)
     assert con.accepted and con.reason == "accepted"
     t_err, r_err = pose_error(con.relative_pose, T_true)
@@ -144,7 +150,7 @@ def test_bounded_cache_of_prepared_clouds_gives_the_same_verifications(synthetic
     unbounded, bounded = Verifier(), Verifier(VerifierConfig(prepared_cache_size=2))
     for verifier in (unbounded, bounded):
         for id, cloud in enumerate(clouds):
-            verifier.add(id, verifier.voxelize(cloud))
+            verifier.add(id, verifier.downsample(cloud)[0])
     pairs = [(0, 1), (0, 2), (3, 4), (0, 1), (2, 3)]
     for query_id, match_id in pairs:  # each pair after the first needs at least one cloud prepared again
         a, b = unbounded.verify(query_id, match_id), bounded.verify(query_id, match_id)
@@ -158,9 +164,9 @@ def test_bounded_cache_of_prepared_clouds_gives_the_same_verifications(synthetic
 def test_empty_and_degenerate_clouds_are_rejected_with_a_reason(synthetic_pair):
     query, match, _ = synthetic_pair
     verifier = Verifier()
-    verifier.add(0, verifier.voxelize(match))
-    verifier.add(1, verifier.voxelize(np.zeros((0, 3))))
-    verifier.add(2, verifier.voxelize(np.repeat([[50.0, 0.0, 0.0]], 500, axis=0)))  # all returns in one voxel
+    verifier.add(0, verifier.downsample(match)[0])
+    verifier.add(1, verifier.downsample(np.zeros((0, 3)))[0])
+    verifier.add(2, verifier.downsample(np.repeat([[50.0, 0.0, 0.0]], 500, axis=0))[0])  # all returns in one voxel
     for query_id in (1, 2):
         con = verifier.verify(query_id, 0)
         assert not con.accepted
@@ -177,7 +183,7 @@ def test_a_fit_that_can_slide_is_rejected_as_degenerate():
     verifier = Verifier()
     for cloud in (ground, corridor):
         reg = verifier.register(
-            verifier.downsample(cloud), verifier.downsample(cloud + [5.0, 0.0, 0.0]), verifier.initial_guesses()
+            prepared(verifier, cloud), prepared(verifier, cloud + [5.0, 0.0, 0.0]), verifier.initial_guesses()
         )
         assert reg.inlier_ratio > 0.7 and reg.rmse < 0.05  # overlap and rmse alone would accept it
         assert reg.conditioning < verifier.config.min_conditioning
@@ -188,21 +194,45 @@ def test_a_fit_that_can_slide_is_rejected_as_degenerate():
 def test_real_pair_is_well_conditioned(real_pair):
     source, target, T_ref = real_pair
     verifier = Verifier()
-    reg = verifier.register(verifier.downsample(source), verifier.downsample(target), [(0.0, T_ref)])
+    reg = verifier.register(prepared(verifier, source), prepared(verifier, target), [(0.0, T_ref)])
     assert reg.conditioning > 3 * verifier.config.min_conditioning
+
+
+def test_keyframe_cloud_is_the_voxel_centroids_with_each_voxels_mean_intensity(real_pair):
+    source, _, _ = real_pair
+    intensity = np.random.default_rng(4).uniform(0.0, 255.0, len(source))
+    verifier = Verifier()
+    cloud, cloud_intensity = verifier.downsample(source, intensity)
+    np.testing.assert_array_equal(cloud, verifier.downsample(source)[0])  # intensity does not change the grid
+    # Brute force: every occupied voxel's mean point and mean intensity; each centroid is one of those means.
+    # (Cells as small_gicp computes them, p * (1 / voxel), which can differ from p / voxel in the last bit.)
+    cells = {}
+    for point, value, cell in zip(
+        source, intensity, np.floor(source * (1.0 / verifier.config.voxel_size)), strict=True
+    ):
+        cells.setdefault(tuple(cell), []).append((point, value))
+    means = np.array([np.mean([p for p, _ in members], axis=0) for members in cells.values()])
+    values = np.array([np.mean([v for _, v in members]) for members in cells.values()])
+    assert len(cloud) == len(cells)
+    gap, nearest = cKDTree(means).query(cloud)
+    assert gap.max() < 1e-4
+    np.testing.assert_allclose(cloud_intensity, values[nearest], rtol=1e-5)
 
 
 def test_points_beyond_the_voxel_grid_are_dropped_with_a_count_not_printed(capfd):
     """small_gicp packs voxel coordinates in 21 bits and prints a line for every point beyond them."""
-    from loopclosure.errors import DroppedPointsWarning
     from loopclosure.verifier import VOXEL_GRID_HALF_WIDTH
+    from odometry.base.errors import DroppedPointsWarning
 
     rng = np.random.default_rng(0)
     near = rng.normal(size=(3000, 3)) * 10
     limit = VOXEL_GRID_HALF_WIDTH * 0.5  # the default 0.5 m voxel
     far = np.column_stack([rng.uniform(1.001, 3, 1000) * limit * rng.choice([-1, 1], 1000), rng.normal(size=(1000, 2))])
     verifier = Verifier()
+    intensity = rng.uniform(0.0, 1.0, 4000)
     with pytest.warns(DroppedPointsWarning, match=r"dropped 1000 of 4000 points farther than 52428\d m"):
-        cloud = verifier.voxelize(np.vstack([near, far]))
+        cloud, cloud_intensity = verifier.downsample(np.vstack([near, far]), intensity)
     assert "voxel coord is out of range" not in capfd.readouterr().err
-    np.testing.assert_array_equal(cloud, verifier.voxelize(near))  # the same cloud as the near points alone
+    near_cloud, near_intensity = verifier.downsample(near, intensity[:3000])
+    np.testing.assert_array_equal(cloud, near_cloud)  # the same cloud as the near points alone
+    np.testing.assert_array_equal(cloud_intensity, near_intensity)  # with the near points' intensity

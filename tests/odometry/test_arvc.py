@@ -3,7 +3,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from loopclosure.errors import EmptyScanError
+from odometry.base.errors import EmptyScanError
 from odometry.datasets import open_sequence
 from odometry.datasets.arvc import EARTH_RADIUS_M
 

@@ -23,7 +23,7 @@ from scan_writers import (
     write_pcd,
 )
 
-from loopclosure.errors import (
+from odometry.base.errors import (
     ConfigError,
     DataError,
     EmptyScanError,
@@ -33,7 +33,7 @@ from loopclosure.errors import (
     StampError,
     UnknownSchemeError,
 )
-from loopclosure.geometry import write_kitti_poses
+from odometry.base.pose_files import write_kitti_poses
 from odometry.datasets import READERS, open_sequence
 from odometry.frame import MAX_COORDINATE_M, FarPointsWarning, NonFinitePointsWarning
 

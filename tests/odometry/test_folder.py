@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scan_writers import lzf_compress, random_cloud, write_pcd, write_ply
 
-from loopclosure.geometry import write_kitti_poses, write_tum_poses, yaw_pose
+from odometry.base.geometry import yaw_pose
+from odometry.base.pose_files import write_kitti_poses, write_tum_poses
 from odometry.datasets import open_sequence
 from odometry.datasets.pcd import lzf_decompress, read_pcd
 from odometry.datasets.ply import read_ply

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.linalg import expm, logm
 
-from loopclosure.geometry import make_pose, relative, rotation_angle, transform_points, yaw_pose
-from loopclosure.sensors import get_sensor
+from odometry.base.geometry import make_pose, relative, rotation_angle, transform_points, yaw_pose
+from odometry.base.sensors import get_sensor
 from odometry.frame import make_frame
 from odometry.frontend import Frontend, FrontendConfig, KeyframeSelector, SkippedFrameWarning
 
@@ -159,20 +159,22 @@ def test_keyframe_selector_rotation_threshold():
     assert all(20.0 - 1e-9 <= t < 23.0 for t in turned), turned
 
 
-def test_frontend_marks_keyframes_with_scan_and_downsampled_cloud(drive):
+def test_frontend_marks_keyframes_with_their_deskewed_scan(drive):
     _, _, _, frames = drive
-    frontend = Frontend(get_sensor("hdl64"), _config(keyframe_distance_m=2.0, keyframe_voxel_size=1.0))
+    frontend = Frontend(get_sensor("hdl64"), _config(keyframe_distance_m=2.0))
     steps = [frontend.register(frame) for frame in frames[:6]]
     keyframes = [s.keyframe for s in steps if s.keyframe is not None]
     assert [k.frame_index for k in keyframes][:3] == [0, 2, 4]  # 1 m per sweep, 2 m threshold
-    for key in keyframes:
-        assert len(key.points) == len(key.intensity)
-        assert 0 < len(key.cloud_ds) < len(key.points)
-        # The downsampled cloud is the first point of each 1 m voxel, intensity carried along.
-        voxels = np.floor(key.points / 1.0).astype(int)
-        _, first = np.unique(voxels, axis=0, return_index=True)
-        np.testing.assert_array_equal(key.cloud_ds, key.points[np.sort(first)])
-        np.testing.assert_array_equal(key.cloud_ds_intensity, key.intensity[np.sort(first)])
+    for step in steps:
+        key = step.keyframe
+        if key is None:
+            continue
+        # The keyframe carries the scan the front end registered: range-filtered, intensity aligned, its pose.
+        ranges = np.linalg.norm(key.points, axis=1)
+        assert len(key.points) == len(key.intensity) > 0
+        assert np.all((ranges > frontend.min_range) & (ranges < frontend.max_range))
+        np.testing.assert_array_equal(key.pose, step.pose)
+        assert key.stamp == frames[key.frame_index].stamp
 
 
 def test_empty_or_far_scan_is_skipped_and_the_run_goes_on(drive):

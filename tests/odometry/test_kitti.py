@@ -3,8 +3,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from loopclosure.errors import ConfigError
-from loopclosure.geometry import invert, read_kitti_poses
+from odometry.base.errors import ConfigError
+from odometry.base.geometry import invert
+from odometry.base.pose_files import read_kitti_poses
 from odometry.datasets import open_sequence
 from odometry.datasets.kitti import correct_kitti_scan, read_calib_tr
 

@@ -70,7 +70,7 @@ def test_usyd_week(tmp_path: Path):
 
 
 def test_wrong_column_count_is_caught(tmp_path: Path):
-    from loopclosure.errors import FileFormatError
+    from odometry.base.errors import FileFormatError
 
     run = tmp_path / "run"
     _write_run(run, "pointcloud_20m", "pointcloud_locations_20m.csv", STAMPS[:1], np.float64, 3)

@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from loopclosure.errors import ConfigError
+from odometry.base.errors import ConfigError
 from odometry.datasets import open_sequence
 from odometry.datasets.nclt import body_to_velodyne
 

@@ -10,7 +10,7 @@ from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 from scan_writers import velodyne_cloud, velodyne_pointcloud2  # noqa: E402
 
-from loopclosure.errors import ConfigError  # noqa: E402
+from odometry.base.errors import ConfigError  # noqa: E402
 from odometry.datasets import open_sequence  # noqa: E402
 
 PCL2 = "sensor_msgs/msg/PointCloud2"
@@ -84,7 +84,7 @@ def test_missing_rosbags_is_a_clear_error(tmp_path: Path, monkeypatch):
 
 
 def test_unknown_pointfield_datatype(tmp_path: Path):
-    from loopclosure.errors import FileFormatError
+    from odometry.base.errors import FileFormatError
 
     typestore = get_typestore(Stores.ROS2_HUMBLE)
     msg = velodyne_pointcloud2(typestore, velodyne_cloud(0), T0 * 10**9)
@@ -112,7 +112,7 @@ def _bag_with_stamps(tmp_path: Path, header_ns: list[int]) -> Path:
 
 @pytest.mark.parametrize("header_ns", [[0, 0, 0], [3 * 10**9, 2 * 10**9, 10**9]], ids=["zero", "backwards"])
 def test_header_stamps_that_do_not_increase(tmp_path: Path, header_ns: list[int]):
-    from loopclosure.errors import StampError
+    from odometry.base.errors import StampError
 
     bag = _bag_with_stamps(tmp_path, header_ns)
     sequence = open_sequence(f"rosbag:{bag}")
@@ -147,7 +147,7 @@ def test_unknown_and_repeated_options_on_a_bag(tmp_path: Path):
     ids=["field past point_step", "field named twice"],
 )
 def test_pointcloud2_layout_that_does_not_fit(change, match):
-    from loopclosure.errors import FileFormatError
+    from odometry.base.errors import FileFormatError
     from odometry.datasets.rosbag import pointcloud2_fields
 
     msg = velodyne_pointcloud2(get_typestore(Stores.ROS2_HUMBLE), velodyne_cloud(0), T0 * 10**9)

@@ -10,7 +10,8 @@ from scan_writers import random_cloud, velodyne_cloud, velodyne_pointcloud2, wri
 from typer.testing import CliRunner
 
 from loopclosure.cli import app
-from loopclosure.geometry import write_kitti_poses, yaw_pose
+from odometry.base.geometry import yaw_pose
+from odometry.base.pose_files import write_kitti_poses
 from odometry.datasets import open_sequence
 from odometry.summary import summarize
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from loopclosure import sparse as ME
-from loopclosure.errors import ConfigError, DataError
+from odometry.base.errors import ConfigError, DataError
 
 
 def test_non_integer_coordinates():

@@ -66,7 +66,7 @@ class FakeSession:
     REFLECTANCE = np.random.default_rng(1).uniform(0, 255, size=6000)
 
     def __init__(self, session: int, frames: int = 24, sensor: str = "vlp16"):
-        from loopclosure.sensors import get_sensor
+        from odometry.base.sensors import get_sensor
 
         self.session, self.name, self.uri = session, f"fake-{session}", f"fake:{session}?frames={frames}"
         self.sensor = get_sensor(sensor)

@@ -4,6 +4,7 @@ import torch
 from _training_toy import FakeSession, ToyPointNet
 
 from loopclosure.training.config import TrainConfig
+from loopclosure.training.runner import run_training
 from loopclosure.training.trainer import Trainer
 
 
@@ -100,7 +101,7 @@ def test_warm_start_takes_the_weights_when_there_is_nothing_to_resume(tmp_path):
     again = Trainer(config, sequences=sessions(), quiet=True)
     assert all(torch.equal(again.model.state_dict()[k], v) for k, v in trained.items())
     wrong = small_config(tmp_path / "c", init_weights=str(tmp_path / "w.pt"))  # full width: no fit
-    from loopclosure.errors import WeightsError
+    from odometry.base.errors import WeightsError
 
     with pytest.raises(WeightsError, match="do not fit"):
         Trainer(wrong, sequences=sessions(), quiet=True)
@@ -128,7 +129,7 @@ def test_smoke_training_with_compact_minkunext_decreases_the_loss(tmp_path):
         optim={"lr": 3e-3},
     )
     trainer = Trainer(config, model=model, sequences=[FakeSession(k, frames=8) for k in range(2)], quiet=True)
-    results = trainer.run()
+    results = run_training(trainer)
     losses = [r.loss for r in results]
     assert np.isfinite(losses).all()
     assert losses[-1] < losses[0] - 0.02, losses
@@ -170,13 +171,14 @@ def test_train_command_reports_a_bad_config(tmp_path):
 def test_export_weights_from_a_training_checkpoint(tmp_path):
     from loopclosure.models.checkpoint import load_checkpoint
     from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
-    from loopclosure.training.trainer import export_weights
+    from loopclosure.training.export import export_weights
 
     config = small_config(
         tmp_path, model={"width": 0.125, "out_channels": 16, "decoder_stages": 1, "keep_unused": False}
     )
     config.data.train = ["sim:campus?seed=5&sessions=2&session=0&sensor=hdl32"]
-    model = MinkUNeXt(MinkUNeXtConfig(**config.model.model_dump()), seed=1)
+    assert config.model == MinkUNeXtConfig(width=0.125, out_channels=16, decoder_stages=1, keep_unused=False)
+    model = MinkUNeXt(config.model, seed=1)
     torch.save(
         {"epoch": 1, "model": model.state_dict(), "config": config.model_dump(mode="json")}, tmp_path / "last.pt"
     )
@@ -270,8 +272,8 @@ def test_training_state_reads_back_with_weights_only_and_restores_the_generators
 
 @pytest.mark.parametrize("target", ["resume", "export"])
 def test_a_crafted_training_checkpoint_runs_no_code(tmp_path, target):
-    from loopclosure.errors import WeightsError
     from loopclosure.training.trainer import export_weights
+    from odometry.base.errors import WeightsError
 
     marker = tmp_path / "marker"
     last = tmp_path / "run" / "last.pt"

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from loopclosure.errors import ConfigError
 from loopclosure.training.sampler import PositivePairBatchSampler
 from loopclosure.training.tuples import TestRegion as Region
 from loopclosure.training.tuples import build_tuples, split_test_regions
+from odometry.base.errors import ConfigError
 
 
 def test_tuples_match_brute_force_distances():

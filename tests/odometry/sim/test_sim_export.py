@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from loopclosure.geometry import invert
+from odometry.base.geometry import invert
 from odometry.datasets import open_sequence
 from odometry.sim import export_kitti
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from skimage.exposure import equalize_hist
 
-from loopclosure.sensors import get_sensor
+from odometry.base.sensors import get_sensor
 from odometry.datasets import open_sequence
 from odometry.sim.materials import Material, native_intensity, reflectance_signal
 

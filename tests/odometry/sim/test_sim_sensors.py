@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from loopclosure.errors import ConfigError
-from loopclosure.sensors import get_sensor
+from odometry.base.errors import ConfigError
+from odometry.base.sensors import get_sensor
 from odometry.datasets.kitti import KITTI_VERTICAL_CORRECTION_DEG, correct_kitti_scan
 from odometry.sim.materials import Material
 from odometry.sim.raycast import WorldScene, render_sweep

@@ -4,8 +4,9 @@ and the errors bad URIs get."""
 import numpy as np
 import pytest
 
-from loopclosure.errors import ConfigError, DataError
-from loopclosure.geometry import transform_points, write_tum_poses
+from odometry.base.errors import ConfigError, DataError
+from odometry.base.geometry import transform_points
+from odometry.base.pose_files import write_tum_poses
 from odometry.datasets import open_sequence
 from odometry.sim import open_sessions
 from odometry.sim.plots import revisit_pairs

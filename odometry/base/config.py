@@ -1,7 +1,14 @@
-"""The base of every typed configuration: pydantic models that load from and dump to YAML."""
+"""The base of every typed configuration: strict pydantic models that load from and dump to YAML.
+
+Every stage's config (front end, descriptor, detector, verifier, pose graph, outputs, training) is a
+`YamlConfig`; a config that holds others embeds them as fields, so one YAML file nests them by section.
+``to_yaml`` writes each option under a comment with its description, and ``from_yaml`` reads that file
+back (or one of its sections).
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from collections.abc import Hashable
@@ -11,8 +18,8 @@ from typing import ClassVar, Self
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from loopclosure.errors import ConfigError, LoopClosureError
-from loopclosure.files import read_text
+from odometry.base.errors import ConfigError, LoopClosureError
+from odometry.base.files import read_text
 
 
 class YamlConfig(BaseModel):
@@ -28,7 +35,9 @@ class YamlConfig(BaseModel):
     kind: ClassVar[str] = "config"
 
     @classmethod
-    def from_yaml(cls, path: str | os.PathLike[str]) -> Self:
+    def from_yaml(cls, path: str | os.PathLike[str], section: str | None = None) -> Self:
+        """The config in a YAML file; ``section`` reads one top-level key of it instead (e.g. ``"loop_closer"``
+        of the file ``loopclosure dump-config`` writes)."""
         path = Path(path)
         if path.is_dir():
             raise ConfigError(f"the {cls.kind} is a folder, not a YAML file", path=path)
@@ -44,6 +53,10 @@ class YamlConfig(BaseModel):
             raise ConfigError(f"the {cls.kind} nests too deeply to be a config", path=path) from None
         if data is None:
             data = {}
+        if section is not None:
+            if not isinstance(data, dict) or section not in data:
+                raise ConfigError(f"the file has no {section!r} section for the {cls.kind}", path=path)
+            data = data[section] or {}
         if not isinstance(data, dict):
             raise ConfigError(
                 f"the {cls.kind} must be a mapping of option: value, found a {type(data).__name__}", path=path
@@ -58,7 +71,31 @@ class YamlConfig(BaseModel):
         return config
 
     def to_yaml(self) -> str:
-        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+        """Every option with its value, each under a comment saying what it does; `from_yaml` reads it back."""
+        return "\n".join(_commented_yaml(self)) + "\n"
+
+
+def _commented_yaml(model: BaseModel, depth: int = 0) -> list[str]:
+    pad = "  " * depth
+    values = model.model_dump(mode="json")
+    lines = []
+    for name, info in type(model).model_fields.items():
+        if info.description:
+            lines.append(f"{pad}# {info.description}")
+        value = getattr(model, name)
+        if isinstance(value, BaseModel):
+            lines.append(f"{pad}{name}:")
+            lines.extend(_commented_yaml(value, depth + 1))
+        elif dataclasses.is_dataclass(value):  # a stage's own dataclass config, embedded (see its docstring)
+            lines.append(f"{pad}{name}:")
+            lines.extend(f"{pad}  {key}: {_flow(item)}" for key, item in values[name].items())
+        else:
+            lines.append(f"{pad}{name}: {_flow(values[name])}")
+    return lines
+
+
+def _flow(value) -> str:
+    return yaml.safe_dump(value, default_flow_style=True, width=1000).strip().removesuffix("...").strip()
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):

@@ -4,20 +4,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from loopclosure.errors import FileFormatError, PoseMismatchError
-from loopclosure.geometry import (
-    atomic_write,
-    interpolate_poses,
-    invert,
-    make_pose,
+from odometry.base.errors import FileFormatError, PoseMismatchError
+from odometry.base.files import atomic_write
+from odometry.base.geometry import interpolate_poses, invert, make_pose, relative, rotation_angle, yaw_pose
+from odometry.base.pose_files import (
     read_kitti_poses,
     read_trajectory,
     read_tum_poses,
-    relative,
-    rotation_angle,
     write_kitti_poses,
     write_tum_poses,
-    yaw_pose,
 )
 
 

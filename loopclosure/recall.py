@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from loopclosure.errors import DataError
+from odometry.base.errors import DataError
 
 #: Neighbours retrieved per query by the PointNetVLAD protocol.
 NUM_NEIGHBOURS = 25

@@ -5,9 +5,10 @@ import copy
 import numpy as np
 import pytest
 
-from eval.metrics.trajectory import ate, kitti_segment_error, rpe
-from loopclosure.errors import PoseMismatchError
-from loopclosure.geometry import read_kitti_poses, yaw_pose
+from odometry.base.errors import PoseMismatchError
+from odometry.base.geometry import yaw_pose
+from odometry.base.pose_files import read_kitti_poses
+from odometry.base.trajectory_metrics import ate, kitti_segment_error, rpe
 
 evo_metrics = pytest.importorskip("evo.core.metrics")
 from evo import main_ape, main_rpe  # noqa: E402

@@ -1,99 +1,21 @@
-"""SE(3) helpers and trajectory file formats shared by readers, pose graph and evaluation.
+"""Trajectory files, KITTI (a 3x4 row-major matrix per line) and TUM (``stamp tx ty tz qx qy qz qw``), and the
+rule every frame stamp follows (`check_stamps`).
 
-Poses are 4x4 float64 ``T_world_sensor`` matrices; stacks of poses are ``(M, 4, 4)`` arrays. A leaf
-module (numpy and scipy only) so that every layer can use it.
+Written at full precision (``%.17g``) and atomically; read with a `FileFormatError` (or `StampError`) naming the
+file and the line.
 """
 
 from __future__ import annotations
 
 import os
-import tempfile
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
-from loopclosure.errors import FileFormatError, PoseMismatchError, StampError
-from loopclosure.files import numbered_lines, read_text
-
-
-def make_pose(rotation: np.ndarray | None = None, translation: np.ndarray | None = None) -> np.ndarray:
-    pose = np.eye(4)
-    if rotation is not None:
-        pose[:3, :3] = rotation
-    if translation is not None:
-        pose[:3, 3] = translation
-    return pose
-
-
-def yaw_pose(yaw: float, translation: np.ndarray | None = None) -> np.ndarray:
-    """A pose rotated by ``yaw`` radians about +z."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return make_pose(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), translation)
-
-
-def invert(pose: np.ndarray) -> np.ndarray:
-    """Inverse of one rigid transform or of a stack of them."""
-    rot = pose[..., :3, :3]
-    inv = np.zeros_like(pose)
-    inv[..., :3, :3] = np.swapaxes(rot, -1, -2)
-    inv[..., :3, 3] = -np.einsum("...ji,...j->...i", rot, pose[..., :3, 3])
-    inv[..., 3, 3] = 1.0
-    return inv
-
-
-def relative(pose_a: np.ndarray, pose_b: np.ndarray) -> np.ndarray:
-    """``T_a_b``: pose b expressed in frame a."""
-    return invert(pose_a) @ pose_b
-
-
-def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
-    return points @ pose[:3, :3].T + pose[:3, 3]
-
-
-def rotation_angle(pose: np.ndarray) -> np.ndarray:
-    """Rotation angle (radians) of one pose or a stack of poses."""
-    trace = np.trace(pose[..., :3, :3], axis1=-2, axis2=-1)
-    return np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0))
-
-
-def path_length(poses: np.ndarray) -> float:
-    if len(poses) < 2:
-        return 0.0
-    return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
-
-
-def cumulative_distance(poses: np.ndarray) -> np.ndarray:
-    """Travelled distance at each pose, starting at 0."""
-    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) if len(poses) > 1 else np.zeros(0)
-    return np.concatenate([[0.0], np.cumsum(steps)])
-
-
-def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, query: np.ndarray) -> np.ndarray:
-    """SE(3) interpolation of ``poses`` taken at ``stamps`` to the ``query`` stamps.
-
-    Rotation by slerp, translation linearly, between the two bracketing poses; queries outside the stamp
-    range are clamped to the end poses (no extrapolation).
-    """
-    stamps = np.asarray(stamps, dtype=np.float64)
-    query = np.asarray(query, dtype=np.float64)
-    if len(stamps) != len(poses):
-        raise PoseMismatchError(f"{len(stamps)} stamps for {len(poses)} poses")
-    if len(stamps) == 0:
-        raise PoseMismatchError("cannot interpolate an empty trajectory")
-    if len(stamps) == 1:
-        return np.repeat(poses[:1], len(query), axis=0)
-    if np.any(np.diff(stamps) <= 0):
-        raise PoseMismatchError("trajectory stamps are not strictly increasing")
-    clamped = np.clip(query, stamps[0], stamps[-1])
-    slerp = Slerp(stamps, Rotation.from_matrix(poses[:, :3, :3]))
-    out = np.repeat(np.eye(4)[None], len(query), axis=0)
-    out[:, :3, :3] = slerp(clamped).as_matrix()
-    for axis in range(3):
-        out[:, axis, 3] = np.interp(clamped, stamps, poses[:, axis, 3])
-    return out
+from odometry.base.errors import FileFormatError, PoseMismatchError, StampError
+from odometry.base.files import atomic_write, numbered_lines, read_text
 
 
 def check_stamps(stamps: np.ndarray, path: str | os.PathLike[str], where: Callable[[int], str]) -> np.ndarray:
@@ -115,29 +37,6 @@ def check_stamps(stamps: np.ndarray, path: str | os.PathLike[str], where: Callab
             path=path,
         )
     return stamps
-
-
-@contextmanager
-def atomic_write(path: str | os.PathLike[str], mode: str = "w") -> Iterator:
-    """Write to a temporary file beside ``path`` and rename it into place when the block succeeds.
-
-    An interrupted run never leaves a half-written output: either the old file or the new one exists.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    # mkstemp creates 0600 files; outputs get the permissions of an ordinary open() under the user's umask.
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-    try:
-        with os.fdopen(fd, mode) as handle:
-            yield handle
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _read_rows(path: Path, columns: int) -> tuple[np.ndarray, list[int]]:

@@ -1,5 +1,8 @@
 """Trajectory error: ATE after SE(3) / Sim(3) / first-pose alignment, RPE, and the KITTI devkit segment error.
 
+`trajectory_figures` is the one set of figures (and key names) that a SLAM run's summary, the evaluation
+commands, reports and benchmarks give for an estimate against its ground truth.
+
 The ATE and RPE definitions follow evo (``evo.core.metrics.APE`` / ``RPE`` with ``translation_part`` and
 ``rotation_angle_deg``) so that numbers are comparable with ``evo_ape`` / ``evo_rpe``; the segment error
 follows ``evaluate_odometry.cpp`` of the KITTI odometry devkit. Poses are ``(M, 4, 4)`` ``T_world_sensor``.
@@ -13,8 +16,8 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from loopclosure.errors import PoseMismatchError
-from loopclosure.geometry import cumulative_distance, invert
+from odometry.base.errors import PoseMismatchError
+from odometry.base.geometry import cumulative_distance, invert
 
 Alignment = Literal["se3", "sim3", "origin", "none"]
 ALIGNMENTS: tuple[str, ...] = ("se3", "sim3", "origin", "none")
@@ -329,6 +332,27 @@ def _segment_summary(segments: np.ndarray) -> dict:
     }
 
 
+def trajectory_figures(gt_poses: np.ndarray, est_poses: np.ndarray, align: Alignment = "se3") -> dict:
+    """ATE after ``align`` and the KITTI segment error of poses associated by index (same frame count).
+
+    Keys: ``ate_rmse_m``, ``ate_mean_m``, ``ate_median_m``, ``ate_max_m``, ``ate_rotation_rmse_deg``,
+    ``kitti_t_pct``, ``kitti_r_deg_per_100m`` (NaN below 100 m of path) and ``kitti_segments``. Raises
+    `PoseMismatchError` for trajectories that cannot be compared (lengths, too few poses, degenerate path).
+    """
+    ate_result = ate(gt_poses, est_poses, align)
+    kitti = kitti_segment_error(gt_poses, est_poses)
+    return {
+        "ate_rmse_m": ate_result["rmse"],
+        "ate_mean_m": ate_result["mean"],
+        "ate_median_m": ate_result["median"],
+        "ate_max_m": ate_result["max"],
+        "ate_rotation_rmse_deg": ate_result["rotation_rmse_deg"],
+        "kitti_t_pct": kitti["t_pct"],
+        "kitti_r_deg_per_100m": kitti["r_deg_per_100m"],
+        "kitti_segments": kitti["segments"],
+    }
+
+
 __all__ = [
     "ALIGNMENTS",
     "KITTI_LENGTHS",
@@ -341,5 +365,6 @@ __all__ = [
     "kitti_segments",
     "match_stamps",
     "rpe",
+    "trajectory_figures",
     "umeyama",
 ]

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from loopclosure.errors import ConfigError
+from odometry.base.errors import ConfigError
 
 
 @dataclass(frozen=True)

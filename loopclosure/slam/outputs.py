@@ -1,0 +1,209 @@
+"""The outputs folder of a SLAM run; every file is written atomically (temporary file, then rename).
+
+| file | content |
+|---|---|
+| ``poses_kitti.txt`` / ``poses_tum.txt`` | optimised pose per frame (KITTI 3x4, TUM), full precision |
+| ``odometry_poses_kitti.txt`` | the front end's poses of the same frames (before loop closure) |
+| ``gt_poses_kitti.txt`` | ground truth of the same frames re-expressed in the first frame, when the sequence has it |
+| ``loops.csv`` | every verified candidate: keyframe and frame indices, scores, accepted/reason, ``T_match_query`` |
+| ``graph.g2o`` | keyframe pose graph: vertices, odometry and loop edges, priors (``EDGE_SE3_PRIOR``) |
+| ``map.ply`` | binary little-endian PLY, float32 ``x y z intensity``: the keyframe clouds at their optimised poses |
+| ``map.lcmap`` | the loop closer's map file (``loopclosure localize`` / ``map merge``) |
+| ``summary.json`` | counts, per-stage timings and Hz, ATE / KITTI segment error before and after (with GT) |
+| ``config.yaml`` | the configuration of the run |
+| ``trajectory.png`` | odometry vs optimised vs ground truth, accepted loops as segments, position error over time |
+
+Poses are ``T_world_sensor`` at the end of each sweep in the frame of the first registered scan. Without an
+explicit folder a run writes to a new ``results/<date>_<time>`` folder and points ``results/latest`` at it
+(`new_run_folder`).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from loopclosure.g2o import write_g2o
+from loopclosure.slam.result import SlamResult
+from loopclosure.types import LoopConstraint
+from odometry.base.files import atomic_write, write_json
+from odometry.base.geometry import transform_points
+from odometry.base.pose_files import write_kitti_poses, write_tum_poses
+
+LOOP_COLUMNS = [
+    "query_keyframe",
+    "match_keyframe",
+    "query_frame",
+    "match_frame",
+    "descriptor_distance",
+    "rmse",
+    "inlier_ratio",
+    "accepted",
+    "reason",
+] + [f"t{r}{c}" for r in range(3) for c in range(4)]
+
+
+def write_outputs(result: SlamResult) -> None:
+    """Write every file of the outputs folder (the table in the module docstring) from the run's record."""
+    out = Path(result.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_kitti_poses(out / "poses_kitti.txt", result.poses)
+    write_tum_poses(out / "poses_tum.txt", result.stamps, result.poses)
+    write_kitti_poses(out / "odometry_poses_kitti.txt", result.odometry_poses)
+    if result.gt_poses is not None:
+        write_kitti_poses(out / "gt_poses_kitti.txt", result.gt_poses)
+    write_loops_csv(out / "loops.csv", result.constraints, result.keyframe_frames)
+    closer = result.closer
+    if result.keyframe_frames:
+        write_g2o(out / "graph.g2o", closer.graph)
+        if result.config.output.save_map:
+            closer.save(out / "map.lcmap")
+    optimised = closer.optimized_poses()
+    keyframes = [closer.keyframes[k] for k in sorted(closer.keyframes)]
+    clouds = [(k.cloud, k.cloud_intensity) for k in keyframes]
+    write_map_ply(out / "map.ply", clouds, [optimised[k.id] for k in keyframes], result.config.output.map_voxel_size)
+    with atomic_write(out / "config.yaml") as handle:
+        handle.write(result.config.to_yaml())
+    if result.config.output.plot and len(result.poses):
+        plot_trajectory(out / "trajectory.png", result, optimised)
+    write_json(out / "summary.json", result.summary)
+
+
+def new_run_folder(root: str | os.PathLike[str] = "results") -> Path:
+    """A new ``root/<date>_<time>`` folder, with ``root/latest`` pointing at it, so that runs never overwrite
+    each other."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y-%m-%d_%H-%M-%S")
+    folder, suffix = root / stamp, 1
+    while True:
+        try:
+            folder.mkdir()
+            break
+        except FileExistsError:
+            suffix += 1
+            folder = root / f"{stamp}_{suffix}"
+    latest = root / "latest"
+    link = root / f".latest.{os.getpid()}"
+    link.unlink(missing_ok=True)
+    link.symlink_to(folder.name, target_is_directory=True)
+    os.replace(link, latest)  # atomic: `latest` is always a whole link
+    return folder
+
+
+# ---------------------------------------------------------------------------------------------- files
+def write_loops_csv(path: Path, constraints: list[LoopConstraint], keyframe_frames: list[int]) -> None:
+    with atomic_write(path, "w") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(LOOP_COLUMNS)
+        for con in constraints:
+            writer.writerow(
+                [
+                    con.query_id,
+                    con.match_id,
+                    _frame_of(con.query_id, keyframe_frames),
+                    _frame_of(con.match_id, keyframe_frames),
+                    repr(float(con.descriptor_distance)),
+                    repr(float(con.rmse)),
+                    repr(float(con.inlier_ratio)),
+                    int(con.accepted),
+                    con.reason,
+                    *(repr(float(v)) for v in np.asarray(con.relative_pose)[:3, :4].reshape(-1)),
+                ]
+            )
+
+
+def _frame_of(keyframe_id: int, keyframe_frames: list[int]) -> int:
+    return keyframe_frames[keyframe_id] if 0 <= keyframe_id < len(keyframe_frames) else -1
+
+
+def write_map_ply(
+    path: Path, clouds: list[tuple[np.ndarray, np.ndarray | None]], poses: list[np.ndarray], voxel_size: float
+) -> None:
+    """Keyframe clouds (points, intensity or None) placed at their poses, merged and voxel-downsampled (the
+    first point of each voxel), as a binary PLY."""
+    if clouds:
+        xyz = np.concatenate(
+            [transform_points(T, c.astype(np.float64)) for (c, _), T in zip(clouds, poses, strict=True)]
+        )
+        intensity = np.concatenate([np.zeros(len(c), np.float32) if i is None else i for c, i in clouds])
+        keep = voxel_first_indices(xyz, voxel_size)
+        xyz, intensity = xyz[keep], intensity[keep]
+    else:
+        xyz, intensity = np.zeros((0, 3)), np.zeros(0, np.float32)
+    vertices = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
+    vertices["x"], vertices["y"], vertices["z"] = xyz.T
+    vertices["intensity"] = intensity
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(vertices)}\n"
+        "property float x\nproperty float y\nproperty float z\nproperty float intensity\nend_header\n"
+    )
+    with atomic_write(path, "wb") as handle:
+        handle.write(header.encode("ascii"))
+        handle.write(vertices.tobytes())
+
+
+def voxel_first_indices(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Indices (ascending) of the first point in each occupied voxel (floor division, negatives included)."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    cells = np.floor(points / voxel_size).astype(np.int64)
+    cells -= cells.min(axis=0)
+    extent = cells.max(axis=0) + 1
+    keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
+    _, first = np.unique(keys, return_index=True)
+    return np.sort(first)
+
+
+# ---------------------------------------------------------------------------------------------- plot
+def plot_trajectory(path: Path, result: SlamResult, optimised: dict[int, np.ndarray]) -> None:
+    """Top view of odometry, optimised and ground-truth paths with accepted loops; position error over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    gt = result.gt_poses
+    panels = 2 if gt is not None else 1
+    fig, axes = plt.subplots(1, panels, figsize=(7 * panels, 6.5), squeeze=False)
+    ax = axes[0, 0]
+    if gt is not None:
+        ax.plot(gt[:, 0, 3], gt[:, 1, 3], color="black", lw=1.2, label="ground truth")
+    ax.plot(result.odometry_poses[:, 0, 3], result.odometry_poses[:, 1, 3], color="tab:orange", lw=1, ls="--")
+    ax.lines[-1].set_label("odometry (KISS-ICP)")
+    ax.plot(result.poses[:, 0, 3], result.poses[:, 1, 3], color="tab:blue", lw=1.2, label="optimised")
+    for k, con in enumerate(result.accepted_loops):
+        a, b = optimised[con.query_id][:3, 3], optimised[con.match_id][:3, 3]
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="tab:red", lw=1.5, label="accepted loop" if k == 0 else None)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    loops = len(result.accepted_loops)
+    ax.set_title(f"{result.summary.get('sequence', '')}: {len(result.poses)} frames, {loops} loops")
+    ax.legend(loc="best", fontsize=8)
+    if gt is not None:
+        err = axes[0, 1]
+        frames = np.arange(len(result.poses))
+        for poses, label, colour in (
+            (result.odometry_poses, "odometry", "tab:orange"),
+            (result.poses, "optimised", "tab:blue"),
+        ):
+            err.plot(frames, np.linalg.norm(poses[:, :3, 3] - gt[:, :3, 3], axis=1), color=colour, label=label)
+        metrics = result.summary.get("metrics", {})
+        before = metrics.get("odometry", {}).get("ate_rmse_m")
+        after = metrics.get("optimised", {}).get("ate_rmse_m")
+        if before is not None and after is not None:
+            err.set_title(f"position error (first-frame anchored); ATE {before:.2f} -> {after:.2f} m")
+        err.set_xlabel("frame")
+        err.set_ylabel("error (m)")
+        err.legend(loc="best", fontsize=8)
+        err.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_write(path, "wb") as handle:
+        fig.savefig(handle, format="png", dpi=110)
+    plt.close(fig)

@@ -1,0 +1,182 @@
+"""The SLAM pipeline: sequence -> KISS-ICP front end -> `LoopCloser` -> optimised trajectory, loops and map.
+
+`SlamPipeline.run` lists the steps of a run: every frame through the front end (in its own process, a few
+frames ahead, so that odometry and loop closure use two cores) and every keyframe through the loop closer
+(describe, retrieve, verify, pose graph); then the final optimisation, the poses of the frames between
+keyframes (the pose graph's SE(3) interpolation of keyframe corrections), the summary, and the outputs folder
+(`loopclosure.slam.outputs`), written from the run's `SlamResult`. A run that is interrupted (Ctrl-C or an
+exception mid-sequence) still writes the outputs of the frames it finished, each file atomically, and then
+re-raises.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from contextlib import closing
+from pathlib import Path
+
+import numpy as np
+
+from loopclosure.closer import LoopCloser
+from loopclosure.descriptor import Descriptor
+from loopclosure.slam.config import SlamConfig
+from loopclosure.slam.descriptors import slam_descriptor, torch_threads
+from loopclosure.slam.odometry_process import odometry_stream
+from loopclosure.slam.outputs import new_run_folder, write_outputs
+from loopclosure.slam.result import SlamResult
+from loopclosure.slam.summary import run_summary
+from loopclosure.slam.timing import StageTimer, TimedDescriptor
+from odometry.base.geometry import invert
+from odometry.base.progress import progress_bar
+from odometry.frame import Sequence
+from odometry.frontend import OdometryStep
+
+
+class SlamPipeline:
+    """One SLAM run over the first ``count`` frames of a sequence; `run` performs it."""
+
+    def __init__(
+        self,
+        sequence: Sequence,
+        config: SlamConfig,
+        descriptor: Descriptor,
+        out_dir: Path,
+        count: int,
+        progress: bool = True,
+    ):
+        self.sequence, self.config, self.descriptor = sequence, config, descriptor
+        self.out_dir, self.count, self.progress = out_dir, count, progress
+        self.timer = StageTimer()
+        self.closer = LoopCloser(TimedDescriptor(descriptor, self.timer), config.loop_closer, sensor=sequence.sensor)
+        self.timer.wrap(self.closer.verifier, "downsample", "icp_preparation")
+        self.timer.wrap(self.closer.verifier, "verify", "verification")
+        self.timer.wrap(self.closer.graph, "add_keyframe", "pose_graph")
+        self.timer.wrap(self.closer.graph, "add_loop", "pose_graph")
+        self.stamps: list[float] = []
+        self.odometry_poses: list[np.ndarray] = []
+        self.keyframe_frames: list[int] = []
+        self.skipped: list[tuple[int, str]] = []
+        self.interrupted: str | None = None
+        self.started = time.perf_counter()
+
+    def run(self) -> SlamResult:
+        """Process every frame, optimise, correct the frames between keyframes, summarise, write the outputs."""
+        try:
+            self._process_frames()
+        except BaseException as err:
+            self._finish_after(err)
+            raise
+        return self._finish()
+
+    # ----------------------------------------------------------------- the steps
+    def _process_frames(self) -> None:
+        with (
+            progress_bar(transient=not self.progress) as bar,
+            closing(odometry_stream(self.sequence, self.count, self.config, self.timer)) as steps,
+            torch_threads(self.config.descriptor_threads),
+        ):
+            task = bar.add_task("slam", total=self.count, unit="frames", visible=self.progress)
+            for step in steps:
+                self._take(step)
+                bar.advance(task)
+
+    def _take(self, step: OdometryStep) -> None:
+        """The front end's step of the next frame; a keyframe goes to the loop closer."""
+        self.stamps.append(step.stamp)
+        self.odometry_poses.append(step.pose)
+        if step.skipped:
+            self.skipped.append((step.frame_index, step.reason))
+        key = step.keyframe
+        if key is None:
+            return
+        with self.timer("loop_closure"):
+            id, index = len(self.keyframe_frames), key.frame_index
+            self.closer.add_keyframe(id, key.points, key.intensity, key.pose, stamp=key.stamp, frame_index=index)
+        self.keyframe_frames.append(step.frame_index)
+
+    def _finish(self) -> SlamResult:
+        with self.timer("final_optimisation"):
+            result = self._result(self._optimised_frame_poses())
+        wall_s = time.perf_counter() - self.started
+        result.summary = run_summary(
+            result, len(self.sequence), self.skipped, self.interrupted, wall_s, self.timer.report()
+        )
+        with self.timer("outputs"):
+            write_outputs(result)
+        return result
+
+    def _finish_after(self, err: BaseException) -> None:
+        """The outputs of the frames finished before ``err``; a failure to write them does not hide ``err``."""
+        self.interrupted = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
+        try:
+            self._finish()
+        except Exception as write_err:
+            warnings.warn(f"writing the partial outputs failed: {write_err}", stacklevel=3)
+
+    # ----------------------------------------------------------------- helpers
+    def _optimised_frame_poses(self) -> np.ndarray:
+        """The final optimisation, then every frame's pose from the keyframe corrections."""
+        odometry = self._odometry()
+        if not self.keyframe_frames:
+            return odometry.copy()
+        self.closer.graph.optimize(iterations=self.config.final_iterations)
+        return self.closer.graph.interpolate(np.asarray(self.stamps, dtype=np.float64), odometry)
+
+    def _odometry(self) -> np.ndarray:
+        return np.stack(self.odometry_poses) if self.odometry_poses else np.zeros((0, 4, 4))
+
+    def _result(self, poses: np.ndarray) -> SlamResult:
+        return SlamResult(
+            out_dir=self.out_dir,
+            config=self.config,
+            sequence=getattr(self.sequence, "uri", "") or self.sequence.name,
+            sensor=self.sequence.sensor.name,
+            descriptor=self.descriptor.name,
+            poses=poses,
+            odometry_poses=self._odometry(),
+            stamps=np.asarray(self.stamps, dtype=np.float64),
+            gt_poses=ground_truth_in_first_frame(self.sequence, len(poses)),
+            keyframe_frames=list(self.keyframe_frames),
+            constraints=list(self.closer.constraints),
+            closer=self.closer,
+        )
+
+
+def ground_truth_in_first_frame(sequence: Sequence, frames: int) -> np.ndarray | None:
+    """Ground truth of the first ``frames`` frames re-expressed in the first frame (like the estimates)."""
+    gt = sequence.gt_poses
+    if gt is None or frames == 0:
+        return None
+    gt = np.asarray(gt[:frames])
+    return invert(gt[0]) @ gt
+
+
+def run_slam(
+    sequence: Sequence | str,
+    config: SlamConfig | None = None,
+    out_dir: str | os.PathLike[str] | None = None,
+    descriptor: str | Descriptor | None = None,
+    weights: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+    max_frames: int | None = None,
+) -> SlamResult:
+    """Run SLAM with loop closure on a sequence (object or URI) and write the outputs folder.
+
+    Args:
+        out_dir: the outputs folder; None: a new ``results/<date>_<time>`` with ``results/latest`` pointing at it.
+        descriptor: a `Descriptor`, or ``"scancontext"`` / ``"minkunext-si"``; None picks Scan Context (see
+            `loopclosure.slam.descriptors.choose_descriptor`).
+        weights: a MinkUNeXt-SI checkpoint (with a descriptor name or None).
+        max_frames: process only the first N frames.
+    """
+    from odometry.datasets import open_sequence
+
+    config = config or SlamConfig()
+    if isinstance(sequence, str):
+        sequence = open_sequence(sequence)
+    chosen = slam_descriptor(descriptor, weights, sequence.sensor)
+    folder = new_run_folder() if out_dir is None else Path(out_dir)
+    count = len(sequence) if max_frames is None else min(max_frames, len(sequence))
+    return SlamPipeline(sequence, config, chosen, folder, count, progress).run()

@@ -1,0 +1,91 @@
+"""What a training run leaves behind: descriptor weights with their header, loop threshold included.
+
+The loop threshold (`calibrate_loop_threshold`) is the ``LOOP_THRESHOLD_QUANTILE`` of the descriptor distances
+from each validation query to its closest true match in the other sessions: the detector then lets that share
+of true revisits through to ICP verification, on the scale these weights give.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from loopclosure.training.config import TrainConfig
+from loopclosure.training.validation import true_match_distances
+from odometry.base.errors import WeightsError
+from odometry.base.files import atomic_write
+
+if TYPE_CHECKING:
+    from loopclosure.training.trainer import Trainer
+
+#: The share of the validation set's true matches that the shipped loop threshold lets through to ICP.
+LOOP_THRESHOLD_QUANTILE = 0.95
+
+
+def calibrate_loop_threshold(trainer: Trainer) -> float | None:
+    """The LOOP_THRESHOLD_QUANTILE of the validation true-match descriptor distances (None without them)."""
+    if trainer.val_batcher is None:
+        return None
+    distances = true_match_distances(*trainer.validation_inputs())
+    return float(np.quantile(distances, LOOP_THRESHOLD_QUANTILE)) if len(distances) else None
+
+
+def save_final_weights(trainer: Trainer) -> None:
+    """``final.pt`` in out_dir (and ``final_weights``): a descriptor checkpoint with its header (a network other
+    than MinkUNeXt, e.g. a test's, as a bare state_dict)."""
+    from loopclosure.models.checkpoint import save_checkpoint
+    from loopclosure.models.minkunext import MinkUNeXt
+
+    config = trainer.config
+    targets = [trainer.out_dir / "final.pt"] + ([Path(config.final_weights)] if config.final_weights else [])
+    scans = trainer.train_set
+    sensors = sorted({scans.sensor(i).name for i in np.unique(scans.source, return_index=True)[1]})
+    network = isinstance(trainer.model, MinkUNeXt)
+    threshold = calibrate_loop_threshold(trainer) if network else None
+    for target in targets:
+        if network:
+            save_checkpoint(
+                target, trainer.model, config.preprocessing(shuffle=False), sensors, describe_data(trainer), threshold
+            )
+        else:
+            with atomic_write(target, "wb") as handle:
+                torch.save(trainer.model.state_dict(), handle)
+
+
+def describe_data(trainer: Trainer) -> str:
+    """The header's training text: scans, sequences, epochs, batch and radii."""
+    config, scans = trainer.config, trainer.train_set
+    names = sorted({getattr(s, "name", "?") for s in scans.sequences})
+    return (
+        f"{len(scans)} scans from {len(names)} sequences ({', '.join(names[:8])}"
+        f"{', ...' if len(names) > 8 else ''}); {config.epochs} epochs, batch {config.batch_size}, "
+        f"positives {config.data.positive_radius_m} m, "
+        f"non-negatives {config.data.non_negative_radius_m} m"
+    )
+
+
+def export_weights(state_path: str | Path, out: str | Path, config: TrainConfig | None = None) -> None:
+    """Write the model of a training checkpoint (``last.pt``) as descriptor weights with their header.
+
+    For a run stopped before its last epoch; the header's training text records how many epochs it had.
+    """
+    from loopclosure.models.checkpoint import read_torch_file, save_checkpoint
+    from loopclosure.models.minkunext import MinkUNeXt
+    from odometry.datasets import parse_uri
+
+    state = read_torch_file(state_path, "cpu", "training checkpoint")
+    try:
+        config = config or TrainConfig.model_validate(state["config"])
+        model = MinkUNeXt(config.model)
+        model.load_state_dict(state["model"])
+    except (OSError, KeyError, RuntimeError, ValueError, TypeError) as err:
+        raise WeightsError(f"not a training checkpoint of this trainer: {err!r}", path=state_path) from err
+    sensors = sorted({parse_uri(uri).option("sensor") for uri in config.data.train} - {None})
+    text = (
+        f"{len(config.data.train)} sequences ({', '.join(config.data.train[:2])}, ...); "
+        f"{state['epoch']} of {config.epochs} epochs, batch {config.batch_size}"
+    )
+    save_checkpoint(out, model, config.preprocessing(shuffle=False), sensors, text)
