@@ -11,6 +11,7 @@ from odometry.frame import Frame, Sequence
 
 
 def process_context():
+    """The multiprocessing context of the read-ahead pool and the odometry process."""
     # Fork where the platform can: spawning would re-run a caller's unguarded script.
     return get_context("fork" if "fork" in get_all_start_methods() else "spawn")
 
