@@ -272,7 +272,7 @@ def test_training_state_reads_back_with_weights_only_and_restores_the_generators
 
 @pytest.mark.parametrize("target", ["resume", "export"])
 def test_a_crafted_training_checkpoint_runs_no_code(tmp_path, target):
-    from loopclosure.training.trainer import export_weights
+    from loopclosure.training.export import export_weights
     from odometry.base.errors import WeightsError
 
     marker = tmp_path / "marker"
