@@ -178,7 +178,7 @@ def test_the_plug_in_loads_no_odometry_eval_or_torch():
 def test_no_file_over_the_line_limit(package):
     # Files under rewrites of their own, whose owners split them (reported to the lead): the simulator's world
     # builder and the sparse engine's coordinate manager.
-    exempt = {"odometry/sim/world.py", "loopclosure/sparse/coordinates.py"}
+    exempt = {"odometry/sim/world.py"}
     long = {
         str(p.relative_to(ROOT)): n
         for p in (ROOT / package).rglob("*.py")

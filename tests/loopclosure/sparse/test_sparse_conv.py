@@ -218,7 +218,7 @@ def test_the_per_offset_cuda_form_matches_the_cpu_tables(size, stride):
     """The GPU code path (per-offset pairs from sorted keys, gather / product / scatter per offset) run on CPU
     tensors gives the CPU kernels' results, forward and both gradients."""
     from loopclosure.sparse.conv import convolve, gather_mm_scatter, kernel_gradient
-    from loopclosure.sparse.coordinates import build_kernel_map, kernel_offsets
+    from loopclosure.sparse.kernel_map import build_kernel_map, kernel_offsets
 
     x = _input(6, seed=21 + size)
     manager = x.coordinate_manager

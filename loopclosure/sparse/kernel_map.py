@@ -1,0 +1,248 @@
+"""Kernel maps: for every output row and kernel offset, the input row it takes (or none).
+
+Built on CPU by one hash lookup per (output row, offset) into the input set's table (``build_neighbor_map``),
+on CUDA from sorted keys with one ``searchsorted`` per column of offsets (``build_kernel_map``); either form
+gives the other on demand.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import torch
+
+from loopclosure.sparse import kernels, parallel
+from loopclosure.sparse.keys import SortedIndex
+from odometry.base.errors import ConfigError
+
+_MAP_BLOCK_ROWS = 8192  # rows of the neighbour search per task
+
+
+@functools.lru_cache(maxsize=64)
+def kernel_offsets(kernel_size: tuple[int, ...], step: tuple[int, ...]) -> torch.Tensor:
+    """Offsets (kernel_volume, D) in MinkowskiEngine's order: the first spatial axis varies fastest.
+
+    Odd sizes are centred, ``(i - K//2) * step``; even sizes start at the site, ``i * step``, as ME's
+    ``kernel_region`` does (so a 2x2x2 kernel with stride 2 gathers the children of a parent). Cached: callers
+    must not modify the tensor.
+    """
+    axes = [(torch.arange(k) - (k // 2 if k % 2 else 0)) * s for k, s in zip(kernel_size, step, strict=True)]
+    grids = torch.meshgrid(*reversed(axes), indexing="ij")  # last meshgrid axis = spatial axis 0 = fastest
+    return torch.stack([g.reshape(-1) for g in reversed(grids)], dim=1)
+
+
+class KernelMap:
+    """The pairs of a convolution: output row ``o`` takes input row ``neighbors[o, k]`` through kernel slice k.
+
+    Two equivalent forms, each built from the other when first asked for: the neighbour table (n_out, volume)
+    int32, -1 where the input site is missing (the CPU kernels' form), and per offset k the pairs
+    ``out[out_maps[k]] += in[in_maps[k]] @ W[k]`` (the form of the CUDA path and of pair counts). For every
+    offset an output row appears at most once (and an input row at most once), which makes the per-offset
+    scatter collision free, hence deterministic on every device. ``identity`` names the offset whose pairs are
+    (i, i) for all rows (the centre of a submanifold convolution); in the per-offset form its maps are left
+    empty and the convolution uses a plain matmul for it.
+    """
+
+    def __init__(
+        self,
+        n_in: int,
+        n_out: int,
+        volume: int,
+        identity: int | None = None,
+        neighbors: np.ndarray | None = None,
+        in_maps: list[torch.Tensor] | None = None,
+        out_maps: list[torch.Tensor] | None = None,
+        device: torch.device | str = "cpu",
+    ):
+        if neighbors is None and in_maps is None:
+            raise ConfigError("a kernel map needs its neighbour table or its per-offset pairs")
+        self.n_in, self.n_out, self.identity, self.device = n_in, n_out, identity, torch.device(device)
+        self._volume = volume
+        self._neighbors = neighbors
+        self._in_maps, self._out_maps = in_maps, out_maps
+        self._transposed: KernelMap | None = None
+
+    @property
+    def kernel_volume(self) -> int:
+        return self._volume
+
+    @property
+    def neighbors(self) -> np.ndarray:
+        """(n_out, volume) int32 input rows, -1 where the neighbour is missing (identity column filled)."""
+        if self._neighbors is None:
+            table = np.full((self.n_out, self._volume), -1, dtype=np.int32)
+            for k, (sources, targets) in enumerate(zip(self._in_maps, self._out_maps, strict=True)):
+                table[targets.cpu().numpy(), k] = sources.cpu().numpy()
+            if self.identity is not None:
+                table[:, self.identity] = np.arange(self.n_out, dtype=np.int32)
+            self._neighbors = table
+        return self._neighbors
+
+    def _pairs(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        if self._in_maps is None:
+            sources, targets, bounds = (torch.from_numpy(a) for a in kernels.offset_pairs(self._neighbors))
+            empty = torch.zeros(0, dtype=torch.int64)
+            spans = [(int(bounds[k]), int(bounds[k + 1])) for k in range(self._volume)]
+            self._in_maps = [empty if k == self.identity else sources[a:b] for k, (a, b) in enumerate(spans)]
+            self._out_maps = [empty if k == self.identity else targets[a:b] for k, (a, b) in enumerate(spans)]
+        return self._in_maps, self._out_maps
+
+    @property
+    def in_maps(self) -> list[torch.Tensor]:
+        return self._pairs()[0]
+
+    @property
+    def out_maps(self) -> list[torch.Tensor]:
+        return self._pairs()[1]
+
+    @functools.cached_property
+    def pair_count(self) -> int:
+        """Pairs of all offsets, the identity offset counting every row."""
+        return sum(self.pair_counts())
+
+    def pair_counts(self) -> list[int]:
+        """Number of (input, output) pairs per offset, the identity offset counting every row."""
+        if self._neighbors is not None:
+            return [int(c) for c in (self._neighbors >= 0).sum(0)]
+        return [self.n_out if k == self.identity else int(m.numel()) for k, m in enumerate(self.in_maps)]
+
+    def transposed(self) -> KernelMap:
+        """The map of the transposed operation (input and output swapped), built once."""
+        if self._transposed is None:
+            if self._neighbors is not None:
+                table = kernels.transpose_table(self._neighbors, self.n_in)
+                self._transposed = KernelMap(self.n_out, self.n_in, self._volume, self.identity, neighbors=table)
+            else:
+                self._transposed = KernelMap(
+                    self.n_out, self.n_in, self._volume, self.identity, None, self._out_maps, self._in_maps, self.device
+                )
+            self._transposed._transposed = self
+        return self._transposed
+
+
+def _offset_columns(offsets: torch.Tensor) -> dict[tuple[int, ...], list[int]]:
+    """Offset indices grouped by all but the last spatial component, each group sorted by the last one."""
+    columns: dict[tuple[int, ...], list[int]] = {}
+    for k, row in enumerate(offsets.tolist()):
+        columns.setdefault(tuple(row[:-1]), []).append(k)
+    last = offsets[:, -1].tolist()
+    for ks in columns.values():
+        ks.sort(key=lambda k: last[k])
+    return columns
+
+
+def build_kernel_map(
+    index: SortedIndex,
+    out_coordinates: torch.Tensor | None,
+    offsets: torch.Tensor,
+    last_axis_step: int,
+) -> KernelMap:
+    """Pairs (i, o) with ``in[i] == out[o] + offsets[k]`` (same batch) for every offset k.
+
+    ``out_coordinates=None`` means the output set is the indexed set itself (submanifold): the zero offset is
+    the identity, and for a point-symmetric kernel the pairs of ``-offset`` are those of ``offset`` swapped.
+    Offsets sharing all but the last component form a column: one ``searchsorted`` finds the first of them,
+    and because no key of the set lies strictly between two offsets ``last_axis_step`` apart on the last axis,
+    the position of the next is the current one plus whether it was hit.
+    """
+    same_set = out_coordinates is None
+    keys, order = index.keys, index.order
+    n_in = keys.shape[0]
+    device = keys.device
+    offsets = offsets.to(device)
+    volume = offsets.shape[0]
+    empty = torch.zeros(0, dtype=torch.int64, device=device)
+    identity = None
+    if same_set:
+        zero = (offsets == 0).all(1).nonzero().flatten()
+        identity = int(zero[0]) if zero.numel() else None
+        out_keys, out_rows, n_out = keys, order, n_in
+    else:
+        out_keys = index.linearizer.keys(out_coordinates)
+        n_out = out_coordinates.shape[0]
+        out_rows = torch.arange(n_out, device=device)
+    in_maps: list[torch.Tensor | None] = [None] * volume
+    out_maps: list[torch.Tensor | None] = [None] * volume
+    if identity is not None:
+        in_maps[identity] = out_maps[identity] = empty
+    if n_in == 0 or n_out == 0:
+        return KernelMap(n_in, n_out, volume, identity, None, [empty] * volume, [empty] * volume, device)
+    mirror = _mirror(offsets) if same_set else None
+    deltas = index.linearizer.delta(offsets).tolist()
+    last_components = offsets[:, -1].tolist()
+    for ks in _offset_columns(offsets).values():
+        if all(in_maps[k] is not None for k in ks):
+            continue  # filled as the mirror of an earlier column
+        position, previous = None, 0
+        for k in ks:
+            last = last_components[k]
+            query = out_keys + deltas[k]
+            if position is None or last - previous != last_axis_step:
+                position = _searchsorted(keys, query)
+            previous = last
+            if k == identity:
+                position = position + 1  # a row always finds itself
+                continue
+            clamped = position.clamp(max=n_in - 1)
+            hit = keys.index_select(0, clamped) == query
+            found = hit.nonzero().flatten()
+            sources = order.index_select(0, clamped.index_select(0, found))
+            targets = out_rows.index_select(0, found)
+            in_maps[k], out_maps[k] = _by_source_row(sources, targets, n_in)
+            position = position + hit
+            if mirror is not None and in_maps[mirror[k]] is None:
+                in_maps[mirror[k]], out_maps[mirror[k]] = _by_source_row(targets, sources, n_out)
+    return KernelMap(n_in, n_out, volume, identity, None, in_maps, out_maps, device)
+
+
+def build_neighbor_map(index: SortedIndex, in_coordinates: torch.Tensor, out_coordinates: torch.Tensor | None, offsets):
+    """The CPU form of ``build_kernel_map``: every (output row, offset) looked up in the input set's hash table."""
+    same_set = out_coordinates is None
+    n_in = in_coordinates.shape[0]
+    query = index.linearizer.keys(in_coordinates if same_set else out_coordinates).numpy()
+    n_out, volume = query.shape[0], offsets.shape[0]
+    identity = None
+    if same_set:
+        zero = (offsets == 0).all(1).nonzero().flatten()
+        identity = int(zero[0]) if zero.numel() else None
+    table = np.full((n_out, volume), -1, dtype=np.int32)
+    if n_in and n_out:
+        keys, rows, shift = index.hash_table
+        deltas = index.linearizer.delta(offsets).numpy()
+        # Within one set, row j is row i's neighbour at -d exactly when i is j's at d: look up one of each pair.
+        mirror = _mirror(offsets) if same_set else None
+        columns = np.array([k for k in range(volume) if mirror is None or k <= mirror[k]], dtype=np.int64)
+        spans = parallel.blocks(n_out, _MAP_BLOCK_ROWS)
+        parallel.run_blocks(
+            spans, lambda a, b: kernels.neighbor_table(keys, rows, shift, query, deltas, columns, table, a, b)
+        )
+        if mirror is not None:
+            pairs = np.array([(k, mirror[k]) for k in columns if mirror[k] != k], dtype=np.int64).reshape(-1, 2)
+            kernels.mirror_columns(table, pairs)
+    return KernelMap(n_in, n_out, volume, identity, neighbors=table)
+
+
+def _by_source_row(sources: torch.Tensor, targets: torch.Tensor, n_sources: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pairs reordered by ascending source row, so the convolution gathers its rows in memory order.
+
+    Sources are unique within an offset, so this is a scatter into a row mask instead of a sort.
+    """
+    present = torch.zeros(n_sources, dtype=torch.bool, device=sources.device).index_fill_(0, sources, True)
+    partner = torch.empty(n_sources, dtype=targets.dtype, device=targets.device).index_copy_(0, sources, targets)
+    rows = present.nonzero().flatten()
+    return rows, partner.index_select(0, rows)
+
+
+def _searchsorted(keys: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+    """``torch.searchsorted`` (left); on CPU numpy's, which is several times faster for sorted queries."""
+    if keys.device.type == "cpu":
+        return torch.from_numpy(np.searchsorted(keys.numpy(), query.numpy()))
+    return torch.searchsorted(keys, query)
+
+
+def _mirror(offsets: torch.Tensor) -> list[int] | None:
+    """For each offset the index of its negation, when the offset set is point-symmetric."""
+    lookup = {tuple(row): k for k, row in enumerate(offsets.tolist())}
+    mirror = [lookup.get(tuple(-v for v in row)) for row in offsets.tolist()]
+    return None if any(m is None for m in mirror) else mirror
