@@ -149,10 +149,7 @@ def test_no_import_cycle_between_modules():
     for node in graph:
         if node not in index:
             visit(node)
-    # The engine's SparseTensor.dense() / from_dense() reach loopclosure.sparse.dense, which builds SparseTensors:
-    # the sparse engine is being rewritten (only its import lines were touched here); see the report to the lead.
-    known = [["loopclosure.sparse.dense", "loopclosure.sparse.tensor"]]
-    assert [c for c in cycles if c not in known] == [], cycles
+    assert cycles == []
 
 
 def test_the_plug_in_loads_no_odometry_eval_or_torch():

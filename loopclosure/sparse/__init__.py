@@ -15,7 +15,7 @@ from loopclosure.sparse.conv import (
     gather_mm_scatter,
 )
 from loopclosure.sparse.coordinates import CoordinateKey, CoordinateManager, KernelMap, kernel_offsets
-from loopclosure.sparse.dense import from_dense, kernel_to_conv_transpose_weight, kernel_to_conv_weight, to_dense
+from loopclosure.sparse.dense import kernel_to_conv_transpose_weight, kernel_to_conv_weight
 from loopclosure.sparse.modules import (
     GeMPooling,
     MinkowskiBatchNorm,
@@ -31,7 +31,7 @@ from loopclosure.sparse.modules import (
 )
 from loopclosure.sparse.parallel import engine_threads
 from loopclosure.sparse.quantization import batched_coordinates, sparse_quantize
-from loopclosure.sparse.tensor import SparseTensor
+from loopclosure.sparse.tensor import SparseTensor, from_dense, to_dense
 
 __all__ = [
     "CoordinateKey",

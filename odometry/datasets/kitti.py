@@ -79,10 +79,6 @@ def cam0_to_lidar_poses(cam_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
     return invert(tr) @ cam_poses @ tr
 
 
-def lidar_to_cam0_poses(lidar_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
-    return tr @ lidar_poses @ invert(tr)
-
-
 class KittiSequence(FileSequence):
     def __init__(
         self,
