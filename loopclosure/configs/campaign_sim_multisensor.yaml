@@ -78,6 +78,7 @@ data:
       box: [18.0, -165.0, 78.0, -105.0]
   test_buffer_m: 10.0
   cache_dir: ~/.cache/loopclosure/train
+  loader_workers: 1         # augment and voxelise the next batches in a second process while a step trains
 model:
   width: 0.25               # paper: 1.0 (43.5 M parameters; this is about 1.7 M)
   decoder_stages: 1         # paper: 3; pooling at tensor stride 8 instead of 2

@@ -49,6 +49,9 @@ class DataConfig(YamlConfig):
         "~/.cache/loopclosure/train", description="cache of the read/rendered scans (None: no cache)"
     )
     cache_workers: int = Field(1, ge=1, description="processes that render / read scans into the cache")
+    loader_workers: int = Field(
+        0, ge=0, description="processes that augment and voxelise the next batches while a step trains (0: inline)"
+    )
 
 
 class LossConfig(YamlConfig):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -102,6 +102,13 @@ class ScanSet:
             _write_cached_scan(path, points, intensity)
         return points, intensity
 
+    def cached(self) -> CachedScans:
+        """The elements as `CachedScans` (every one must be in the cache: call ``fill_cache`` first)."""
+        paths = [self.cache_path(i) for i in range(len(self))]
+        if any(path is None or not path.exists() for path in paths):
+            raise DataError("not every scan of the set is cached: fill the cache first")
+        return CachedScans(paths, [self.sensor(i) for i in range(len(self))], self.frame.copy())
+
     def fill_cache(self, progress: Callable[[int], None] | None = None, workers: int = 1) -> None:
         """Read (render) every element not cached yet; ``progress(n)`` after every n elements.
 
@@ -151,6 +158,29 @@ def _write_cached_scan(path: Path, points: np.ndarray, intensity: np.ndarray | N
     arrays = {"points": points} if intensity is None else {"points": points, "intensity": intensity}
     with atomic_write(path, "wb") as handle:
         np.savez(handle, **arrays)
+
+
+@dataclass
+class CachedScans:
+    """The cached scans of a `ScanSet` as plain data (paths, sensors, frames): what a batching worker process
+    needs, without the sequences (a simulator's world) themselves."""
+
+    paths: list[Path]
+    sensors: list[SensorProfile]
+    frame: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def sensor(self, i: int) -> SensorProfile:
+        return self.sensors[i]
+
+    def scan(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+        try:
+            with np.load(self.paths[i]) as data:
+                return data["points"], data["intensity"] if "intensity" in data.files else None
+        except (OSError, ValueError, KeyError) as err:
+            raise DataError(f"unreadable cached scan ({err}); delete it to re-read", path=self.paths[i]) from err
 
 
 #: Different simulated worlds reuse the same coordinates; their elements are kept this far apart.
@@ -253,6 +283,54 @@ class VoxelBatcher:
         if self.augmenter is not None:
             transform = self.augmenter.batch_transform(np.random.default_rng([*seed, 2**31 - 1]))
         return [self.voxels(i, np.random.default_rng([*seed, offset + j]), transform) for j, i in enumerate(indices)]
+
+
+class BatchPrefetcher:
+    """Voxelises upcoming batches in worker processes while the current step trains.
+
+    ``jobs`` are ``VoxelBatcher.batch`` arguments (indices, seed, offset); ``batches(jobs)`` yields their voxels
+    in order, with up to ``depth`` jobs in flight. The workers run the same code on the same seeds, so the
+    voxels are those of the in-process batcher, bit for bit.
+    """
+
+    def __init__(self, batcher: VoxelBatcher, workers: int, depth: int = 2):
+        import multiprocessing
+
+        portable = VoxelBatcher(batcher.scans.cached(), batcher.preprocess, batcher.augmenter)
+        context = multiprocessing.get_context("spawn")
+        self._pool = context.Pool(workers, initializer=_set_worker_batcher, initargs=(portable,))
+        self.depth = max(depth, workers)
+
+    def batches(self, jobs: Sequence[tuple[Sequence[int], Sequence[int], int]]) -> Iterator[list[Voxels]]:
+        pending: list = []
+        for job in jobs:
+            pending.append(self._pool.apply_async(_worker_batch, job))
+            if len(pending) > self.depth:
+                yield pending.pop(0).get()
+        while pending:
+            yield pending.pop(0).get()
+
+    def close(self) -> None:
+        self._pool.terminate()
+        self._pool.join()
+
+    def __enter__(self) -> BatchPrefetcher:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+_worker_batcher: VoxelBatcher | None = None
+
+
+def _set_worker_batcher(batcher: VoxelBatcher) -> None:
+    global _worker_batcher
+    _worker_batcher = batcher
+
+
+def _worker_batch(indices: Sequence[int], seed: Sequence[int], offset: int) -> list[Voxels]:
+    return _worker_batcher.batch(indices, seed=seed, offset=offset)
 
 
 def _with_shuffle(config: PreprocessConfig, seed: int) -> PreprocessConfig:

@@ -34,7 +34,7 @@ from rich.console import Console
 from loopclosure.training import distributed
 from loopclosure.training.augment import Augmenter
 from loopclosure.training.config import TrainConfig
-from loopclosure.training.data import ScanSet, VoxelBatcher, chunked, collate, scan_set
+from loopclosure.training.data import BatchPrefetcher, ScanSet, VoxelBatcher, chunked, collate, scan_set
 from loopclosure.training.loss import TruncatedSmoothAP
 from loopclosure.training.multistage import embed, multistaged_step
 from loopclosure.training.sampler import PositivePairBatchSampler
@@ -125,6 +125,23 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)  # noqa: NPY002
     torch.manual_seed(seed)
+
+
+class _InlineBatches:
+    """``BatchPrefetcher``'s interface over the batcher of this process."""
+
+    def __init__(self, batcher: VoxelBatcher):
+        self.batcher = batcher
+
+    def batches(self, jobs):
+        for indices, seed, offset in jobs:
+            yield self.batcher.batch(indices, seed=seed, offset=offset)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
 
 
 @dataclass
@@ -266,13 +283,15 @@ class Trainer:
         total = sum(len(b) for b in batches)
         start = time.perf_counter() - progress.seconds
         every = self.config.checkpoint_every_steps
-        with progress_bar(transient=self.quiet or not self.dist.is_main) as bar:
+        steps = range(progress.steps, len(batches))
+        with progress_bar(transient=self.quiet or not self.dist.is_main) as bar, self.voxel_source() as source:
             task = bar.add_task(f"epoch {epoch + 1}/{self.config.epochs}", total=total, unit="samples")
             bar.update(task, completed=progress.samples)
-            for step in range(progress.steps, len(batches)):
+            voxel_batches = source.batches([self.batch_job(batches[step], step) for step in steps])
+            for step, voxels in zip(steps, voxel_batches, strict=True):
                 self._wait_while_paused()
                 batch = batches[step]
-                loss, stats = self.train_step(batch, step)
+                loss, stats = self.train_step(batch, step, voxels)
                 progress.steps, progress.samples = step + 1, progress.samples + len(batch)
                 progress.losses.append(loss)
                 for key, value in stats.items():
@@ -311,10 +330,21 @@ class Trainer:
         finally:
             paused.unlink(missing_ok=True)
 
-    def train_step(self, batch: list[int], step: int) -> tuple[float, dict]:
+    def batch_job(self, batch: list[int], step: int) -> tuple[list[int], list[int], int]:
+        """This rank's share of a global batch as ``VoxelBatcher.batch`` arguments (indices, seed, offset)."""
         rows = distributed.local_rows(len(batch), self.dist)
-        local = batch[rows]
-        voxels = self.batcher.batch(local, seed=[self.config.seed, self.epoch, step], offset=rows.start)
+        return list(batch[rows]), [self.config.seed, self.epoch, step], rows.start
+
+    def voxel_source(self):
+        """Worker processes that voxelise ahead (``data.loader_workers``), else the batcher in this process."""
+        if self.config.data.loader_workers:
+            return BatchPrefetcher(self.batcher, self.config.data.loader_workers)
+        return _InlineBatches(self.batcher)
+
+    def train_step(self, batch: list[int], step: int, voxels: list | None = None) -> tuple[float, dict]:
+        if voxels is None:
+            indices, seed, offset = self.batch_job(batch, step)
+            voxels = self.batcher.batch(indices, seed=seed, offset=offset)
         positives, negatives = self.tuples.masks(batch)
 
         def loss_fn(embeddings):

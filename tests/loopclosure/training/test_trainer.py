@@ -64,11 +64,11 @@ def test_a_run_stopped_mid_epoch_resumes_from_its_last_step_checkpoint(tmp_path,
     calls = []
     step = stopped.train_step
 
-    def stop_after_three(batch, index):
+    def stop_after_three(batch, index, voxels=None):
         if len(calls) == steps + 3:
             raise KeyboardInterrupt  # a kill in epoch 2 between checkpoints: its step 3 is lost, 1-2 are on disk
         calls.append(index)
-        return step(batch, index)
+        return step(batch, index, voxels)
 
     monkeypatch.setattr(stopped, "train_step", stop_after_three)
     with pytest.raises(KeyboardInterrupt):
@@ -306,3 +306,15 @@ def test_a_training_checkpoint_of_the_older_format_still_resumes(tmp_path):
     resumed.run()
     for key, value in straight.model.state_dict().items():
         assert torch.equal(resumed.model.state_dict()[key], value), key
+
+
+def test_batches_voxelised_by_loader_processes_train_bit_identically(tmp_path):
+    inline = Trainer(small_config(tmp_path / "a", epochs=1), model=toy(), sequences=sessions(), quiet=True)
+    inline.run()
+    config = small_config(
+        tmp_path / "b", epochs=1, data={**small_config(tmp_path).data.model_dump(), "loader_workers": 1}
+    )
+    prefetched = Trainer(config, model=toy(), sequences=sessions(), quiet=True)
+    prefetched.run()
+    for key, value in inline.model.state_dict().items():
+        assert torch.equal(prefetched.model.state_dict()[key], value), key
