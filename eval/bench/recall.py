@@ -1,18 +1,22 @@
-"""Held-out place recognition of the shipped MinkUNeXt-SI weights next to Scan Context, per LiDAR.
+"""Held-out place recognition: MinkUNeXt-SI next to Scan Context per LiDAR and per revisit condition.
 
-``python -m eval.bench.recall [--quick] [--json PATH] [--weights PATH]``
+``python -m eval.bench.recall [--quick] [--json PATH] [--weights PATH] [--worlds SEED,... | --split val]``
 
-World: the simulated campus ``sim:campus?seed=201`` (training used seeds 101-103, so every place here is
-unseen), sessions 0 and 2 (different routes over the same streets, another season, other parked cars and
-traffic), 400 m each, one scan every 10 m (every 2nd of the scans spaced 5 m apart). For each sensor
-(VLP-16, HDL-32E, HDL-64E, OS1-128) both sessions are rendered with that sensor and evaluated with the
-PointNetVLAD cross-session protocol (`eval.protocols.pnv.evaluate_runs`: each session is in turn the
-database and the other the queries, true neighbours within 10 m of ground truth, mean over the ordered
-pairs). MinkUNeXt-SI ranks by Euclidean distance; Scan Context by its ring key (10 candidates) re-ranked with
-its column-shift distance, both on the same query/database sets. Scans are cached in
-``~/.cache/loopclosure/eval`` (rendered once).
+The benchmark (`loopclosure.training.revisit_bench`): on each simulated campus a summer database drive of
+about 260 scans (one every 3 m, so Recall@1% looks at the first 3 answers) and query drives over the same
+route revisiting it in the same direction, in the opposite direction, one lane (3.5 m) to the side and in
+three other seasons, each with other traffic and sensor noise; the same-direction queries also search the
+databases of the other LiDARs (cross_sensor). Per world, LiDAR and condition 30 queries, chosen from the poses
+so that every true neighbour (within 10 m) agrees on the condition. Default worlds: the held-out seeds
+201-203, which only report; ``--split val`` takes the validation seeds 301-303, the ones for choosing between
+training runs. Training uses seeds 101-106.
 
-``--quick`` keeps the first 12 of those scans per session (the figures then rest on few queries).
+MinkUNeXt-SI ranks by Euclidean distance; Scan Context by its ring key (10 candidates) re-ranked with its
+column-shift distance. Recall is pooled over queries; the bracketed ranges are 95 % Wilson score intervals
+over those queries (``..._ci95`` in the JSON). Scans are rendered once into ``~/.cache/loopclosure/eval``.
+
+``--quick``: the first world only, with 12 queries per condition and LiDAR (the same database).
+``--render-jobs``: background processes rendering the next world and LiDAR while this one is described.
 """
 
 from __future__ import annotations
@@ -21,103 +25,104 @@ import argparse
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from eval.bench.common import machine_info, print_table, save_benchmark
+from eval.bench.common import machine_info, print_table, write_json
 from eval.protocols.describe import descriptor_ranker
-from eval.protocols.pnv import PAPER_RADII, Run, evaluate_runs
 from loopclosure.descriptor import load_descriptor
-from loopclosure.training.data import ScanSet, scan_set
-from odometry.base.progress import progress_bar
-from odometry.datasets import open_sequence
+from loopclosure.errors import ConfigError
+from loopclosure.training.revisit_bench import BENCHMARK, QUICK, SENSORS, SPLITS, Method, RevisitResult, evaluate
+from loopclosure.training.revisits import CONDITIONS
 
-SENSORS = ("vlp16", "hdl32", "hdl64", "os1_128")
-WORLD = "sim:campus?seed=201&sessions=4&session={session}&sensor={sensor}&length_m=400"
-SESSIONS = (0, 2)
-SPACING_M = 5.0
-EVERY = 2  # of the 5 m scans: one every 10 m, about 40 per session
-QUICK_SCANS = 12
-BATCH = 1  # on CPU, batching scans did not pay with the sparse engine (measured 0.75 vs 0.36 CPU s per scan)
-CACHE = "~/.cache/loopclosure/eval"
+METHODS = ("minkunext", "scancontext")
+LABELS = {"minkunext": "MinkUNeXt-SI", "scancontext": "Scan Context"}
 
 
-def session_scans(sensor: str, quick: bool) -> list[tuple[str, ScanSet, np.ndarray]]:
-    """(name, scans, ground-truth xy) of each evaluated session rendered with ``sensor``."""
-    out = []
-    for session in SESSIONS:
-        sequence = open_sequence(WORLD.format(session=session, sensor=sensor))
-        scans = scan_set([sequence], SPACING_M, CACHE)
-        scans = scans.subset(np.arange(0, len(scans), EVERY))
-        if quick:
-            scans = scans.subset(np.arange(min(QUICK_SCANS, len(scans))))
-        truth_xy = sequence.gt_poses[scans.frame, :2, 3]
-        out.append((f"s{session}-{sensor}", scans, truth_xy))
-    return out
+def _int_list(text: str) -> list[int]:
+    try:
+        return [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ConfigError(f"--worlds takes comma-separated integer seeds, got {text!r}") from None
 
 
-def describe(descriptor, scans: ScanSet, sensor: str, label: str) -> tuple[np.ndarray, float]:
-    """Descriptors of every scan (``describe_many`` on groups of BATCH scans) and the mean wall seconds per scan."""
-    rows, elapsed = [], 0.0
-    with progress_bar(transient=True) as bar:
-        task = bar.add_task(label, total=len(scans), unit="scans")
-        for first in range(0, len(scans), BATCH):
-            group = [scans.scan(i) for i in range(first, min(first + BATCH, len(scans)))]
-            start = time.perf_counter()
-            rows.append(descriptor.describe_many(group, sensor))
-            elapsed += time.perf_counter() - start
-            bar.advance(task, len(group))
-    return np.concatenate(rows), elapsed / max(len(scans), 1)
+def _names(text: str, known: tuple[str, ...], option: str) -> list[str]:
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    unknown = sorted(set(names) - set(known))
+    if unknown or not names:
+        raise ConfigError(f"{option} takes a comma-separated subset of {', '.join(known)}, got {text!r}")
+    return names
 
 
-def evaluate_sensor(sensor: str, descriptors: dict, quick: bool) -> dict[str, float]:
-    sessions = session_scans(sensor, quick)
+def _with_ci(figures: dict, key: str) -> str:
+    low, high = figures[f"{key}_ci95"]
+    return f"{figures[key]:.1f} [{low:.1f}, {high:.1f}]"
+
+
+def _print_tables(result: RevisitResult, methods: list[str], sensors: list[str], title: str) -> dict:
     figures = {}
-    for name, descriptor in descriptors.items():
-        runs, per_scan = [], []
-        for run_name, scans, truth_xy in sessions:
-            desc, seconds = describe(descriptor, scans, sensor, f"{name} {run_name}")
-            runs.append(Run(run_name, desc, truth_xy))
-            per_scan.append(seconds)
-        result = evaluate_runs(runs, radius=PAPER_RADII["sim"], ranker=descriptor_ranker(descriptor))
-        figures[f"recall1_{name}_{sensor}"] = result.recall_at_1
-        figures[f"recall1pct_{name}_{sensor}"] = result.one_percent
-        figures[f"ms_per_scan_{name}_{sensor}"] = 1000.0 * float(np.mean(per_scan))
-        figures[f"queries_evaluated_{sensor}"] = int(sum(p.result.evaluated for p in result.pairs))
+    for method in methods:
+        figures.update(result.figures(method, sensors))
+    headers = ["", "queries"] + [f"{LABELS[m]} {what}" for m in methods for what in ("R@1", "R@1%")]
+    for names, heading in ((sensors, "LiDAR"), (CONDITIONS, "condition")):
+        rows = [
+            [name, figures[f"queries_{name}"]]
+            + [_with_ci(figures, f"{key}_{m}_{name}") for m in methods for key in ("recall1", "recall1pct")]
+            for name in names
+        ]
+        print_table(f"{title}: Recall (%) per {heading}, [95 % Wilson interval]", [heading, *headers[1:]], rows)
     return figures
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help=f"first {QUICK_SCANS} scans of each session")
+    parser.add_argument("--quick", action="store_true", help="first world only, 12 queries per condition")
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")
     parser.add_argument("--weights", default="minkunext-si", help="MinkUNeXt-SI checkpoint (default: shipped)")
-    parser.add_argument("--sensors", default=",".join(SENSORS), help="comma-separated subset of the sensors")
+    parser.add_argument("--split", choices=sorted(SPLITS), default="test", help="held-out (test) or validation worlds")
+    parser.add_argument("--worlds", default=None, help="comma-separated campus seeds (overrides --split)")
+    parser.add_argument("--sensors", default=",".join(SENSORS), help="comma-separated subset of the LiDARs")
+    parser.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of the methods")
+    parser.add_argument("--render-jobs", type=int, default=1, help="background rendering processes (0: none)")
     args = parser.parse_args(argv)
 
-    descriptors = {
-        "minkunext": load_descriptor(args.weights),
-        "scancontext": load_descriptor("scancontext"),
-    }
-    figures: dict[str, float] = {}
-    sensors = [s.strip() for s in args.sensors.split(",") if s.strip()]
+    worlds = list(SPLITS[args.split] if args.worlds is None else _int_list(args.worlds))
+    worlds = worlds[:1] if args.quick else worlds
+    sensors = _names(args.sensors, SENSORS, "--sensors")
+    methods = _names(args.methods, METHODS, "--methods")
+    descriptors = {name: load_descriptor(args.weights if name == "minkunext" else "scancontext") for name in methods}
+    start = time.perf_counter()
     with torch.inference_mode():
-        for sensor in sensors:
-            figures.update(evaluate_sensor(sensor, descriptors, args.quick))
-    rows = [
-        [
-            sensor,
-            figures[f"recall1_minkunext_{sensor}"],
-            figures[f"recall1pct_minkunext_{sensor}"],
-            figures[f"recall1_scancontext_{sensor}"],
-            figures[f"recall1pct_scancontext_{sensor}"],
-            figures[f"queries_evaluated_{sensor}"],
-        ]
-        for sensor in sensors
+        result = evaluate(
+            {name: Method(d.describe_many, descriptor_ranker(d)) for name, d in descriptors.items()},
+            worlds,
+            sensors,
+            QUICK if args.quick else BENCHMARK,
+            render_workers=args.render_jobs,
+        )
+    total = time.perf_counter() - start
+    title = f"worlds {','.join(map(str, worlds))}" + (" [quick]" if args.quick else "")
+    figures = _print_tables(result, methods, sensors, title)
+    described = max(result.scans["described"] // len(methods), 1)
+    for name in methods:
+        figures[f"ms_per_scan_{name}"] = 1000.0 * result.seconds[f"describe_{name}"] / described
+    figures.update(
+        worlds=worlds,
+        seconds_total=total,
+        seconds_render=result.seconds["render"],
+        seconds_render_wait=result.seconds["wait"],
+        scans_rendered=result.scans["rendered"],
+        scans_per_method=described,
+    )
+    timing = [
+        ["total", f"{total:.0f} s"],
+        ["rendering", f"{result.seconds['render']:.0f} s ({result.scans['rendered']} scans)"],
+        ["waiting for the renders", f"{result.seconds['wait']:.0f} s"],
     ]
-    title = "Recall (%) on the held-out campus (seed 201), PNV cross-session, 10 m" + (" [quick]" if args.quick else "")
-    print_table(title, ["sensor", "MinkUNeXt R@1", "MinkUNeXt R@1%", "SC R@1", "SC R@1%", "queries"], rows)
-    save_benchmark(args.json, figures, machine_info())
+    timing += [
+        [f"describing, {LABELS[n]}", f"{result.seconds[f'describe_{n}']:.0f} s ({described} scans)"] for n in methods
+    ]
+    print_table(f"{title}: time", ["step", "wall"], timing)
+    write_json(args.json, figures, machine_info())
 
 
 if __name__ == "__main__":

@@ -259,17 +259,50 @@ class DrivenRoute(Route):
         return poses
 
 
-def drive_through(layout: TownLayout, length_m: float, rng: np.random.Generator, style: DriveStyle = DriveStyle()):
-    """A route of exactly ``length_m`` over the town's streets (see `plan_walk`)."""
+def drive_through(
+    layout: TownLayout,
+    length_m: float,
+    rng: np.random.Generator,
+    style: DriveStyle = DriveStyle(),
+    reverse: bool = False,
+    lane_shift_m: float = 0.0,
+    driver: np.random.Generator | None = None,
+):
+    """A route of exactly ``length_m`` over the town's streets (see `plan_walk`).
+
+    The walk always comes from ``rng``; the rest makes other drives of the same walk:
+
+    - ``reverse``: the same streets from the route's end back to its start, in the lane of that direction
+      (on a two-lane street, ``2 * lane_offset_m`` to the side of the forward drive).
+    - ``lane_shift_m``: the driving line that far left of the lane's centre (3.5: the next lane over).
+    - ``driver``: the random numbers of the speeds, lane wander and body motion (default: ``rng``, after the
+      walk), so that another driver can drive the same walk.
+    """
     if not length_m > 0:
         raise ConfigError(f"route length must be positive, got {length_m}")
     walk = plan_walk(layout, length_m + 30.0, rng, style)
+    driver = rng if driver is None else driver
     points = np.array([layout.node(*n) for n in walk])
-    xy, curvature, edge = lane_path(points, layout.style.lane_offset_m, style.corner_radius_m)
+    offset = layout.style.lane_offset_m - lane_shift_m
+    xy, curvature, edge = lane_path(points, offset, style.corner_radius_m)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
     keep = s <= length_m
-    cruise = rng.uniform(*style.cruise_mps, len(walk))[edge]
-    return DrivenRoute(xy[keep], curvature[keep], cruise[keep], layout.terrain, style, rng)
+    street_speed = driver.uniform(*style.cruise_mps, len(walk))  # one cruise speed per street of the walk
+    xy, curvature, edge = xy[keep], curvature[keep], edge[keep]
+    if reverse:
+        xy, curvature, edge = _backwards(points, xy[-1], int(edge[-1]), offset, style.corner_radius_m)
+    return DrivenRoute(xy, curvature, street_speed[edge], layout.terrain, style, driver)
+
+
+def _backwards(points: np.ndarray, end: np.ndarray, last_edge: int, lane_offset: float, radius: float):
+    """Lane path from ``end`` (on walk edge ``last_edge``) back to the walk's start, with the edges numbered
+    as in the forward walk (so each street keeps its cruise speed)."""
+    back = points[: last_edge + 2][::-1]
+    xy, curvature, edge = lane_path(back, lane_offset, radius)
+    direction = (back[1] - back[0]) / np.linalg.norm(back[1] - back[0])
+    # Along-track positions do not depend on the lane, so the forward end marks where to start.
+    keep = (edge > 0) | ((xy - back[0]) @ direction >= (end - back[0]) @ direction)
+    return xy[keep], curvature[keep], last_edge - edge[keep]
 
 
 class RecordedRoute(Route):

@@ -3,7 +3,15 @@
 - ``sim:town``: one drive of ``length_m`` (default 1200 m) through a town, with revisits, some of them the
   other way round.
 - ``sim:campus?sessions=N&session=k``: N drives over overlapping routes of one campus; between sessions the
-  season (leaf density), the parked cars and the people and traffic change. GPS-like positions.
+  season (leaf density), the parked cars and the people and traffic change. GPS-like positions. Revisits
+  under chosen conditions (the world stays the one of the N sessions):
+
+  - ``route=j`` drives session j's route (default: k's own) in session k's season, parked cars and traffic;
+  - ``reverse=1`` drives the route from its end back to its start, in the lane of that direction;
+  - ``lane_m=X`` drives X metres left of the lane's centre (3.5: the next lane over; negative: to the right),
+    as long as the car stays on the two driving lanes, 1 m clear of the parked cars (-0.75 <= X <= 4.25);
+  - ``drive=d`` (default 0) is another drive of the same route and session: the driver's speeds, lane wander
+    and body motion, the traffic and people, the sensor noise and the GPS errors are drawn anew.
 - ``sim:trajectory?poses=FILE``: a town generated along a recorded KITTI or TUM trajectory; ``format``
   (auto|kitti|tum) says which, ``frame`` (auto|cam|zup) whether its poses are KITTI's camera frame (auto: a
   KITTI file is, a TUM file is z-up).
@@ -40,7 +48,7 @@ SEASON_FOLIAGE = (1.0, 0.55, 0.12, 0.75)
 _COMMON = {"seed", "sensor", "columns", "frames", "length_m", "deskewed", "noise", "calib", "agents"}
 _ALLOWED = {
     "town": _COMMON,
-    "campus": _COMMON | {"sessions", "session"},
+    "campus": _COMMON | {"sessions", "session", "route", "reverse", "lane_m", "drive"},
     "trajectory": _COMMON | {"poses", "format", "frame"},
 }
 #: Every option of some scenario (`parse_options` then checks those of the scenario named).
@@ -63,6 +71,10 @@ class SimOptions:
     agents: bool = True
     sessions: int = 4
     session: int = 0
+    route: int | None = None
+    reverse: bool = False
+    lane_m: float = 0.0
+    drive: int = 0
     poses: str | None = None
     format: str = "auto"
     frame: str = "auto"
@@ -103,13 +115,13 @@ def parse_options(scenario: str, options: dict[str, str]) -> SimOptions:
         raise ConfigError(f"sim:{name} does not take option(s) {', '.join(unknown)}; it takes {sorted(_ALLOWED[name])}")
     get = options.get
     values: dict = {"scenario": name}
-    for key in ("seed", "columns", "frames", "sessions", "session"):
+    for key in ("seed", "columns", "frames", "sessions", "session", "route", "drive"):
         if get(key) is not None:
             values[key] = _as_int(key, get(key))
-    for key in ("length_m", "noise"):
+    for key in ("length_m", "noise", "lane_m"):
         if get(key) is not None:
             values[key] = _as_float(key, get(key))
-    for key in ("deskewed", "calib", "agents"):
+    for key in ("deskewed", "calib", "agents", "reverse"):
         if get(key) is not None:
             values[key] = _as_bool(key, get(key))
     for key in ("sensor", "poses", "format", "frame"):
@@ -122,6 +134,10 @@ def parse_options(scenario: str, options: dict[str, str]) -> SimOptions:
         raise ConfigError(f"length_m must be positive, got {opts.length_m}")
     if opts.sessions < 1 or not 0 <= opts.session < opts.sessions:
         raise ConfigError(f"session must lie in [0, sessions={opts.sessions}), got {opts.session}")
+    if opts.route is not None and not 0 <= opts.route < opts.sessions:
+        raise ConfigError(f"route must lie in [0, sessions={opts.sessions}), got {opts.route}")
+    if opts.drive < 0:
+        raise ConfigError(f"drive must be >= 0, got {opts.drive}")
     if name == "trajectory" and not opts.poses:
         raise ConfigError("sim:trajectory needs poses=FILE (a KITTI or TUM trajectory)")
     return opts
@@ -155,6 +171,11 @@ class Plan:
     seed: int
     session: int = 0
     gps_noise_m: float = 0.0
+    drive: int = 0
+
+    def rng(self, *purpose: int) -> np.random.Generator:
+        """Random numbers for one ``purpose`` of this drive (drive 0 keeps the streams of the plain sessions)."""
+        return np.random.default_rng([self.seed, self.session, *purpose, *([self.drive] if self.drive else [])])
 
 
 def town_plan(name, route, layout: TownLayout, blocks, variant: WorldVariant, agents, seed, **kw) -> Plan:
@@ -163,7 +184,7 @@ def town_plan(name, route, layout: TownLayout, blocks, variant: WorldVariant, ag
 
 
 def _agents(opts: SimOptions, layout: TownLayout, blocks, session: int, per_block: float, vehicles: int) -> AgentBoxes:
-    rng = np.random.default_rng([opts.seed, session, 31])
+    rng = np.random.default_rng([opts.seed, session, 31, *([opts.drive] if opts.drive else [])])
     count = int(round(per_block * len(blocks))) if opts.agents else 0
     return town_agents(layout, blocks, rng, count, vehicles if opts.agents else 0)
 
@@ -188,8 +209,35 @@ def plan_campus(opts: SimOptions) -> Plan:
     k = opts.session
     variant = WorldVariant(foliage=SEASON_FOLIAGE[k % len(SEASON_FOLIAGE)], parking_seed=k)
     agents = _agents(opts, layout, blocks, k, per_block=3.0, vehicles=max(2, len(blocks) // 2))
-    name = f"sim-campus-{opts.seed}-s{k}of{opts.sessions}"
-    return town_plan(name, routes[k], layout, blocks, variant, agents, opts.seed, session=k, gps_noise_m=1.5)
+    route, label = _campus_drive(opts, layout, length)
+    name = f"sim-campus-{opts.seed}-s{k}of{opts.sessions}{label}"
+    return town_plan(
+        name, route, layout, blocks, variant, agents, opts.seed, session=k, gps_noise_m=1.5, drive=opts.drive
+    )
+
+
+def _campus_drive(opts: SimOptions, layout: TownLayout, length: float) -> tuple[Route, str]:
+    """Session ``opts.session``'s drive of route ``opts.route`` (reversed, shifted, another driver) and a name
+    suffix saying so (empty for a plain session)."""
+    j = opts.session if opts.route is None else opts.route
+    lane = layout.style.lane_offset_m  # the driving line, right of the centre line
+    reach = 2.0 * lane - 1.0  # the two driving lanes, 1 m clear of the parked cars
+    if abs(lane - opts.lane_m) > reach:
+        raise ConfigError(
+            f"lane_m={opts.lane_m:g} leaves the driving lanes: keep it within [{lane - reach:g}, {lane + reach:g}]"
+        )
+    driver = np.random.default_rng([opts.seed, 13, j, opts.drive]) if opts.drive else None
+    route = drive_through(
+        layout,
+        length,
+        np.random.default_rng([opts.seed, 13, j]),
+        reverse=opts.reverse,
+        lane_shift_m=opts.lane_m,
+        driver=driver,
+    )
+    label = "" if j == opts.session else f"-route{j}"
+    label += ("-reverse" if opts.reverse else "") + (f"-lane{opts.lane_m:+g}m" if opts.lane_m else "")
+    return route, label + (f"-drive{opts.drive}" if opts.drive else "")
 
 
 def gps_positions(positions: np.ndarray, stamps: np.ndarray, sigma_m: float, rng: np.random.Generator) -> np.ndarray:

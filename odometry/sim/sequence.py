@@ -66,7 +66,7 @@ class SimSequence(Sequence):
         self._gt = plan.route.pose_at(self._stamps)
         self._gps = None
         if plan.gps_noise_m > 0:
-            rng = np.random.default_rng([plan.seed, plan.session, 97])
+            rng = plan.rng(97)
             self._gps = gps_positions(self._gt[:, :3, 3], self._stamps, plan.gps_noise_m, rng)
 
     def __len__(self) -> int:
@@ -94,7 +94,7 @@ class SimSequence(Sequence):
         agents = self.plan.agents
         if len(agents):
             agents = agents.near(self._gt[index, :3, 3], start, self.sensor.max_range + 20.0)
-        rng = np.random.default_rng([self.plan.seed, self.plan.session, index, 17])
+        rng = self.plan.rng(index, 17)
         return render_sweep(
             scene_for(self.plan),
             sensor,
