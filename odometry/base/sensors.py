@@ -23,7 +23,8 @@ class SensorProfile:
         vfov_up_deg / vfov_down_deg: vertical field of view, degrees above and below the horizon
             (``vfov_down_deg`` is negative).
         phi_offset_deg: subtracted from the polar angle arccos(z/r) by the spherical preprocessing (the
-            paper's per-dataset offsets: VLP-16 75, HDL-64E 88, HDL-32E 79.33, OS1-128 67.5, Oxford 0).
+            paper's per-dataset offsets: VLP-16 75, HDL-64E 88, HDL-32E 79.33, OS1-128 67.5, Oxford 0;
+            ``90 - vfov_up_deg``, so phi starts at 0 on the top beam).
         min_range / max_range: metres; returns outside are dropped by the descriptor's range filter.
         intensity_max: the scale the sensor reports intensity in (1.0 for KITTI-style reflectance,
             255 for 8-bit, 4095 or more for Ouster 16-bit signal); the descriptor equalises per scan unless
@@ -74,6 +75,11 @@ def _hdl32_angles() -> tuple[float, ...]:
     return tuple(float(a) for a in np.round(np.linspace(10.67, -30.67, 32), 4))
 
 
+def _upside_down(angles: tuple[float, ...]) -> tuple[float, ...]:
+    """The beam elevations of a LiDAR mounted upside down, seen in a z-up frame (top beam first)."""
+    return tuple(-a for a in reversed(angles))
+
+
 SENSORS: dict[str, SensorProfile] = {
     "vlp16": SensorProfile(
         "vlp16",
@@ -100,6 +106,21 @@ SENSORS: dict[str, SensorProfile] = {
         columns=1800,
         beam_angles_deg=_hdl32_angles(),
     ),
+    # NCLT's HDL-32E hangs upside down: in the reader's z-up frame (about the optical centre) its beams
+    # span +30.67..-10.67 deg, so the polar angle arccos(z/r) runs 59.33..100.67 deg.
+    "nclt_hdl32": SensorProfile(
+        "nclt_hdl32",
+        32,
+        30.67,
+        -10.67,
+        59.33,
+        1.0,
+        80.0,
+        255.0,
+        "uint8",
+        columns=1800,
+        beam_angles_deg=_upside_down(_hdl32_angles()),
+    ),
     "hdl64": SensorProfile("hdl64", 64, 2.0, -24.8, 88.0, 2.5, 120.0, 1.0, "float32", columns=2048),
     "os1_128": SensorProfile(
         "os1_128",
@@ -123,7 +144,7 @@ SENSOR_ALIASES: dict[str, str] = {
     "usyd": "vlp16",
     "hdl-32e": "hdl32",
     "hdl32e": "hdl32",
-    "nclt": "hdl32",
+    "nclt": "nclt_hdl32",
     "hdl-64e": "hdl64",
     "hdl64e": "hdl64",
     "kitti": "hdl64",

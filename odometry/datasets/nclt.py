@@ -3,7 +3,7 @@
 URI: ``nclt:ROOT/2012-01-15`` (the date folder holding ``velodyne_sync/``) or ``nclt:ROOT?date=2012-01-15``.
 Options: ``gt=FILE`` (default: ``groundtruth_<date>.csv`` in the date folder, its parent, or
 ``<parent>/ground_truth/``), ``outside=keep|drop``, ``calib=x,y,z,roll,pitch,yaw`` (metres, degrees; the
-body -> Velodyne calibration, default below), ``sensor=hdl32``, ``nonfinite=drop|raise``.
+body -> Velodyne calibration, default below), ``sensor=nclt_hdl32``, ``nonfinite=drop|raise``.
 
 Scans (``velodyne_sync/<utime>.bin``, utime in microseconds): 8-byte little-endian records, x, y, z
 ``uint16`` (metres = raw * 0.005 - 100), intensity ``uint8``, laser id ``uint8`` (kept as ``Frame.ring``:
@@ -14,6 +14,14 @@ them z-up by a 180 degree rotation about x, ``FLIP = diag(1, -1, -1)``: a point 
 (x, -y, -z), so x keeps NCLT's sign and y changes sign (it then points left). The same flip is applied
 to the world frame, so ground truth is ``T_world_lidar = FLIP @ T_world_body @ T_body_velodyne @ FLIP``
 in a z-up world whose x axis is NCLT's.
+
+The HDL-32E hangs upside down, and the file's points do not start at its origin: every laser's returns lie
+on the cone ``z = tan(a) r + c`` of its data-sheet angle a (-30.67..+10.67 deg about the file's z axis,
+which points down) with ``c = -1.03 m`` for all 32 lasers (`OPTICAL_CENTRE`). The reader moves the points
+to that optical centre, ``p = FLIP (p_file - OPTICAL_CENTRE)``, and the ground truth with them
+(``T_world_lidar @ Trans(FLIP OPTICAL_CENTRE)``), so ranges and spherical coordinates are the sensor's own.
+Seen z-up the beams span +30.67..-10.67 deg: the ``nclt_hdl32`` profile (phi offset 59.33 deg).
+`file_frame` turns points back into the file's frame (where the MinkUNeXt-SI authors' NCLT code works).
 
 Ground truth (``groundtruth_<date>.csv``, no header): ``utime, x, y, z, roll, pitch, yaw`` in metres and
 radians, the body pose in NCLT's local frame with R = Rz(yaw) Ry(pitch) Rx(roll) (the devkit's
@@ -51,6 +59,12 @@ SCALE, OFFSET = 0.005, -100.0
 FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
 #: x, y, z (m), roll, pitch, yaw (deg) of the Velodyne in the body frame (NCLT paper / devkit x_body_vel).
 BODY_VELODYNE_XYZ_RPY_DEG = (0.002, -0.004, -0.957, 0.807, 0.166, -90.703)
+#: Where the lasers' beams start, in the file's frame (metres): per-laser cone fits of the 2012-01-15 scan
+#: give c = -1.030 +- 0.001 m on every laser, with no x/y offset (residuals of 1-2 mm).
+OPTICAL_CENTRE = np.array([0.0, 0.0, -1.03])
+#: ``T_file_lidar``: the reader's z-up frame at the optical centre, in the file's frame.
+FILE_LIDAR = np.eye(4)
+FILE_LIDAR[:3, :3], FILE_LIDAR[:3, 3] = FLIP[:3, :3], OPTICAL_CENTRE
 
 OPTIONS = frozenset({"date", "gt", "outside", "calib", "sensor", "nonfinite"})
 
@@ -72,7 +86,8 @@ def body_to_velodyne(xyz_rpy_deg: tuple[float, ...] = BODY_VELODYNE_XYZ_RPY_DEG)
 
 
 def read_nclt_scan(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(points z-up (N, 3) float64, intensity (N,) uint8, laser id (N,) uint8) of a velodyne_sync file."""
+    """(points (N, 3) float64 z-up about the optical centre, intensity (N,) uint8, laser id (N,) uint8) of a
+    velodyne_sync file."""
     path = Path(path)
     if not path.is_file():
         raise DataError("scan file does not exist", path=path)
@@ -84,7 +99,12 @@ def read_nclt_scan(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     with reading(path, "scan file"):
         records = np.fromfile(path, dtype=RECORD)
     raw = np.column_stack([records["x"], records["y"], records["z"]]).astype(np.float64) * SCALE + OFFSET
-    return raw @ FLIP[:3, :3].T, records["intensity"], records["laser"]
+    return (raw - OPTICAL_CENTRE) @ FLIP[:3, :3].T, records["intensity"], records["laser"]
+
+
+def file_frame(points: np.ndarray) -> np.ndarray:
+    """Reader points (z-up, about the optical centre) in the velodyne_sync file's own z-down frame."""
+    return np.asarray(points, dtype=np.float64) @ FILE_LIDAR[:3, :3].T + FILE_LIDAR[:3, 3]
 
 
 def read_nclt_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -109,9 +129,10 @@ def read_nclt_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
 def lidar_groundtruth(
     gt_stamps: np.ndarray, body_poses: np.ndarray, scan_stamps: np.ndarray, t_body_velodyne: np.ndarray
 ) -> np.ndarray:
-    """z-up ``T_world_lidar`` at the scan stamps, by SE(3) interpolation of the body poses."""
+    """z-up ``T_world_lidar`` (the reader's frame at the optical centre) at the scan stamps, by SE(3)
+    interpolation of the body poses."""
     body = interpolate_poses(gt_stamps, body_poses, scan_stamps)
-    return FLIP @ body @ t_body_velodyne @ FLIP
+    return FLIP @ body @ t_body_velodyne @ FILE_LIDAR
 
 
 def calib_option(uri: SequenceURI) -> np.ndarray:
@@ -188,7 +209,7 @@ def open_nclt(uri: SequenceURI) -> NcltSequence:
     if outside not in {"keep", "drop"}:
         raise ConfigError(f"outside={outside!r} in {uri.text!r}: expected keep or drop")
     gt_file = Path(uri.option("gt")).expanduser() if uri.option("gt") else _find_groundtruth(date_dir)
-    sensor, name, policy = sensor_option(uri, "hdl32"), f"nclt-{date_dir.name}", nonfinite_option(uri)
+    sensor, name, policy = sensor_option(uri, "nclt_hdl32"), f"nclt-{date_dir.name}", nonfinite_option(uri)
     if gt_file is None:
         return NcltSequence(scan_files, sensor, name, nonfinite=policy)
 

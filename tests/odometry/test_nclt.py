@@ -28,8 +28,9 @@ def test_real_scan_loads_z_up(test_data: Path):
     assert frame.stamp == pytest.approx(1326652795.280148, abs=1e-6)
 
     xyz, intensity, laser = _decode_with_struct(test_data / REAL_SCAN)
-    # z-down -> z-up is a 180 degree turn about x: x kept, y and z negated.
-    np.testing.assert_array_equal(frame.points, xyz * [1.0, -1.0, -1.0])
+    # z-down -> z-up is a 180 degree turn about x: x kept, y and z negated; the origin moves to the optical
+    # centre, 1.03 m up in the z-up frame.
+    np.testing.assert_allclose(frame.points, xyz * [1.0, -1.0, -1.0] - [0.0, 0.0, 1.03], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(frame.intensity, intensity)
     np.testing.assert_array_equal(frame.ring, laser)
 
@@ -38,9 +39,9 @@ def test_real_scan_loads_z_up(test_data: Path):
     # z-down frame the same scan has its far tail below, metres under any plausible ground.
     assert -3.0 < np.percentile(z, 1) < -0.5
     assert np.percentile(z, 99) > 5.0
-    # The brief's check: the median of the lowest 5 % of points is over a metre below the sensor (-1.045 m
-    # here). The 5th percentile itself is -0.81 m: this scan's ground returns are few, so it is not < -1 m.
-    assert np.median(np.sort(z)[: len(z) // 20]) < -1.0
+    # The median of the lowest 5 % of points lies about 2 m below the optical centre (-2.075 m here; -1.045 m
+    # below the file's origin). The 5th percentile itself is -1.84 m: this scan's ground returns are few.
+    assert -2.5 < np.median(np.sort(z)[: len(z) // 20]) < -1.8
     # Beams aiming at the sky return few points: in the z-up frame most points of the laser with the
     # fewest returns lie above the horizon.
     sparse_laser = np.bincount(laser.astype(int)).argmin()
@@ -100,6 +101,9 @@ def test_groundtruth_is_interpolated_in_se3(tmp_path: Path):
     date = _write_date(tmp_path, scans, gt_rows)
 
     flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    # The reader's lidar frame: z-up (flipped) at the optical centre, 1.03 m along the file's -z.
+    file_lidar = flip.copy()
+    file_lidar[2, 3] = -1.03
     t_bv = _ssc(0.002, -0.004, -0.957, *np.radians([0.807, 0.166, -90.703]))
     np.testing.assert_allclose(body_to_velodyne(), t_bv, atol=1e-12)
 
@@ -116,7 +120,7 @@ def test_groundtruth_is_interpolated_in_se3(tmp_path: Path):
     mid1 = np.eye(4)
     mid1[:3, :3], mid1[:3, 3] = half, [1.0, -2.0, 0.25]
     mid2 = _ssc(3.0, -4.0, 0.5, 0.2, -0.1, 1.0)  # same rotation at both ends: only translation moves
-    expected = [flip @ body @ t_bv @ flip for body in (mid1, mid2)]
+    expected = [flip @ body @ t_bv @ file_lidar for body in (mid1, mid2)]
 
     dropped = open_sequence(f"nclt:{date}")
     assert len(dropped) == 2
@@ -133,7 +137,7 @@ def test_groundtruth_is_interpolated_in_se3(tmp_path: Path):
     # The calibration can be overridden (e.g. yaw 0 for tools that hold velodyne_sync is pre-rotated).
     no_yaw = open_sequence(f"nclt:{date}?calib=0.002,-0.004,-0.957,0.807,0.166,0")
     t_bv0 = _ssc(0.002, -0.004, -0.957, *np.radians([0.807, 0.166, 0.0]))
-    np.testing.assert_allclose(no_yaw.gt_poses[0], flip @ mid1 @ t_bv0 @ flip, atol=1e-9)
+    np.testing.assert_allclose(no_yaw.gt_poses[0], flip @ mid1 @ t_bv0 @ file_lidar, atol=1e-9)
     with pytest.raises(ConfigError, match="calib="):
         open_sequence(f"nclt:{date}?calib=1,2,3")
 
@@ -144,6 +148,7 @@ def test_synthetic_scan_bytes_read_back(tmp_path: Path):
     raw = [(20000, 20200, 19800, 17, 3), (0, 65535, 20000, 255, 31)]
     (date / "velodyne_sync" / "1328000000000000.bin").write_bytes(b"".join(struct.pack("<HHHBB", *r) for r in raw))
     frame = open_sequence(f"nclt:{date}")[0]
-    np.testing.assert_allclose(frame.points, [[0.0, -1.0, 1.0], [-100.0, -227.675, -0.0]], atol=1e-9)
+    # x, -y, -z of the decoded metres, then 1.03 m down to the optical centre's height.
+    np.testing.assert_allclose(frame.points, [[0.0, -1.0, -0.03], [-100.0, -227.675, -1.03]], atol=1e-9)
     np.testing.assert_array_equal(frame.intensity, [17, 255])
     np.testing.assert_array_equal(frame.ring, [3, 31])
