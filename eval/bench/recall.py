@@ -31,7 +31,16 @@ from eval.bench.common import machine_info, print_table, write_json
 from eval.protocols.describe import descriptor_ranker
 from loopclosure.descriptor import load_descriptor
 from loopclosure.errors import ConfigError
-from loopclosure.training.revisit_bench import BENCHMARK, QUICK, SENSORS, SPLITS, Method, RevisitResult, evaluate
+from loopclosure.training.revisit_bench import (
+    BENCHMARK,
+    CACHE_DIR,
+    QUICK,
+    SENSORS,
+    SPLITS,
+    Method,
+    RevisitResult,
+    evaluate,
+)
 from loopclosure.training.revisits import CONDITIONS
 
 METHODS = ("minkunext", "scancontext")
@@ -83,6 +92,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--sensors", default=",".join(SENSORS), help="comma-separated subset of the LiDARs")
     parser.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of the methods")
     parser.add_argument("--render-jobs", type=int, default=1, help="background rendering processes (0: none)")
+    parser.add_argument("--cache", default=CACHE_DIR, help=f"rendered scans (default {CACHE_DIR})")
     args = parser.parse_args(argv)
 
     worlds = list(SPLITS[args.split] if args.worlds is None else _int_list(args.worlds))
@@ -97,6 +107,7 @@ def main(argv: list[str] | None = None) -> None:
             worlds,
             sensors,
             QUICK if args.quick else BENCHMARK,
+            cache_dir=args.cache,
             render_workers=args.render_jobs,
         )
     total = time.perf_counter() - start

@@ -23,7 +23,10 @@ Recall@1%; each condition pools the LiDARs.
 
 Worlds: `HELD_OUT_WORLDS` only report (never train, select or tune on them); `VALIDATION_WORLDS` choose
 between training runs. Neither overlaps the training configs' worlds (a test checks). Scans are rendered
-once into ``cache_dir``.
+once into ``cache_dir``. From a training script::
+
+    result = evaluate({"candidate": Method(descriptor.describe_many)}, VALIDATION_WORLDS)
+    result.figures("candidate")["recall1_candidate_same_dir"]
 """
 
 from __future__ import annotations
