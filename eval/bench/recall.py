@@ -79,7 +79,40 @@ def _print_tables(result: RevisitResult, methods: list[str], sensors: list[str],
             for name in names
         ]
         print_table(f"{title}: Recall (%) per {heading}, [95 % Wilson interval]", [heading, *headers[1:]], rows)
+    for m in methods:
+        rows = [
+            [q] + ["" if q == db else f"{figures[f'recall1_{m}_cross_{q}_in_{db}']:.1f}" for db in sensors]
+            for q in sensors
+        ]
+        print_table(
+            f"{title}: {LABELS[m]} cross_sensor Recall@1 (%), query LiDAR x database LiDAR", ["", *sensors], rows
+        )
     return figures
+
+
+def _timing(result: RevisitResult, methods: list[str], total: float) -> tuple[dict, list[list[str]]]:
+    """The timing figures and the rows of the timing table."""
+    seconds, rendered = result.seconds, result.scans["rendered"]
+    described = max(result.scans["described"] // len(methods), 1)
+    figures = {
+        "seconds_total": total,
+        "seconds_render": seconds["render"],
+        "seconds_render_cpu": seconds["render_cpu"],
+        "seconds_render_wait": seconds["wait"],
+        "scans_rendered": rendered,
+        "scans_per_method": described,
+    }
+    rows = [
+        ["total", f"{total:.0f}", ""],
+        ["rendering (background)", f"{seconds['render']:.0f}", f"{seconds['render_cpu']:.0f} ({rendered} scans)"],
+        ["waiting for the renders", f"{seconds['wait']:.0f}", ""],
+    ]
+    for name in methods:
+        figures[f"ms_per_scan_{name}"] = 1000.0 * seconds[f"describe_{name}"] / described
+        figures[f"cpu_ms_per_scan_{name}"] = 1000.0 * seconds[f"describe_{name}_cpu"] / described
+        wall, cpu = seconds[f"describe_{name}"], seconds[f"describe_{name}_cpu"]
+        rows.append([f"describing, {LABELS[name]}", f"{wall:.0f}", f"{cpu:.0f} ({described} scans)"])
+    return figures, rows
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -113,26 +146,9 @@ def main(argv: list[str] | None = None) -> None:
     total = time.perf_counter() - start
     title = f"worlds {','.join(map(str, worlds))}" + (" [quick]" if args.quick else "")
     figures = _print_tables(result, methods, sensors, title)
-    described = max(result.scans["described"] // len(methods), 1)
-    for name in methods:
-        figures[f"ms_per_scan_{name}"] = 1000.0 * result.seconds[f"describe_{name}"] / described
-    figures.update(
-        worlds=worlds,
-        seconds_total=total,
-        seconds_render=result.seconds["render"],
-        seconds_render_wait=result.seconds["wait"],
-        scans_rendered=result.scans["rendered"],
-        scans_per_method=described,
-    )
-    timing = [
-        ["total", f"{total:.0f} s"],
-        ["rendering", f"{result.seconds['render']:.0f} s ({result.scans['rendered']} scans)"],
-        ["waiting for the renders", f"{result.seconds['wait']:.0f} s"],
-    ]
-    timing += [
-        [f"describing, {LABELS[n]}", f"{result.seconds[f'describe_{n}']:.0f} s ({described} scans)"] for n in methods
-    ]
-    print_table(f"{title}: time", ["step", "wall"], timing)
+    timing, rows = _timing(result, methods, total)
+    figures.update(timing, worlds=worlds)
+    print_table(f"{title}: time", ["step", "wall s", "CPU s"], rows)
     write_json(args.json, figures, machine_info())
 
 

@@ -216,7 +216,8 @@ class RevisitResult:
 
     def figures(self, method: str, sensors: Sequence[str] = SENSORS) -> dict[str, float | int | list[float]]:
         """``recall1[pct]_<method>_<LiDAR|condition>`` in percent with ``..._ci95`` = [lo, hi] (Wilson),
-        ``queries_<LiDAR|condition>`` and ``database_scans_min``."""
+        ``queries_<LiDAR|condition>``, the cross_sensor pairs one by one (``..._cross_<query>_in_<database>``)
+        and ``database_scans_min``."""
         o = self.outcomes
         mine = o.column("method") == method
         same_sensor = o.column("query_sensor") == o.column("database_sensor")
@@ -239,6 +240,10 @@ class RevisitResult:
                 condition,
                 (~same_sensor if condition == CROSS_SENSOR else same_sensor) & (o.column("condition") == condition),
             )
+        for q_sensor in sensors:
+            for db_sensor in (s for s in sensors if s != q_sensor):
+                pair = (o.column("query_sensor") == q_sensor) & (o.column("database_sensor") == db_sensor)
+                report(f"cross_{q_sensor}_in_{db_sensor}", pair)
         out["database_scans_min"] = min(self.database_sizes.values()) if self.database_sizes else 0
         return out
 
@@ -275,7 +280,8 @@ def evaluate(
 
     With a cache, ``render_workers`` background processes render the next (world, LiDAR) while this one
     describes the current one (0: render here, in turn). ``seconds["render"]`` is the rendering time (in the
-    workers, so partly hidden behind the describing), ``seconds["wait"]`` the time spent waiting for it.
+    workers, so partly hidden behind the describing), ``seconds["wait"]`` the time spent waiting for it;
+    ``..._cpu`` entries are the CPU seconds of the same work (steadier than wall time on a shared machine).
     """
     if not worlds:
         raise ConfigError("the revisit benchmark needs at least one world")
@@ -283,21 +289,28 @@ def evaluate(
     plans = {seed: plan_world(seed, benchmark) for seed in worlds}
     units = [(seed, sensor) for seed in worlds for sensor in sensors]
     jobs = [[(benchmark.uri(d, seed, sensor), frames) for d, frames in plans[seed].frames()] for seed, sensor in units]
-    result = RevisitResult(Outcomes(), seconds={"render": 0.0, "wait": 0.0, **{f"describe_{m}": 0.0 for m in methods}})
+    result = RevisitResult(
+        Outcomes(),
+        seconds=dict.fromkeys(
+            ["render", "render_cpu", "wait"] + [f"describe_{m}{c}" for m in methods for c in ("", "_cpu")], 0.0
+        ),
+    )
     result.scans = {"rendered": 0, "described": 0}
     with progress_bar(transient=not show_progress) as bar, _Renderer(jobs, cache, render_workers) as renderer:
         descriptors: dict[tuple[str, str], list[np.ndarray]] = {}
         for unit, (seed, sensor) in enumerate(units):
             start = time.perf_counter()
-            rendered, seconds = renderer.wait(unit, bar, f"world {seed} {sensor}: rendering")
+            rendered, seconds, cpu = renderer.wait(unit, bar, f"world {seed} {sensor}: rendering")
             result.scans["rendered"] += rendered
             result.seconds["render"] += seconds
+            result.seconds["render_cpu"] += cpu
             result.seconds["wait"] += time.perf_counter() - start
             sets = [_scan_set(uri, frames, cache) for uri, frames in jobs[unit]]
             for name, method in methods.items():
-                start = time.perf_counter()
+                start, start_cpu = time.perf_counter(), time.process_time()
                 descriptors[name, sensor] = [_describe(s, method, bar, f"world {seed} {sensor}: {name}") for s in sets]
                 result.seconds[f"describe_{name}"] += time.perf_counter() - start
+                result.seconds[f"describe_{name}_cpu"] += time.process_time() - start_cpu
             result.scans["described"] += sum(len(s) for s in sets)
             result.database_sizes[seed, sensor] = len(plans[seed].database)
             if unit + 1 == len(units) or units[unit + 1][0] != seed:
@@ -307,9 +320,9 @@ def evaluate(
     return result
 
 
-def render_missing(jobs: list[tuple[str, np.ndarray]], cache_dir: str | None) -> tuple[int, float]:
-    """Render into the cache the frames of each URI that it lacks; (scans rendered, seconds)."""
-    start, count = time.perf_counter(), 0
+def render_missing(jobs: list[tuple[str, np.ndarray]], cache_dir: str | None) -> tuple[int, float, float]:
+    """Render into the cache the frames of each URI that it lacks; (scans rendered, wall and CPU seconds)."""
+    start, start_cpu, count = time.perf_counter(), time.process_time(), 0
     if cache_dir is not None:
         for uri, frames in jobs:
             scans = _scan_set(uri, frames, Path(cache_dir))
@@ -317,7 +330,7 @@ def render_missing(jobs: list[tuple[str, np.ndarray]], cache_dir: str | None) ->
                 if not scans.cache_path(i).exists():
                     scans.scan(i)
                     count += 1
-    return count, time.perf_counter() - start
+    return count, time.perf_counter() - start, time.process_time() - start_cpu
 
 
 class _Renderer:
@@ -342,8 +355,8 @@ class _Renderer:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
-    def wait(self, unit: int, bar, label: str) -> tuple[int, float]:
-        """Wait until ``unit`` is rendered (showing progress) and start the next one; (rendered, seconds)."""
+    def wait(self, unit: int, bar, label: str) -> tuple[int, float, float]:
+        """Wait until ``unit`` is rendered (showing progress) and start the next one; `render_missing`'s answer."""
         if self.pool is None:
             return render_missing(self.jobs[unit], self.cache)
         future = self.futures.pop(unit)

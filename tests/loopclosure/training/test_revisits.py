@@ -226,6 +226,8 @@ def test_search_with_an_oracle_finds_every_place_and_counts_cross_sensor_pairs()
     assert figures["queries_same_dir"] == figures["queries_opposite_dir"] == 3 * per_drive
     assert figures["queries_cross_sensor"] == 3 * 2 * per_drive  # ordered pairs, same_dir queries only
     assert figures["queries_lateral"] == 0 and math.isnan(figures["recall1_oracle_lateral"])
+    assert figures["queries_cross_vlp16_in_hdl64"] == figures["queries_cross_hdl64_in_vlp16"] == per_drive
+    assert figures["recall1_oracle_cross_os1_128_in_vlp16"] == 100.0
     for name in (*sensors, SAME_DIR, OPPOSITE_DIR, CROSS_SENSOR):
         assert figures[f"recall1_oracle_{name}"] == 100.0
         assert figures[f"recall1_oracle_{name}_ci95"] == pytest.approx(
@@ -267,3 +269,12 @@ def test_world_plan_on_simulated_poses():
     assert len(by_condition[SAME_DIR]) == 6
     # One driver for every drive=1 drive: the season queries sit exactly where the same_dir ones do.
     assert sorted(by_condition[SEASON]) == sorted(by_condition[SAME_DIR])
+
+
+def test_the_benchmark_database_makes_one_percent_more_than_one_scan():
+    plan = bench.plan_world(bench.HELD_OUT_WORLDS[0])
+    assert len(plan.database) > 200 and one_percent_threshold(len(plan.database)) >= 2
+    counts = {}
+    for query_set in plan.queries:
+        counts[query_set.drive.condition] = counts.get(query_set.drive.condition, 0) + len(query_set.frames)
+    assert counts == {SAME_DIR: 30, OPPOSITE_DIR: 30, LATERAL: 30, SEASON: 30}
