@@ -93,7 +93,7 @@ def _print_tables(result: RevisitResult, methods: list[str], sensors: list[str],
 def _timing(result: RevisitResult, methods: list[str], total: float) -> tuple[dict, list[list[str]]]:
     """The timing figures and the rows of the timing table."""
     seconds, rendered = result.seconds, result.scans["rendered"]
-    described = max(result.scans["described"] // len(methods), 1)
+    described = max(result.scans["described"], 1)  # by each method
     figures = {
         "seconds_total": total,
         "seconds_render": seconds["render"],

@@ -311,7 +311,7 @@ def evaluate(
                 descriptors[name, sensor] = [_describe(s, method, bar, f"world {seed} {sensor}: {name}") for s in sets]
                 result.seconds[f"describe_{name}"] += time.perf_counter() - start
                 result.seconds[f"describe_{name}_cpu"] += time.process_time() - start_cpu
-            result.scans["described"] += sum(len(s) for s in sets)
+            result.scans["described"] += sum(len(s) for s in sets)  # by each method
             result.database_sizes[seed, sensor] = len(plans[seed].database)
             if unit + 1 == len(units) or units[unit + 1][0] != seed:
                 for name, method in methods.items():
@@ -326,10 +326,8 @@ def render_missing(jobs: list[tuple[str, np.ndarray]], cache_dir: str | None) ->
     if cache_dir is not None:
         for uri, frames in jobs:
             scans = _scan_set(uri, frames, Path(cache_dir))
-            for i in range(len(scans)):
-                if not scans.cache_path(i).exists():
-                    scans.scan(i)
-                    count += 1
+            count += sum(not scans.cache_path(i).exists() for i in range(len(scans)))
+            scans.fill_cache()
     return count, time.perf_counter() - start, time.process_time() - start_cpu
 
 
