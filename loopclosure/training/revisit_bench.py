@@ -307,10 +307,7 @@ def evaluate(
             result.seconds["wait"] += time.perf_counter() - start
             sets = [_scan_set(uri, frames, cache) for uri, frames in jobs[unit]]
             for name, method in methods.items():
-                start, start_cpu = time.perf_counter(), time.process_time()
-                descriptors[name, sensor] = [_describe(s, method, bar, f"world {seed} {sensor}: {name}") for s in sets]
-                result.seconds[f"describe_{name}"] += time.perf_counter() - start
-                result.seconds[f"describe_{name}_cpu"] += time.process_time() - start_cpu
+                descriptors[name, sensor] = _describe_drives(sets, name, method, bar, f"world {seed} {sensor}", result)
             result.scans["described"] += sum(len(s) for s in sets)  # by each method
             result.database_sizes[seed, sensor] = len(plans[seed].database)
             if unit + 1 == len(units) or units[unit + 1][0] != seed:
@@ -380,11 +377,18 @@ def _scan_set(uri: str, frames: np.ndarray, cache: Path | None) -> ScanSet:
     return ScanSet([sequence], np.zeros(len(frames), dtype=np.int64), frames, sequence.gt_poses[frames, :2, 3], cache)
 
 
-def _describe(scans: ScanSet, method: Method, bar, label: str) -> np.ndarray:
-    task = bar.add_task(label, total=len(scans), unit="scans")
-    rows = []
-    for i in range(len(scans)):
-        rows.append(method.describe([scans.scan(i)], scans.sensor(i))[0])
-        bar.advance(task)
+def _describe_drives(sets: list[ScanSet], name: str, method: Method, bar, label: str, result: RevisitResult):
+    """Descriptors of every scan of each drive's set (one scan at a time), timed into ``result.seconds``."""
+    start, start_cpu = time.perf_counter(), time.process_time()
+    task = bar.add_task(f"{label}: {name}", total=sum(len(s) for s in sets), unit="scans")
+    out = []
+    for scans in sets:
+        rows = []
+        for i in range(len(scans)):
+            rows.append(method.describe([scans.scan(i)], scans.sensor(i))[0])
+            bar.advance(task)
+        out.append(np.asarray(rows))
     bar.remove_task(task)
-    return np.asarray(rows)
+    result.seconds[f"describe_{name}"] += time.perf_counter() - start
+    result.seconds[f"describe_{name}_cpu"] += time.process_time() - start_cpu
+    return out

@@ -186,7 +186,7 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
     half = z * np.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denominator
     low = 0.0 if successes == 0 else max(centre - half, 0.0)  # exact ends: no rounding outside [0, 1]
     high = 1.0 if successes == trials else min(centre + half, 1.0)
-    return 100.0 * low, 100.0 * high
+    return 100.0 * float(low), 100.0 * float(high)
 
 
 def select_queries(
