@@ -27,10 +27,9 @@ from pathlib import Path
 
 import torch
 
-from eval.bench.common import machine_info, print_table, write_json
+from eval.bench.common import machine_info, print_table, save_benchmark
 from eval.protocols.describe import descriptor_ranker
 from loopclosure.descriptor import load_descriptor
-from loopclosure.errors import ConfigError
 from loopclosure.training.revisit_bench import (
     BENCHMARK,
     CACHE_DIR,
@@ -42,6 +41,7 @@ from loopclosure.training.revisit_bench import (
     evaluate,
 )
 from loopclosure.training.revisits import CONDITIONS
+from odometry.base.errors import ConfigError
 
 METHODS = ("minkunext", "scancontext")
 LABELS = {"minkunext": "MinkUNeXt-SI", "scancontext": "Scan Context"}
@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> None:
     timing, rows = _timing(result, methods, total)
     figures.update(timing, worlds=worlds)
     print_table(f"{title}: time", ["step", "wall s", "CPU s"], rows)
-    write_json(args.json, figures, machine_info())
+    save_benchmark(args.json, figures, machine_info())
 
 
 if __name__ == "__main__":

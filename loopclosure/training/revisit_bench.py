@@ -39,9 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from loopclosure.descriptor import Scan
-from loopclosure.errors import ConfigError
-from loopclosure.progress import progress_bar
-from loopclosure.sensors import SensorProfile
+from loopclosure.recall import Ranker, euclidean_ranker, one_percent_threshold
 from loopclosure.training.data import ScanSet, spaced_frames
 from loopclosure.training.revisits import (
     CONDITIONS,
@@ -51,14 +49,14 @@ from loopclosure.training.revisits import (
     SAME_DIR,
     SEASON,
     Places,
-    Ranker,
-    euclidean_ranker,
     first_hit_ranks,
-    one_percent_threshold,
     select_queries,
     true_neighbours,
     wilson_interval,
 )
+from odometry.base.errors import ConfigError
+from odometry.base.progress import progress_bar
+from odometry.base.sensors import SensorProfile
 
 HELD_OUT_WORLDS = (201, 202, 203)
 VALIDATION_WORLDS = (301, 302, 303)

@@ -26,27 +26,24 @@ nor has a query without true neighbour. ``cross_sensor`` is a same_dir query who
 with another LiDAR: sensors are not poses, so the caller assigns it.
 
 Recall@1 counts a query when the first answer is a true neighbour; Recall@1% when any of the first
-``one_percent_threshold(|DB|)`` answers is. Uncertainty: the Wilson score interval of a binomial proportion
-over the queries (`wilson_interval`). Queries close to each other are correlated, so it is a lower bound on
-the real spread between worlds.
+``loopclosure.recall.one_percent_threshold(|DB|)`` answers is. Uncertainty: the Wilson score interval of a
+binomial proportion over the queries (`wilson_interval`). Queries close to each other are correlated, so it
+is a lower bound on the real spread between worlds.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from loopclosure.errors import DataError
+from loopclosure.recall import Ranker
+from odometry.base.errors import DataError
 
 SAME_DIR, OPPOSITE_DIR, LATERAL, SEASON, CROSS_SENSOR = "same_dir", "opposite_dir", "lateral", "season", "cross_sensor"
 #: Every condition, in the order reports list them.
 CONDITIONS = (SAME_DIR, OPPOSITE_DIR, LATERAL, SEASON, CROSS_SENSOR)
-
-#: ``(database (D, d), queries (Q, d), k) -> (Q, k)`` database indices, best first.
-Ranker = Callable[[np.ndarray, np.ndarray, int], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -148,11 +145,6 @@ def spread_along(xy: np.ndarray, candidates: np.ndarray, count: int, min_spacing
     return candidates[kept]
 
 
-def one_percent_threshold(database_size: int) -> int:
-    """``max(int(round(|DB| / 100)), 1)`` with Python's half-to-even ``round``, as in PointNetVLAD's code."""
-    return max(int(round(database_size / 100.0)), 1)
-
-
 def first_hit_ranks(
     database: np.ndarray, queries: np.ndarray, neighbours: list[np.ndarray], ranker: Ranker, k: int
 ) -> np.ndarray:
@@ -168,12 +160,6 @@ def first_hit_ranks(
         if len(hits):
             ranks[i] = hits[0]
     return ranks
-
-
-def euclidean_ranker(database: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
-    """k nearest database descriptors of every query (k-d tree, Euclidean)."""
-    _, indices = cKDTree(database).query(queries, k=k)
-    return np.asarray(indices, dtype=np.int64).reshape(len(queries), k)
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:

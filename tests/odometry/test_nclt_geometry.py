@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from loopclosure.preprocess import to_spherical
-from loopclosure.sensors import get_sensor
+from odometry.base.sensors import get_sensor
 from odometry.datasets import open_sequence
 from odometry.datasets.nclt import file_frame
 

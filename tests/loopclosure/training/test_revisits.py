@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from loopclosure.recall import euclidean_ranker, one_percent_threshold
 from loopclosure.training import revisit_bench as bench
 from loopclosure.training.revisits import (
     CROSS_SENSOR,
@@ -16,9 +17,7 @@ from loopclosure.training.revisits import (
     SAME_DIR,
     SEASON,
     Places,
-    euclidean_ranker,
     first_hit_ranks,
-    one_percent_threshold,
     query_conditions,
     select_queries,
     spread_along,
