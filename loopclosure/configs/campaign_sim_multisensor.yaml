@@ -1,9 +1,12 @@
-# A long, low-priority continuation of the shipped weights' training (train_sim_multisensor.yaml): same data,
-# model and recipe, warm-started from the installed default weights, checkpointed every 20 steps into the
-# cache so that a stopped run resumes exactly where it was.
+# A long, low-priority continuation of the shipped weights' training (train_sim_multisensor.yaml): same data and
+# model, warm-started from the installed default weights, checkpointed every 20 steps into the cache so that a
+# stopped run resumes exactly where it was. Recipe changes against the shipped run, for the revisits the held-out
+# benchmark (eval.bench.recall) found it weakest on: every cloud turned about its sensor by up to 180 deg and
+# moved ~2 m sideways (opposite direction 18 %, lateral 36 %, against same direction 72 % R@1), and positives
+# across LiDAR models too (cross-sensor 5 %).
 # Run in the background:  make campaign   (nice 19, one thread; `touch OUT_DIR/PAUSE` holds it)
-# Then:  loopclosure-eval ... / python -m eval.bench.recall --weights ~/.cache/loopclosure/campaign/sim_multisensor/final.pt
-seed: 43
+# Then:  loopclosure-eval ... / python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v2/final.pt
+seed: 44
 epochs: 16
 batch_size: 32
 chunk_size: 32
@@ -11,7 +14,7 @@ val_chunk_size: 16
 val_every: 1
 device: auto
 threads: 1
-out_dir: ~/.cache/loopclosure/campaign/sim_multisensor
+out_dir: ~/.cache/loopclosure/campaign/sim_multisensor_v2
 final_weights: null
 resume: true
 init_weights: default
@@ -72,7 +75,7 @@ data:
   take_every: 1
   positive_radius_m: 10.0
   non_negative_radius_m: 25.0
-  positives_same_sensor: true   # positives are same-LiDAR pairs, as in the per-sensor evaluation
+  positives_same_sensor: false  # near scans of another LiDAR are positives too (the cross-sensor condition)
   test_regions:             # validation places, held out with a 10 m buffer
     - world: "sim:campus?seed=101"
       box: [18.0, -165.0, 78.0, -105.0]
@@ -93,6 +96,8 @@ preprocess:
 augment:
   enabled: true
   space: cartesian
+  element_yaw_deg: 180.0    # each cloud turned about its sensor: pairs differ in heading
+  element_shift_m: 2.0      # and moved sideways: pairs differ in lane
 loss:
   tau: 0.01
   positives_per_query: 4

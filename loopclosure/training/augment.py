@@ -18,6 +18,7 @@ import numpy as np
 from pydantic import Field
 
 from odometry.base.config import YamlConfig
+from odometry.base.errors import ConfigError
 
 
 class AugmentConfig(YamlConfig):
@@ -35,6 +36,16 @@ class AugmentConfig(YamlConfig):
     block_scale: tuple[float, float] = Field((0.02, 0.33), description="rectangle area / bounding-box area")
     block_ratio: tuple[float, float] = Field((0.3, 3.3), description="rectangle aspect ratio range")
     rotation_max_deg: float = Field(5.0, description="batch rotation about z, uniform in +-this")
+    element_yaw_deg: float = Field(
+        0.0,
+        description="per cloud, a rotation about the sensor's z axis uniform in +-this (cartesian only; 0: none, "
+        "the authors'): pairs then differ in heading as revisits in the other direction do",
+    )
+    element_shift_m: float = Field(
+        0.0,
+        description="per cloud, a horizontal shift of this * N(0, 1) per axis, metres (cartesian only; 0: none): "
+        "the sensor off the lane it drove, as a revisit from another lane is",
+    )
     flip_p: tuple[float, float] = Field((0.25, 0.25), description="probabilities of negating axis 0 / axis 1")
 
 
@@ -43,6 +54,8 @@ class Augmenter:
 
     def __init__(self, config: AugmentConfig | None = None) -> None:
         self.config = config or AugmentConfig()
+        if self.config.space == "spherical" and (self.config.element_yaw_deg or self.config.element_shift_m):
+            raise ConfigError("element_yaw_deg and element_shift_m move the sensor: they need space='cartesian'")
 
     def element(
         self, coords: np.ndarray, features: np.ndarray, rng: np.random.Generator
@@ -56,6 +69,12 @@ class Augmenter:
         coords = coords + cfg.translation_delta * rng.standard_normal(3)
         if rng.uniform() < cfg.block_p:
             removed |= self._block(coords, rng)
+        if cfg.element_yaw_deg:  # drawn only when asked for, so the authors' draws stay as they were
+            angle = np.radians(cfg.element_yaw_deg) * rng.uniform(-1.0, 1.0)
+            c, s = np.cos(angle), np.sin(angle)
+            coords = coords @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        if cfg.element_shift_m:
+            coords = coords + np.append(cfg.element_shift_m * rng.standard_normal(2), 0.0)
         return self._drop(coords, features, removed)
 
     def _block(self, coords: np.ndarray, rng: np.random.Generator) -> np.ndarray:

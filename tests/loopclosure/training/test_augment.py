@@ -41,3 +41,28 @@ def test_batch_transform_is_a_small_z_rotation_with_an_optional_flip():
         angle = np.degrees(np.arctan2(abs(m[1, 0]), abs(m[0, 0])))
         assert angle <= 5.0 + 1e-9
     assert flips == {-1, 1}
+
+
+def test_element_yaw_and_shift_move_the_sensor_rigidly_and_leave_the_authors_draws_alone():
+    import pytest
+
+    from odometry.base.errors import ConfigError
+
+    points, intensity = cloud()
+    plain = AugmentConfig(remove_max_ratio=0.0, block_p=0.0, jitter_sigma=0.0, translation_delta=0.0)
+    moved = Augmenter(plain.model_copy(update={"element_yaw_deg": 180.0, "element_shift_m": 3.0}))
+    out, feats = moved.element(points, intensity, np.random.default_rng(5))
+    assert np.array_equal(feats, intensity)
+    # A rigid motion in the plane: heights and pairwise horizontal distances unchanged, the cloud moved.
+    np.testing.assert_allclose(out[:, 2], points[:, 2])
+    d_in = np.linalg.norm(points[:50, None, :2] - points[None, :50, :2], axis=2)
+    d_out = np.linalg.norm(out[:50, None, :2] - out[None, :50, :2], axis=2)
+    np.testing.assert_allclose(d_out, d_in, atol=1e-9)
+    assert np.abs(out[:, :2] - points[:, :2]).max() > 1.0
+    # With both at 0 (the default) the element transform is the authors', draw for draw.
+    default = Augmenter(AugmentConfig())
+    a = default.element(points, intensity, np.random.default_rng(9))
+    b = Augmenter(AugmentConfig(element_yaw_deg=0.0)).element(points, intensity, np.random.default_rng(9))
+    assert np.array_equal(a[0], b[0])
+    with pytest.raises(ConfigError, match="space='cartesian'"):
+        Augmenter(AugmentConfig(space="spherical", element_shift_m=1.0))
