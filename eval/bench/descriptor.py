@@ -20,7 +20,8 @@ it is steadier than the wall time, which waits for the CPU.
 ``flop_efficiency_full_23k``: the full network's multiply-adds on the 23k scan (counted from its kernel maps,
 ``gmac_full_23k``) per second of its forward, over the dense GEMM rate measured in the same run at the same
 thread count (2048^3 products, ``dense_gemm_gflops``). ``fixed_cost_share_full``: the full network's 4k-point
-forward over its 23k-point forward (what does not scale with the work). ``ratio_2t_vs_1t_busy_{full,shipped}``:
+forward over its 23k-point forward, beside ``mac_share_4k_full``, the same ratio of their multiply-adds (the
+coarse levels saturate, so much of the 4k time is arithmetic, not overhead). ``ratio_2t_vs_1t_busy_{full,shipped}``:
 ms per scan at 2 threads over 1 thread while another process keeps a core busy, in an interpreter without any
 ``OMP_*`` / ``MKL_*`` variable.
 
@@ -314,6 +315,8 @@ def run(quick: bool, threads: int) -> tuple[dict, list, str]:
             2.0 * macs / (figures["ms_23k_full_network"] / 1e3) / 1e9 / dense.wall_gflops
         )
         figures["fixed_cost_share_full"] = figures["ms_4k_full_network"] / figures["ms_23k_full_network"]
+        # The deep levels hold about as many voxels for 4k points as for 23k: this share of the time is arithmetic.
+        figures["mac_share_4k_full"] = network_macs(full, full.voxelize([scans["4k"]])) / macs
         bar.advance(task)
         for model in ("full", "shipped"):
             figures.update(threads_beside_busy(model, 3 if quick else 7))
