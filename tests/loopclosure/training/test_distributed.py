@@ -46,3 +46,49 @@ def test_two_process_gloo_ddp_matches_one_process(tmp_path):
             torch.testing.assert_close(result["state"][name], single.state_dict()[name], rtol=1e-9, atol=1e-12)
             if name != "lin1.bias":  # BatchNorm right after lin1 cancels its bias gradient
                 assert not torch.equal(result["state"][name], initial[name])
+
+
+def test_torchrun_trains_end_to_end_and_resumes_from_rank_0s_checkpoint(tmp_path):
+    """As users launch it: ``torchrun --nproc_per_node 2 -m loopclosure.training CONFIG`` on a tiny config."""
+    import os
+    import subprocess
+    import sys
+
+    import yaml
+
+    worlds = [f"sim:campus?seed=5&sessions=2&session={k}&sensor=vlp16&length_m=60" for k in range(2)]
+    config = {
+        "seed": 1,
+        "epochs": 1,
+        "batch_size": 8,
+        "chunk_size": 4,
+        "val_every": 0,
+        "threads": 1,
+        "out_dir": str(tmp_path / "run"),
+        "data": {"train": worlds, "min_spacing_m": 4.0, "cache_dir": str(tmp_path / "cache")},
+        "model": {"width": 0.125, "out_channels": 16, "decoder_stages": 1, "keep_unused": False},
+        "preprocess": {"quantization": [1.0, 6.0, 4.0]},
+    }
+    path = tmp_path / "tiny.yaml"
+
+    def torchrun(epochs: int) -> str:
+        path.write_text(yaml.safe_dump({**config, "epochs": epochs}))
+        command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+        command += ["-m", "loopclosure.training", str(path)]
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
+        assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+        return done.stdout
+
+    first = torchrun(1)
+    assert "2 process(es)" in first
+    run = tmp_path / "run"
+    assert (run / "last.pt").is_file() and (run / "final.pt").is_file()
+    rows = (run / "log.csv").read_text().splitlines()
+    assert len(rows) == 2  # the header and one epoch: only rank 0 logs
+    second = torchrun(2)
+    assert "from epoch 1" in second
+    assert len((run / "log.csv").read_text().splitlines()) == 3
+    from loopclosure.models.checkpoint import load_checkpoint
+
+    assert load_checkpoint(run / "final.pt").header.model.width == 0.125
