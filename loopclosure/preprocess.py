@@ -208,22 +208,38 @@ class Voxels:
 
 def validate_scan(points: np.ndarray, intensity: np.ndarray | None, frame: int | None = None) -> tuple:
     """Shape, emptiness and finiteness checks; returns float64 points and float64 intensity (or None)."""
+    points, intensity = _checked_shapes(points, intensity, frame)
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    intensity = None if intensity is None else intensity.astype(np.float64)
+    bad_intensity = 0 if intensity is None else int(np.count_nonzero(~np.isfinite(intensity)))
+    _raise_nonfinite(_nonfinite_rows(points), bad_intensity, len(points), frame)
+    return points, intensity
+
+
+def _checked_shapes(points, intensity, frame: int | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """(N, >= 3) real-valued points as an (N, 3) view and (N,) intensity (or None), in their own dtypes."""
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3:
         raise DataError(f"points must be an (N, 3) array, got shape {points.shape}", frame=frame)
-    points = np.ascontiguousarray(points[:, :3], dtype=np.float64)
+    if points.dtype.kind not in "fiu":
+        raise DataError(f"points hold {points.dtype} values, expected real numbers", frame=frame)
+    points = points[:, :3]
     if len(points) == 0:
         raise EmptyScanError("the scan has no points", frame=frame)
-    bad = _nonfinite_rows(points)
-    if bad:
-        raise NonFiniteError(f"{bad} of {len(points)} points hold NaN or inf coordinates", frame=frame)
     if intensity is not None:
-        intensity = np.asarray(intensity, dtype=np.float64).reshape(-1)
+        intensity = np.asarray(intensity).reshape(-1)
+        if intensity.dtype.kind not in "fiu":
+            raise DataError(f"intensity holds {intensity.dtype} values, expected real numbers", frame=frame)
         if len(intensity) != len(points):
             raise DataError(f"{len(intensity)} intensity values for {len(points)} points", frame=frame)
-        if not np.isfinite(intensity).all():
-            raise NonFiniteError("intensity holds NaN or inf values", frame=frame)
     return points, intensity
+
+
+def _raise_nonfinite(bad_points: int, bad_intensity: int, count: int, frame: int | None) -> None:
+    if bad_points:
+        raise NonFiniteError(f"{bad_points} of {count} points hold NaN or inf coordinates", frame=frame)
+    if bad_intensity:
+        raise NonFiniteError("intensity holds NaN or inf values", frame=frame)
 
 
 def range_mask(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
@@ -301,25 +317,36 @@ def prepare_points(
             "a no-intensity variant (PreprocessConfig.variant('s'))",
             frame=frame,
         )
-    points, intensity = validate_scan(points, intensity if config.uses_intensity else None, frame)
+    given, given_intensity = _checked_shapes(points, intensity if config.uses_intensity else None, frame)
     lo = sensor.min_range if config.min_range is None else config.min_range
     hi = sensor.max_range if config.max_range is None else config.max_range
-    keep = _kept_rows(points, config.range_filter, float(lo), float(hi), config.arithmetic == "authors-float32")
+    # One compiled pass checks, converts to float64 and keeps the rows the filters pass, in input order.
+    points, intensity, bad_points, bad_intensity = _kept_points(
+        given,
+        np.zeros(0) if given_intensity is None else given_intensity,
+        given_intensity is not None,
+        config.range_filter,
+        float(lo),
+        float(hi),
+        config.arithmetic == "authors-float32",
+    )
+    _raise_nonfinite(bad_points, bad_intensity, len(given), frame)
+    intensity = None if given_intensity is None else intensity
     if config.horizontal_range_below is not None or config.z_below is not None:
-        keep = keep[_within_limits(points[keep], config.horizontal_range_below, config.z_below)]
-    if len(keep) == 0:
+        within = _within_limits(points, config.horizontal_range_below, config.z_below)
+        points, intensity = points[within], None if intensity is None else intensity[within]
+    if len(points) == 0:
         if not config.range_filter:
             raise EmptyScanError("every point lies at the origin", frame=frame)
-        ranges = np.linalg.norm(points, axis=1)
+        ranges = np.linalg.norm(given.astype(np.float64), axis=1)
         raise EmptyScanError(
             f"no point left within the range limits [{lo:g}, {hi:g}] m of sensor {sensor.name!r} "
-            f"({len(points)} points, ranges {ranges.min():.3g}-{ranges.max():.3g} m)",
+            f"({len(given)} points, ranges {ranges.min():.3g}-{ranges.max():.3g} m)",
             frame=frame,
         )
     if config.shuffle_seed is not None:
-        keep = keep[np.random.default_rng(config.shuffle_seed).permutation(len(keep))]
-    points = points[keep]
-    intensity = None if intensity is None else intensity[keep]
+        order = np.random.default_rng(config.shuffle_seed).permutation(len(points))
+        points, intensity = points[order], None if intensity is None else intensity[order]
     if config.coordinates == "cartesian":
         coords = points
     elif config.arithmetic == "float64":
@@ -364,15 +391,25 @@ def _nonfinite_rows(points):
 
 
 @numba.njit(cache=True, nogil=True)
-def _kept_rows(points, range_filter, lo, hi, float32_origin):
-    """Rows not at the origin (every |coordinate| below ORIGIN_EPS, compared in float32 with
-    ``float32_origin`` as the authors' float32 arrays did) and, with ``range_filter``, with ``lo <= |p| <= hi``
-    (|p| as ``np.linalg.norm``: ``sqrt((x*x + y*y) + z*z)``)."""
-    keep = np.empty(points.shape[0], dtype=np.int64)
+def _kept_points(points, intensity, has_intensity, range_filter, lo, hi, float32_origin):
+    """float64 copies of the rows not at the origin (every |coordinate| below ORIGIN_EPS, compared in float32
+    with ``float32_origin`` as the authors' float32 arrays did) and, with ``range_filter``, with
+    ``lo <= |p| <= hi`` (|p| as ``np.linalg.norm``: ``sqrt((x*x + y*y) + z*z)``), with their intensity; and
+    the counts of rows holding a NaN / inf coordinate or intensity (over all rows)."""
+    n = points.shape[0]
+    kept = np.empty((n, 3))
+    kept_intensity = np.empty(n if has_intensity else 0)
     eps32 = np.float32(ORIGIN_EPS)
+    bad_points = 0
+    bad_intensity = 0
     count = 0
-    for i in range(points.shape[0]):
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+    for i in range(n):
+        x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+        if has_intensity and not np.isfinite(intensity[i]):
+            bad_intensity += 1
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            bad_points += 1
+            continue
         if float32_origin:
             if abs(np.float32(x)) < eps32 and abs(np.float32(y)) < eps32 and abs(np.float32(z)) < eps32:
                 continue
@@ -382,9 +419,11 @@ def _kept_rows(points, range_filter, lo, hi, float32_origin):
             r = np.sqrt(x * x + y * y + z * z)
             if not (r >= lo and r <= hi):
                 continue
-        keep[count] = i
+        kept[count, 0], kept[count, 1], kept[count, 2] = x, y, z
+        if has_intensity:
+            kept_intensity[count] = intensity[i]
         count += 1
-    return keep[:count].copy()
+    return kept[:count], kept_intensity[:count], bad_points, bad_intensity
 
 
 def _within_limits(points: np.ndarray, horizontal_below: float | None, z_below: float | None) -> np.ndarray:

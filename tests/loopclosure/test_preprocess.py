@@ -181,6 +181,14 @@ def test_bad_scans_raise_clear_errors():
         preprocess(random_scan(50)[0], np.ones(49), "vlp16")
     with pytest.raises(DataError, match="shape"):
         preprocess(np.ones((10, 2)), np.ones(10), "vlp16")
+    with pytest.raises(DataError, match="points hold bool values"):
+        preprocess(np.ones((10, 3), dtype=bool), np.ones(10), "vlp16")
+    with pytest.raises(DataError, match="intensity holds <U1 values"):
+        preprocess(random_scan(10)[0], np.array(list("abcdefghij")), "vlp16")
+    points, intensity = random_scan(50)
+    intensity[7] = np.inf
+    with pytest.raises(NonFiniteError, match="intensity holds NaN or inf"):
+        preprocess(points, intensity, "vlp16")
 
 
 def test_quantisation_agrees_with_the_sparse_engines_sparse_quantize():
