@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import typer
@@ -48,9 +49,29 @@ def main(version: bool = version_option("loopclosure")) -> None:
     """LiDAR SLAM with loop closure, sequence info, relocalisation, saved maps and training."""
 
 
-def fail(err: LoopClosureError) -> None:
+def fail(err: LoopClosureError, out: list[Path] | None = None) -> None:
+    """A clear error (exit status 2); ``out``: the outputs folder of a run that had started, which holds the
+    outputs of the frames processed before the error."""
     console.print(f"[bold red]error:[/] {err}")
+    if out:
+        console.print(f"the outputs of the frames processed before it are in {out[0]}/")
     raise typer.Exit(2)
+
+
+def stopped(err: KeyboardInterrupt, out: list[Path]) -> None:
+    """A run stopped by Ctrl-C, SIGTERM or SIGHUP: where its outputs are; the exit status of that signal."""
+    from odometry.base.processes import stopped_by
+
+    name = stopped_by(err)
+    where = f": the outputs of the frames processed so far are in {out[0]}/" if out else ""
+    console.print(f"[bold yellow]stopped by {name}[/]{where}")
+    raise typer.Exit(128 + signal.Signals[name].value)
+
+
+#: The --overwrite option of the commands that write an outputs folder.
+OVERWRITE = typer.Option(
+    False, "--overwrite", help="replace the outputs of an earlier run in --out (its files only; others stay)"
+)
 
 
 @app.command()
@@ -61,11 +82,12 @@ def info(
     """Print a summary table of a sequence."""
     from odometry.base.progress import progress_bar
     from odometry.datasets import open_sequence
+    from odometry.frame import frames_to_read
     from odometry.summary import summarize
 
     try:
         sequence = open_sequence(uri)
-        total = len(sequence) if max_frames is None else min(max_frames, len(sequence))
+        total = frames_to_read(sequence, max_frames)
         with progress_bar(transient=True) as bar:
             task = bar.add_task("reading", total=total, unit="frames")
             summary = summarize(sequence, max_frames, progress=lambda: bar.advance(task))
@@ -98,26 +120,35 @@ def slam(
     weights: Path = typer.Option(None, help="MinkUNeXt-SI checkpoint"),
     config: Path = typer.Option(None, "--config", help="YAML config (see dump-config)"),
     max_frames: int = typer.Option(None, help="process only the first N frames"),
+    overwrite: bool = OVERWRITE,
 ) -> None:
-    """Run LiDAR SLAM with loop closure and write poses, loops, pose graph, map and summary."""
+    """Run LiDAR SLAM with loop closure and write poses, loops, pose graph, map and summary.
+
+    The outputs folder is checked before the first frame; during the run the poses, loops and summary are
+    flushed to it (output.flush_every_s); Ctrl-C or SIGTERM stops the run with the outputs of the frames done.
+    """
     from loopclosure.slam import run_slam
     from loopclosure.slam.descriptors import slam_descriptor
-    from loopclosure.slam.outputs import new_run_folder
     from loopclosure.slam.summary import summary_rows
     from odometry.datasets import open_sequence
 
+    folder: list[Path] = []
     try:
         cfg = _slam_config(config)
         sequence = open_sequence(uri)
         chosen = slam_descriptor(descriptor, weights, sequence.sensor)
-        out = new_run_folder() if out is None else out
-        console.print(f"SLAM on [bold]{uri}[/] with {chosen.name}; outputs in {out}/")
-        result = run_slam(sequence, cfg, out, descriptor=chosen, max_frames=max_frames)
+
+        def started(path: Path) -> None:
+            folder.append(path)
+            console.print(f"SLAM on [bold]{uri}[/] with {chosen.name}; outputs in {path}/")
+
+        result = run_slam(
+            sequence, cfg, out, descriptor=chosen, max_frames=max_frames, overwrite=overwrite, started=started
+        )
     except LoopClosureError as err:
-        fail(err)
-    except KeyboardInterrupt:
-        console.print(f"[bold yellow]interrupted:[/] outputs of the frames processed so far are in {out}/")
-        raise typer.Exit(130) from None
+        fail(err, folder)
+    except KeyboardInterrupt as err:
+        stopped(err, folder)
     table = Table(title=f"SLAM: {uri}", show_header=False)
     for key, value in summary_rows(result.summary):
         table.add_row(key, value)
@@ -148,16 +179,21 @@ def localize(
     ),
     config: Path = typer.Option(None, "--config", help="YAML config (front end settings are used)"),
     max_frames: int = typer.Option(None, help="process only the first N frames"),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """Relocalise a new sequence against a saved map; prints one row per keyframe attempt, writes poses."""
     from loopclosure.slam import run_localize
-    from loopclosure.slam.outputs import new_run_folder
 
+    folder: list[Path] = []
     try:
-        out = new_run_folder(Path("results") / "localize") if out is None else out
-        result = run_localize(map_file, uri, _slam_config(config), out, max_frames=max_frames)
+        cfg = _slam_config(config)
+        result = run_localize(
+            map_file, uri, cfg, out, max_frames=max_frames, overwrite=overwrite, started=folder.append
+        )
     except LoopClosureError as err:
-        fail(err)
+        fail(err, folder)
+    except KeyboardInterrupt as err:
+        stopped(err, folder)
     table = Table(title=f"localize {uri} in {map_file}")
     for column in ("frame", "found", "map keyframe", "rmse (m)", "inliers", "x", "y", "z"):
         table.add_column(column)
@@ -177,7 +213,8 @@ def localize(
                 f"{z:.2f}",
             )
     console.print(table)
-    console.print(f"{result.successes} of {len(result.attempts)} keyframes localised; poses in {out}/poses_tum.txt")
+    done = f"{result.successes} of {len(result.attempts)} keyframes localised"
+    console.print(f"{done}; poses in {result.out_dir}/poses_tum.txt")
 
 
 @app.command()

@@ -23,7 +23,14 @@ from loopclosure.posegraph import PoseGraph, PoseGraphConfig, checked_pose
 from loopclosure.types import Keyframe, LoopConstraint
 from loopclosure.verifier import Verifier, VerifierConfig
 from odometry.base.config import YamlConfig
-from odometry.base.errors import ConfigError, DataError, EmptyScanError, MapFileError, NonFiniteError
+from odometry.base.errors import (
+    ConfigError,
+    DataError,
+    EmptyScanError,
+    LoopClosureError,
+    MapFileError,
+    NonFiniteError,
+)
 from odometry.base.geometry import invert
 
 
@@ -186,9 +193,7 @@ class LoopCloser:
         except (KeyError, TypeError, ValidationError) as err:
             raise MapFileError(f"map content is not valid: {err}", path=path) from None
         if descriptor is None:
-            from loopclosure.descriptor import load_descriptor
-
-            descriptor = load_descriptor(name, sensor=sensor, **options)
+            descriptor = _descriptor_of_map(name, options, sensor, path)
         closer = cls(descriptor, config, sensor)
         if content.descriptor_dim != closer.descriptor.dim:
             raise MapFileError(
@@ -265,6 +270,19 @@ def _checked_scan(
         if len(intensity) != len(points):
             raise DataError(f"{len(intensity)} intensity values for {len(points)} points", frame=id)
     return points, intensity
+
+
+def _descriptor_of_map(name: str, options: dict, sensor, path):
+    """The descriptor a map file names, rebuilt from its options: a registered one only (a map does not get
+    to name a file to load), and options that do not fit it are a `MapFileError` naming the map."""
+    from loopclosure.descriptor import DESCRIPTORS, load_descriptor
+
+    if not isinstance(name, str) or name.lower() not in DESCRIPTORS or not isinstance(options, dict):
+        raise MapFileError(f"the map's descriptor {name!r} is not one of {sorted(DESCRIPTORS)}", path=path)
+    try:
+        return load_descriptor(name, sensor=sensor, **options)
+    except (LoopClosureError, TypeError) as err:
+        raise MapFileError(f"the map's descriptor {name!r} does not take its options: {err}", path=path) from None
 
 
 def _descriptor_options(descriptor) -> dict:

@@ -13,10 +13,12 @@ from odometry.base.errors import (
     LoopClosureError,
     MapFileError,
     NonFiniteError,
+    OutputFolderError,
     PoseMismatchError,
     StampError,
     UnknownSchemeError,
     WeightsError,
+    WorkerDiedError,
 )
 
 __all__ = [
@@ -28,8 +30,10 @@ __all__ = [
     "LoopClosureError",
     "MapFileError",
     "NonFiniteError",
+    "OutputFolderError",
     "PoseMismatchError",
     "StampError",
     "UnknownSchemeError",
     "WeightsError",
+    "WorkerDiedError",
 ]

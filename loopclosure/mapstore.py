@@ -142,9 +142,111 @@ def write_map(path: str | os.PathLike[str], content: MapContent) -> None:
     save_map(path, arrays)
 
 
+#: The arrays of a map file: dtype kind ("i" integer, "f" float, "b" bool, "U" text) and shape, whose letters
+#: are the counts every array must agree on: n keyframes, m loop constraints, p cloud points, d descriptor values.
+ARRAYS = {
+    "ids": ("i", ("n",)),
+    "frame_index": ("i", ("n",)),
+    "stamps": ("f", ("n",)),
+    "travelled": ("f", ("n",)),
+    "sessions": ("i", ("n",)),
+    "odometry_poses": ("f", ("n", 4, 4)),
+    "optimized_poses": ("f", ("n", 4, 4)),
+    "described": ("b", ("n",)),
+    "descriptors": ("f", ("n", "d")),
+    "cloud_points": ("f", ("p", 3)),
+    "cloud_offsets": ("i", ("n+1",)),
+    "loop_ids": ("i", ("m", 3)),
+    "loop_poses": ("f", ("m", 4, 4)),
+    "loop_information": ("f", ("m", 6, 6)),
+    "loop_scores": ("f", ("m", 4)),
+    "loop_accepted": ("b", ("m",)),
+    "loop_reasons": ("U", ()),
+    "config": ("U", ()),
+    "descriptor": ("U", ()),
+}
+_KINDS = {"i": "iu", "f": "f", "b": "b", "U": "U"}
+_KIND_NAMES = {"i": "integers", "f": "floats", "b": "booleans", "U": "text"}
+
+
+def check_arrays(a: dict[str, np.ndarray], path: str | os.PathLike[str]) -> None:
+    """Every array of `ARRAYS` is there with its dtype and a shape that agrees with the others, and the values
+    hang together (unique ids, cloud offsets that cut the cloud, loops between known keyframes, rigid finite
+    poses): a checksum catches a damaged file, this a crafted or mis-written one. ``MapFileError`` names the
+    file and the array."""
+    sizes: dict[str, int] = {}
+    for name, (kind, shape) in ARRAYS.items():
+        if name not in a:
+            raise MapFileError(f"map array {name!r} is missing", path=path)
+        array = a[name]
+        if array.dtype.kind not in _KINDS[kind]:
+            raise MapFileError(f"map array {name!r} holds {array.dtype}, expected {_KIND_NAMES[kind]}", path=path)
+        if array.ndim != len(shape):
+            raise MapFileError(f"map array {name!r} has shape {array.shape}, expected {len(shape)} axes", path=path)
+        for axis, (size, want) in enumerate(zip(array.shape, shape, strict=True)):
+            if isinstance(want, str):
+                count = size - 1 if want == "n+1" else size
+                want = sizes.setdefault(want.removesuffix("+1"), count) + (1 if want == "n+1" else 0)
+            if size != want:
+                raise MapFileError(
+                    f"map array {name!r} has {size} entries on axis {axis}, the other arrays say {want}", path=path
+                )
+    _check_values(a, path)
+
+
+def _check_values(a: dict[str, np.ndarray], path) -> None:
+    def bad(name: str, problem: str) -> MapFileError:
+        return MapFileError(f"map array {name!r}: {problem}", path=path)
+
+    ids = a["ids"]
+    if len(np.unique(ids)) != len(ids) or (ids < 0).any():
+        raise bad("ids", "keyframe ids must be distinct and non-negative")
+    offsets = a["cloud_offsets"]
+    if offsets[0] != 0 or (np.diff(offsets) < 0).any() or offsets[-1] != len(a["cloud_points"]):
+        raise bad("cloud_offsets", f"offsets must rise from 0 to the {len(a['cloud_points'])} cloud points")
+    for name in ("cloud_points", "odometry_poses", "optimized_poses"):
+        if not np.isfinite(a[name]).all():
+            raise bad(name, "holds NaN or infinite values")
+    if not np.isfinite(a["descriptors"][a["described"]]).all():
+        raise bad("descriptors", "a described keyframe's descriptor holds NaN or infinite values")
+    accepted = a["loop_accepted"]
+    for name in ("odometry_poses", "optimized_poses", "loop_poses"):
+        poses = a[name][accepted] if name == "loop_poses" else a[name]
+        rotations = poses[:, :3, :3]
+        rigid = np.abs(np.einsum("kji,kjl->kil", rotations, rotations) - np.eye(3)).max(initial=0.0) < 1e-5
+        if not (rigid and np.isfinite(poses).all() and (poses[:, 3] == [0, 0, 0, 1]).all()):
+            raise bad(name, "holds a matrix that is not a rigid transform")
+    if not np.isfinite(a["loop_information"][accepted]).all():
+        raise bad("loop_information", "an accepted loop's information matrix holds NaN or infinite values")
+    loops = a["loop_ids"]
+    if len(loops) and (~np.isin(loops[:, :2], ids)).any():
+        raise bad("loop_ids", "a loop refers to a keyframe id that is not in the map")
+    if (loops[:, 2] < 0).any():
+        raise bad("loop_ids", "a loop has a negative inlier count")
+    reasons = _json(a, "loop_reasons", path)
+    if not (isinstance(reasons, list) and len(reasons) == len(loops) and all(isinstance(r, str) for r in reasons)):
+        raise bad("loop_reasons", f"expected a JSON list of {len(loops)} strings")
+    descriptor = _json(a, "descriptor", path)
+    if not (
+        isinstance(descriptor, dict)
+        and isinstance(descriptor.get("name"), str)
+        and isinstance(descriptor.get("options"), dict)
+    ):
+        raise bad("descriptor", 'expected a JSON object {"name": text, "options": {...}}')
+
+
+def _json(a: dict[str, np.ndarray], name: str, path):
+    try:
+        return json.loads(str(a[name]))
+    except json.JSONDecodeError as err:
+        raise MapFileError(f"map array {name!r} is not valid JSON: {err}", path=path) from None
+
+
 def read_map(path: str | os.PathLike[str]) -> MapContent:
-    """The `MapContent` of a file written by `write_map`; ``MapFileError`` when an array is missing or bad."""
+    """The `MapContent` of a file written by `write_map`; ``MapFileError`` when an array is missing or bad
+    (`check_arrays`)."""
     _, a = load_map(path)
+    check_arrays(a, path)
     try:
         reasons = json.loads(str(a["loop_reasons"]))
         descriptor = json.loads(str(a["descriptor"]))
@@ -185,5 +287,5 @@ def read_map(path: str | os.PathLike[str]) -> MapContent:
                 )
             )
         return MapContent(keyframes, optimized, constraints, str(a["config"]), descriptor, a["descriptors"].shape[1])
-    except (KeyError, IndexError, ValueError) as err:
+    except (KeyError, IndexError, TypeError, ValueError) as err:  # what check_arrays could not foresee
         raise MapFileError(f"map content is not valid: {err}", path=path) from None

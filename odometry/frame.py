@@ -11,7 +11,7 @@ from typing import Literal
 
 import numpy as np
 
-from odometry.base.errors import DataError, DroppedPointsWarning, EmptyScanError, NonFiniteError
+from odometry.base.errors import ConfigError, DataError, DroppedPointsWarning, EmptyScanError, NonFiniteError
 from odometry.base.geometry import path_length
 from odometry.base.sensors import SensorProfile
 
@@ -155,6 +155,8 @@ class Sequence(ABC):
     #: Producing a frame costs far more than copying it between processes (the simulator renders it), so
     #: pipelines read it in a worker process ahead of time.
     slow_reads: bool = False
+    #: `stamps` is known without reading the frames (False: asking for it reads the whole recording).
+    stamps_known: bool = True
 
     @abstractmethod
     def __len__(self) -> int: ...
@@ -225,3 +227,26 @@ class FileSequence(Sequence):
     @property
     def positions(self) -> np.ndarray | None:
         return super().positions if self._positions is None else self._positions
+
+
+def read_frame(sequence: Sequence, index: int) -> Frame:
+    """``sequence[index]``; any failure of the reader (a bug or a library error as much as a bad file) is a
+    `DataError` naming the sequence and the frame, so that every reader fails one frame the same way."""
+    try:
+        return sequence[index]
+    except (DataError, MemoryError, RecursionError):
+        raise
+    except Exception as err:
+        where = getattr(sequence, "uri", "") or sequence.name
+        raise DataError(f"the reader failed: {type(err).__name__}: {err}", path=where, frame=index) from err
+
+
+def frames_to_read(sequence: Sequence, max_frames: int | None) -> int:
+    """How many frames a run over (at most) ``max_frames`` frames of ``sequence`` reads: `ConfigError` for a
+    ``max_frames`` below 1, `DataError` for a sequence without a frame."""
+    if max_frames is not None and (isinstance(max_frames, bool) or int(max_frames) != max_frames or max_frames < 1):
+        raise ConfigError(f"max_frames must be a whole number of frames >= 1, got {max_frames!r}")
+    count = len(sequence)
+    if count == 0:
+        raise DataError("the sequence has no frame", path=getattr(sequence, "uri", "") or sequence.name)
+    return count if max_frames is None else min(int(max_frames), count)

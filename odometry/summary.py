@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from odometry.frame import Sequence
+from odometry.frame import Sequence, frames_to_read, read_frame
 
 
 @dataclass
@@ -50,12 +50,11 @@ class SequenceSummary:
 def summarize(sequence: Sequence, max_frames: int | None = None, progress=None) -> SequenceSummary:
     """Read the frames (all, or ``max_frames`` spread evenly) and gather the figures of the summary."""
     count = len(sequence)
-    indices = np.arange(count)
-    if max_frames is not None and count > max_frames:
-        indices = np.unique(np.linspace(0, count - 1, max_frames).round().astype(int))
+    wanted = frames_to_read(sequence, max_frames)
+    indices = np.unique(np.linspace(0, count - 1, wanted).round().astype(int))
     sizes, lows, highs, has_time, dtype = [], [], [], False, None
     for index in indices:
-        frame = sequence[int(index)]
+        frame = read_frame(sequence, int(index))
         sizes.append(len(frame))
         if frame.intensity is not None and len(frame.intensity):
             lows.append(float(frame.intensity.min()))

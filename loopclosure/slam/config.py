@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from loopclosure.closer import LoopCloserConfig
@@ -19,6 +21,14 @@ class OutputConfig(YamlConfig):
     save_map: bool = Field(True, description="write map.lcmap (keyframes, descriptors, clouds) for localize/merge")
     false_loop_m: float = Field(
         2.0, gt=0, description="with ground truth: an accepted loop whose relative pose is off by more is false"
+    )
+    # A flush rewrites the poses of every frame so far: on 4541 KITTI frames that is a few 100 ms.
+    flush_every_s: float | None = Field(
+        30.0,
+        gt=0,
+        description="during a run, write the poses, loops, pose graph and summary of the frames finished so far "
+        "at most this many seconds apart, so a run killed outright (SIGKILL, power loss) loses at most that much "
+        "(map files and the plot are written at the end, also after Ctrl-C / SIGTERM). None: only at the end",
     )
 
 
@@ -42,6 +52,11 @@ class SlamConfig(YamlConfig):
         True,
         description="run KISS-ICP in its own process beside the loop closer (same results, both cores busy); "
         "false runs it in this process",
+    )
+    frame_errors: Literal["skip", "stop"] = Field(
+        "skip",
+        description="a frame the reader cannot produce (any reader error): skip it with a counted warning (its pose "
+        "is the constant-velocity prediction), or stop the run there with the outputs of the frames before it",
     )
     odometry_backlog: int = Field(16, ge=1, description="frames the odometry process may run ahead of the loop closer")
     final_iterations: int = Field(10, ge=1, description="iSAM2 iterations of the final optimisation")

@@ -6,6 +6,7 @@ process does, and gives the same steps (the front end never hears from the back 
 
 from __future__ import annotations
 
+import math
 import pickle
 import queue
 import signal
@@ -17,7 +18,8 @@ from contextlib import closing
 from loopclosure.slam.config import SlamConfig
 from loopclosure.slam.frames import iter_frames, process_context
 from loopclosure.slam.timing import StageTimer
-from odometry.base.errors import DataError
+from odometry.base.errors import DataError, WorkerDiedError
+from odometry.base.processes import lifeline, tie_to_parent
 from odometry.frame import Sequence
 from odometry.frontend import Frontend, OdometryStep, SkippedFrameWarning, warn_skipped
 
@@ -29,7 +31,11 @@ def odometry_stream(sequence: Sequence, count: int, config: SlamConfig, timer: S
 
 
 def odometry_steps(sequence: Sequence, count: int, config: SlamConfig, timer: StageTimer) -> Iterator[OdometryStep]:
-    """The front end's step of each of the first ``count`` frames, in order, with KISS-ICP in this process."""
+    """The front end's step of each of the first ``count`` frames, in order, with KISS-ICP in this process.
+
+    A frame the reader cannot produce is skipped (its stamp NaN where the sequence knows its stamps only frame
+    by frame) or, with ``config.frame_errors`` ``"stop"``, its error ends the steps.
+    """
     frontend = Frontend(sequence.sensor, config.frontend)
     workers = config.read_workers
     if workers is None:
@@ -43,7 +49,10 @@ def odometry_steps(sequence: Sequence, count: int, config: SlamConfig, timer: St
             index, frame = item
             with timer("odometry"):
                 if isinstance(frame, DataError):
-                    step = frontend.skip(index, float(sequence.stamps[index]), str(frame))
+                    if config.frame_errors == "stop":
+                        raise frame
+                    stamp = float(sequence.stamps[index]) if sequence.stamps_known else math.nan
+                    step = frontend.skip(index, stamp, str(frame))
                 else:
                     step = frontend.register(frame)
             yield step
@@ -62,7 +71,10 @@ def odometry_steps_in_process(
     messages = context.Queue(maxsize=config.odometry_backlog)
     stop = context.Event()
     child = context.Process(
-        target=_odometry_child, args=(sequence, count, config, messages, stop), name="odometry", daemon=False
+        target=_odometry_child,
+        args=(sequence, count, config, messages, stop, lifeline(context)),
+        name="odometry",
+        daemon=False,
     )
     child.start()
     try:
@@ -81,9 +93,9 @@ def odometry_steps_in_process(
         _stop_child(child, messages, stop)
 
 
-def _odometry_child(sequence: Sequence, count: int, config: SlamConfig, messages, stop) -> None:
-    # Ctrl-C reaches the whole process group: the parent handles it and sets ``stop``.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+def _odometry_child(sequence: Sequence, count: int, config: SlamConfig, messages, stop, line) -> None:
+    # Ctrl-C and SIGTERM may reach the whole process group: the parent handles them and sets ``stop``.
+    tie_to_parent(line)
     warnings.simplefilter("ignore", SkippedFrameWarning)
     timer = StageTimer()
     try:
@@ -122,14 +134,21 @@ def _next_message(messages, child):
                 try:  # what it sent just before it ended may still be in the pipe
                     return messages.get(timeout=1.0)
                 except queue.Empty:
-                    raise RuntimeError(
-                        f"the odometry process ended without a result (exit code {child.exitcode})"
-                    ) from None
+                    raise _ended(child.exitcode) from None
+
+
+def _ended(exitcode: int | None) -> WorkerDiedError:
+    """The error of an odometry process that ended without a result (it ignores stop signals: a signal that
+    ended it came from elsewhere, such as the out-of-memory killer)."""
+    cause = f"exit code {exitcode}"
+    if exitcode is not None and exitcode < 0:
+        cause = f"killed by {signal.Signals(-exitcode).name}, exit code {exitcode}"
+    return WorkerDiedError(f"the odometry process ended without a result ({cause})")
 
 
 def _stop_child(child, messages, stop, timeout_s: float = 30.0) -> None:
     """Tell the child to stop and wait for it, reading what it still sends (a child blocked on a full queue
-    could not exit otherwise); a child still busy after ``timeout_s`` (a long render) is terminated."""
+    could not exit otherwise); a child still busy after ``timeout_s`` (a long render) is killed."""
     stop.set()
     deadline = time.monotonic() + timeout_s
     while child.is_alive() and time.monotonic() < deadline:
@@ -138,5 +157,5 @@ def _stop_child(child, messages, stop, timeout_s: float = 30.0) -> None:
         except queue.Empty:
             pass
     if child.is_alive():
-        child.terminate()
+        child.kill()  # it ignores SIGTERM (see odometry.base.processes)
     child.join()

@@ -15,7 +15,9 @@
 
 Poses are ``T_world_sensor`` at the end of each sweep in the frame of the first registered scan. Without an
 explicit folder a run writes to a new ``results/<date>_<time>`` folder and points ``results/latest`` at it
-(`new_run_folder`).
+(`new_run_folder`). During a run the poses, loops, pose graph, config and summary (``"finished": false``) of
+the frames finished so far are rewritten every ``output.flush_every_s`` seconds; summary.json is written last,
+so it never counts more frames than the files beside it hold.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import numpy as np
 from loopclosure.g2o import write_g2o
 from loopclosure.slam.result import SlamResult
 from loopclosure.types import LoopConstraint
-from odometry.base.files import atomic_write, write_json
+from odometry.base.files import atomic_write, write_json, writing
 from odometry.base.geometry import transform_points
 from odometry.base.pose_files import write_kitti_poses, write_tum_poses
 
@@ -47,10 +49,26 @@ LOOP_COLUMNS = [
 ] + [f"t{r}{c}" for r in range(3) for c in range(4)]
 
 
-def write_outputs(result: SlamResult) -> None:
-    """Write every file of the outputs folder (the table in the module docstring) from the run's record."""
+#: Every file of the table above: a folder holding one of them holds the outputs of a run.
+RUN_FILES = (
+    "poses_kitti.txt",
+    "poses_tum.txt",
+    "odometry_poses_kitti.txt",
+    "gt_poses_kitti.txt",
+    "loops.csv",
+    "graph.g2o",
+    "map.ply",
+    "map.lcmap",
+    "summary.json",
+    "config.yaml",
+    "trajectory.png",
+)
+
+
+def write_outputs(result: SlamResult, final: bool = True) -> None:
+    """Write every file of the outputs folder (the table in the module docstring) from the run's record;
+    ``final=False`` (a flush during the run) writes the poses, loops, pose graph, config and summary only."""
     out = Path(result.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     write_kitti_poses(out / "poses_kitti.txt", result.poses)
     write_tum_poses(out / "poses_tum.txt", result.stamps, result.poses)
     write_kitti_poses(out / "odometry_poses_kitti.txt", result.odometry_poses)
@@ -60,38 +78,45 @@ def write_outputs(result: SlamResult) -> None:
     closer = result.closer
     if result.keyframe_frames:
         write_g2o(out / "graph.g2o", closer.graph)
-        if result.config.output.save_map:
-            closer.save(out / "map.lcmap")
+    with atomic_write(out / "config.yaml") as handle:
+        handle.write(result.config.to_yaml())
+    if final:
+        _write_maps_and_plot(result)
+    write_json(out / "summary.json", result.summary)
+
+
+def _write_maps_and_plot(result: SlamResult) -> None:
+    out, closer = Path(result.out_dir), result.closer
+    if result.keyframe_frames and result.config.output.save_map:
+        closer.save(out / "map.lcmap")
     optimised = closer.optimized_poses()
     keyframes = [closer.keyframes[k] for k in sorted(closer.keyframes)]
     clouds = [(k.cloud, k.cloud_intensity) for k in keyframes]
     write_map_ply(out / "map.ply", clouds, [optimised[k.id] for k in keyframes], result.config.output.map_voxel_size)
-    with atomic_write(out / "config.yaml") as handle:
-        handle.write(result.config.to_yaml())
     if result.config.output.plot and len(result.poses):
         plot_trajectory(out / "trajectory.png", result, optimised)
-    write_json(out / "summary.json", result.summary)
 
 
 def new_run_folder(root: str | os.PathLike[str] = "results") -> Path:
     """A new ``root/<date>_<time>`` folder, with ``root/latest`` pointing at it, so that runs never overwrite
     each other."""
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    stamp = time.strftime("%Y-%m-%d_%H-%M-%S")
-    folder, suffix = root / stamp, 1
-    while True:
-        try:
-            folder.mkdir()
-            break
-        except FileExistsError:
-            suffix += 1
-            folder = root / f"{stamp}_{suffix}"
-    latest = root / "latest"
-    link = root / f".latest.{os.getpid()}"
-    link.unlink(missing_ok=True)
-    link.symlink_to(folder.name, target_is_directory=True)
-    os.replace(link, latest)  # atomic: `latest` is always a whole link
+    with writing(root, "results folder"):
+        root.mkdir(parents=True, exist_ok=True)
+        stamp = time.strftime("%Y-%m-%d_%H-%M-%S")
+        folder, suffix = root / stamp, 1
+        while True:
+            try:
+                folder.mkdir()
+                break
+            except FileExistsError:
+                suffix += 1
+                folder = root / f"{stamp}_{suffix}"
+        latest = root / "latest"
+        link = root / f".latest.{os.getpid()}"
+        link.unlink(missing_ok=True)
+        link.symlink_to(folder.name, target_is_directory=True)
+        os.replace(link, latest)  # atomic: `latest` is always a whole link
     return folder
 
 

@@ -4,9 +4,13 @@
 frames ahead, so that odometry and loop closure use two cores) and every keyframe through the loop closer
 (describe, retrieve, verify, pose graph); then the final optimisation, the poses of the frames between
 keyframes (the pose graph's SE(3) interpolation of keyframe corrections), the summary, and the outputs folder
-(`loopclosure.slam.outputs`), written from the run's `SlamResult`. A run that is interrupted (Ctrl-C or an
-exception mid-sequence) still writes the outputs of the frames it finished, each file atomically, and then
-re-raises.
+(`loopclosure.slam.outputs`), written from the run's `SlamResult`.
+
+A run keeps its work: its outputs folder is checked before the first frame (`loopclosure.slam.run_folder`);
+during the run the records of the frames finished so far are flushed every ``output.flush_every_s`` seconds;
+a run that is stopped (Ctrl-C, SIGTERM, SIGHUP, or an exception mid-sequence) writes the outputs of the frames
+it finished, each file atomically, says so in summary.json (``finished``, ``stopped_by``) and re-raises. Its
+worker processes end with it, however it ends (`odometry.base.processes`).
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from __future__ import annotations
 import os
 import time
 import warnings
+from collections.abc import Callable
 from contextlib import closing
 from pathlib import Path
 
@@ -23,14 +28,18 @@ from loopclosure.closer import LoopCloser
 from loopclosure.descriptor import Descriptor
 from loopclosure.slam.config import SlamConfig
 from loopclosure.slam.descriptors import slam_descriptor, torch_threads
+from loopclosure.slam.frames import check_stamps, fill_unknown_stamps
 from loopclosure.slam.odometry_process import odometry_stream
-from loopclosure.slam.outputs import new_run_folder, write_outputs
+from loopclosure.slam.outputs import RUN_FILES, write_outputs
 from loopclosure.slam.result import SlamResult
+from loopclosure.slam.run_folder import expected_output_bytes, outputs_folder
 from loopclosure.slam.summary import run_summary
 from loopclosure.slam.timing import StageTimer, TimedDescriptor
+from odometry.base.errors import DataError
 from odometry.base.geometry import invert
+from odometry.base.processes import deferring_stops, stop_on_signals, stopped_by
 from odometry.base.progress import progress_bar
-from odometry.frame import Sequence
+from odometry.frame import Sequence, frames_to_read
 from odometry.frontend import OdometryStep
 
 
@@ -59,16 +68,27 @@ class SlamPipeline:
         self.keyframe_frames: list[int] = []
         self.skipped: list[tuple[int, str]] = []
         self.interrupted: str | None = None
-        self.started = time.perf_counter()
+        self.started = self.flushed = time.perf_counter()
 
     def run(self) -> SlamResult:
-        """Process every frame, optimise, correct the frames between keyframes, summarise, write the outputs."""
-        try:
-            self._process_frames()
-        except BaseException as err:
-            self._finish_after(err)
-            raise
-        return self._finish()
+        """Process every frame, optimise, correct the frames between keyframes, summarise, write the outputs.
+
+        Raises `DataError` (after writing the outputs) when no frame could be registered.
+        """
+        with stop_on_signals():
+            try:
+                self._process_frames()
+            except BaseException as err:
+                self._finish_after(err)
+                raise
+            result = self._finish()
+        if self.skipped and len(self.skipped) == len(result.poses):
+            frame, reason = self.skipped[0]
+            raise DataError(
+                f"no frame could be registered: all {len(self.skipped)} were skipped (frame {frame}: {reason})",
+                path=result.sequence,
+            )
+        return result
 
     # ----------------------------------------------------------------- the steps
     def _process_frames(self) -> None:
@@ -81,6 +101,7 @@ class SlamPipeline:
             for step in steps:
                 self._take(step)
                 bar.advance(task)
+                self._flush_when_due()
 
     def _take(self, step: OdometryStep) -> None:
         """The front end's step of the next frame; a keyframe goes to the loop closer."""
@@ -96,14 +117,23 @@ class SlamPipeline:
             self.closer.add_keyframe(id, key.points, key.intensity, key.pose, stamp=key.stamp, frame_index=index)
         self.keyframe_frames.append(step.frame_index)
 
-    def _finish(self) -> SlamResult:
-        with self.timer("final_optimisation"):
-            result = self._result(self._optimised_frame_poses())
-        wall_s = time.perf_counter() - self.started
-        result.summary = run_summary(
-            result, len(self.sequence), self.skipped, self.interrupted, wall_s, self.timer.report()
-        )
+    def _flush_when_due(self) -> None:
+        """The records of the frames so far (poses at the current estimate: no solver iteration, which would
+        change the run), every ``output.flush_every_s`` seconds."""
+        every = self.config.output.flush_every_s
+        if every is None or time.perf_counter() - self.flushed < every:
+            return
         with self.timer("outputs"):
+            result = self._result(self._frame_poses(final=False))
+            result.summary = self._summary(result, finished=False)
+            write_outputs(result, final=False)
+        self.flushed = time.perf_counter()
+
+    def _finish(self, stopped: BaseException | None = None) -> SlamResult:
+        with self.timer("final_optimisation"):
+            result = self._result(self._frame_poses())
+        result.summary = self._summary(result, stopped is None, None if stopped is None else stopped_by(stopped))
+        with self.timer("outputs"), deferring_stops():
             write_outputs(result)
         return result
 
@@ -111,21 +141,31 @@ class SlamPipeline:
         """The outputs of the frames finished before ``err``; a failure to write them does not hide ``err``."""
         self.interrupted = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
         try:
-            self._finish()
+            self._finish(stopped=err)
         except Exception as write_err:
             warnings.warn(f"writing the partial outputs failed: {write_err}", stacklevel=3)
 
+    def _summary(self, result: SlamResult, finished: bool, stopped: str | None = None) -> dict:
+        wall_s = time.perf_counter() - self.started
+        timings = self.timer.report()
+        skipped, frames = self.skipped, len(self.sequence)
+        return run_summary(result, frames, skipped, self.interrupted, wall_s, timings, finished, stopped)
+
     # ----------------------------------------------------------------- helpers
-    def _optimised_frame_poses(self) -> np.ndarray:
-        """The final optimisation, then every frame's pose from the keyframe corrections."""
+    def _frame_poses(self, final: bool = True) -> np.ndarray:
+        """The final optimisation (``final``), then every frame's pose from the keyframe corrections."""
         odometry = self._odometry()
         if not self.keyframe_frames:
             return odometry.copy()
-        self.closer.graph.optimize(iterations=self.config.final_iterations)
-        return self.closer.graph.interpolate(np.asarray(self.stamps, dtype=np.float64), odometry)
+        if final:
+            self.closer.graph.optimize(iterations=self.config.final_iterations)
+        return self.closer.graph.interpolate(self._stamps(), odometry)
 
     def _odometry(self) -> np.ndarray:
         return np.stack(self.odometry_poses) if self.odometry_poses else np.zeros((0, 4, 4))
+
+    def _stamps(self) -> np.ndarray:
+        return fill_unknown_stamps(self.stamps, self.sequence.sensor.rate_hz)
 
     def _result(self, poses: np.ndarray) -> SlamResult:
         return SlamResult(
@@ -136,7 +176,7 @@ class SlamPipeline:
             descriptor=self.descriptor.name,
             poses=poses,
             odometry_poses=self._odometry(),
-            stamps=np.asarray(self.stamps, dtype=np.float64),
+            stamps=self._stamps(),
             gt_poses=ground_truth_in_first_frame(self.sequence, len(poses)),
             keyframe_frames=list(self.keyframe_frames),
             constraints=list(self.closer.constraints),
@@ -161,11 +201,18 @@ def run_slam(
     weights: str | os.PathLike[str] | None = None,
     progress: bool = True,
     max_frames: int | None = None,
+    overwrite: bool = False,
+    started: Callable[[Path], None] | None = None,
 ) -> SlamResult:
     """Run SLAM with loop closure on a sequence (object or URI) and write the outputs folder.
 
+    Everything the run needs is checked before the first frame: ``max_frames``, the stamps (where the sequence
+    knows them without reading the frames) and the outputs folder (`loopclosure.slam.run_folder`).
+
     Args:
         out_dir: the outputs folder; None: a new ``results/<date>_<time>`` with ``results/latest`` pointing at it.
+            A folder holding an earlier run's outputs is an `OutputFolderError` unless ``overwrite``.
+        started: called with the outputs folder once everything is checked, before the first frame.
         descriptor: a `Descriptor`, or ``"scancontext"`` / ``"minkunext-si"``; None picks Scan Context (see
             `loopclosure.slam.descriptors.choose_descriptor`).
         weights: a MinkUNeXt-SI checkpoint (with a descriptor name or None).
@@ -176,7 +223,11 @@ def run_slam(
     config = config or SlamConfig()
     if isinstance(sequence, str):
         sequence = open_sequence(sequence)
+    count = frames_to_read(sequence, max_frames)
+    check_stamps(sequence, count)
     chosen = slam_descriptor(descriptor, weights, sequence.sensor)
-    folder = new_run_folder() if out_dir is None else Path(out_dir)
-    count = len(sequence) if max_frames is None else min(max_frames, len(sequence))
+    needed = expected_output_bytes(count, config.output.save_map)
+    folder = outputs_folder(out_dir, RUN_FILES, needed, overwrite)
+    if started is not None:
+        started(folder)
     return SlamPipeline(sequence, config, chosen, folder, count, progress).run()

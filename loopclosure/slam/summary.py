@@ -21,8 +21,15 @@ def run_summary(
     interrupted: str | None,
     wall_s: float,
     timings: dict,
+    finished: bool = True,
+    stopped_by: str | None = None,
 ) -> dict:
-    """The content of summary.json; ``metrics``, ``loops_false`` and ``loop_errors`` only with ground truth."""
+    """The content of summary.json; ``metrics``, ``loops_false`` and ``loop_errors`` only with ground truth.
+
+    ``finished``: the run processed every frame it was given. A run that did not finish says what stopped it
+    in ``stopped_by`` (``SIGINT``, ``SIGTERM``, ``SIGHUP`` or ``error``, with ``interrupted`` the message); with
+    ``stopped_by`` null it is still running, or was killed outright after this summary was flushed.
+    """
     frames = len(result.poses)
     accepted = result.accepted_loops
     summary = {
@@ -37,6 +44,8 @@ def run_summary(
         "candidates": len(result.constraints),
         "loops_accepted": len(accepted),
         "loops_rejected": len(result.constraints) - len(accepted),
+        "finished": finished,
+        "stopped_by": stopped_by,
         "interrupted": interrupted,
         "wall_s": wall_s,
         "fps": frames / wall_s if wall_s > 0 else float("nan"),

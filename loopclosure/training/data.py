@@ -125,11 +125,15 @@ class ScanSet:
             return
         import multiprocessing
 
+        from odometry.base.processes import lifeline, tie_to_parent
+
         jobs = [
             (self.sequences[k].uri, [int(self.frame[i]) for i in elements], [self.cache_path(i) for i in elements])
             for k, elements in missing.items()
         ]
-        with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+        context = multiprocessing.get_context("spawn")
+        # The renderers end with this process, however it ends (odometry.base.processes).
+        with context.Pool(min(workers, len(jobs)), tie_to_parent, (lifeline(context),)) as pool:
             for done in pool.imap_unordered(_cache_sequence_frames, jobs):
                 if progress is not None:
                     progress(done)

@@ -11,7 +11,8 @@ from os import PathLike
 
 
 class LoopClosureError(Exception):
-    """Base class of every error raised by this library for bad input or configuration."""
+    """Base class of every error raised by this library for bad input or configuration, or for a run that
+    cannot go on (its outputs folder, a worker process)."""
 
     def __init__(self, message: str, *, path: str | PathLike[str] | None = None, frame: int | None = None):
         self.path = None if path is None else str(path)
@@ -63,6 +64,16 @@ class WeightsError(LoopClosureError, ValueError):
 
 class MapFileError(DataError):
     """A saved map file is corrupted, truncated or of an incompatible version."""
+
+
+class OutputFolderError(LoopClosureError, OSError):
+    """A run's outputs folder cannot take its outputs: not a folder, not writable, too little room, or holding
+    the outputs of an earlier run (checked before the first frame), or a write failed during the run."""
+
+
+class WorkerDiedError(LoopClosureError, RuntimeError):
+    """A worker process of a run (the odometry process, a read-ahead worker) ended without a result: killed,
+    out of memory, or crashed."""
 
 
 class DroppedPointsWarning(UserWarning):

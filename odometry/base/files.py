@@ -20,30 +20,48 @@ from pathlib import Path
 
 import numpy as np
 
-from odometry.base.errors import DataError, FileFormatError
+from odometry.base.errors import DataError, FileFormatError, OutputFolderError
 
 
 @contextmanager
 def atomic_write(path: str | os.PathLike[str], mode: str = "w") -> Iterator:
     """Write to a temporary file beside ``path`` and rename it into place when the block succeeds.
 
-    An interrupted run never leaves a half-written output: either the old file or the new one exists.
+    An interrupted run never leaves a half-written output: either the old file or the new one exists (a
+    process killed outright may leave the temporary ``.NAME.*.tmp``, which the next run in that folder
+    removes). A write that fails (no room, read-only, a folder where the file should be) is an
+    `OutputFolderError` naming ``path``.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with writing(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     # mkstemp creates 0600 files; outputs get the permissions of an ordinary open() under the user's umask.
     umask = os.umask(0)
     os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
     try:
-        with os.fdopen(fd, mode) as handle:
-            yield handle
-        os.replace(tmp, path)
+        with writing(path):
+            os.chmod(tmp, 0o666 & ~umask)
+            with os.fdopen(fd, mode) as handle:
+                yield handle
+            os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+@contextmanager
+def writing(path: str | os.PathLike[str], what: str = "file") -> Iterator[None]:
+    """Turn the `OSError` of writing ``path`` into an `OutputFolderError` naming it."""
+    try:
+        yield
+    except OutputFolderError:
+        raise
+    except IsADirectoryError:
+        raise OutputFolderError(f"cannot write the {what}: a folder of that name is in the way", path=path) from None
+    except OSError as err:
+        raise OutputFolderError(f"cannot write the {what}: {err.strerror or err}", path=path) from None
 
 
 def write_json(path: str | os.PathLike[str], data, sort_keys: bool = False, indent: int | None = 2) -> None:

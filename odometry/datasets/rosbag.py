@@ -14,8 +14,10 @@ header stamp at zero or let it jump back).
 
 Frames are read by streaming through the bag: in-order access is one pass; going back restarts the pass.
 `stamps` costs one pass the first time it is asked for. Stamps must strictly increase in bag order: a
-message whose stamp is not later than the one before is a `StampError` naming the bag, the topic and the
-message, raised when that message is read (or by `stamps`, which reads them all).
+message whose stamp is not later than the last good one before it is a `StampError` naming the bag, the topic
+and the message, raised when that message is read (the frames after it read on), or by `stamps`, which reads
+them all. The first two messages are read when the bag is opened, so that a driver that leaves every header
+stamp at zero is an error at once, not a frame into a run.
 """
 
 from __future__ import annotations
@@ -148,6 +150,8 @@ def _stamp(msg: Any) -> float:
 
 
 class RosbagSequence(Sequence):
+    stamps_known = False
+
     def __init__(
         self,
         path: Path,
@@ -183,6 +187,8 @@ class RosbagSequence(Sequence):
         self.name = f"{self.path.stem}{topic.replace('/', '_')}"
         self._connections = [c for c in reader.connections if c.topic == topic]
         self._count = sum(c.msgcount for c in self._connections)
+        for _ in zip(range(2), self._messages(strict=True), strict=False):
+            pass
 
     def _open(self):
         if self._reader is None:
@@ -202,40 +208,56 @@ class RosbagSequence(Sequence):
     def __len__(self) -> int:
         return self._count
 
-    def _messages(self) -> Iterator[tuple[float, Any]]:
-        """(stamp, message) in bag order; a stamp not later than the one before it is a `StampError`."""
+    def _messages(self, strict: bool) -> Iterator[tuple[float, Any] | DataError]:
+        """(stamp, message) in bag order; a message that cannot be decoded, or whose stamp is not later than the
+        last good one, is its `DataError`: raised (``strict``) or yielded in its place."""
         reader = self._open()
         previous = None
         for index, (connection, recorded_ns, raw) in enumerate(reader.messages(connections=self._connections)):
             try:
-                msg = reader.deserialize(raw, connection.msgtype)
-            except Exception as err:
-                raise FileFormatError(f"cannot decode a {connection.msgtype} message: {err}", path=self.path) from None
-            stamp = recorded_ns * 1e-9 if self.stamp_source == "bag" else _stamp(msg)
-            if previous is not None and not stamp > previous:
-                hint = "" if self.stamp_source == "bag" else "; stamp=bag takes the times the bag recorded instead"
-                raise StampError(
-                    f"message {index} of {self.topic}: {self.stamp_source} stamp {stamp!r} is not later than the one "
-                    f"before it ({previous!r}){hint}",
-                    path=self.path,
-                    frame=index,
-                )
+                msg, stamp = self._decode(connection, recorded_ns, raw, index, previous)
+            except DataError as err:
+                if strict:
+                    raise
+                yield err
+                continue
             previous = stamp
             yield stamp, msg
 
+    def _decode(self, connection, recorded_ns: int, raw: bytes, index: int, previous: float | None):
+        try:
+            msg = self._open().deserialize(raw, connection.msgtype)
+        except Exception as err:
+            raise FileFormatError(
+                f"message {index}: cannot decode a {connection.msgtype} message: {err}", path=self.path, frame=index
+            ) from None
+        stamp = recorded_ns * 1e-9 if self.stamp_source == "bag" else _stamp(msg)
+        if previous is not None and not stamp > previous:
+            hint = "" if self.stamp_source == "bag" else "; stamp=bag takes the times the bag recorded instead"
+            raise StampError(
+                f"message {index} of {self.topic}: {self.stamp_source} stamp {stamp!r} is not later than the one "
+                f"before it ({previous!r}){hint}",
+                path=self.path,
+                frame=index,
+            )
+        return msg, stamp
+
     def _message(self, index: int) -> tuple[float, Any]:
         if self._cursor is None or index < self._position:
-            self._cursor, self._position = self._messages(), 0
+            self._cursor, self._position = self._messages(strict=False), 0
         while self._position < index:
             next(self._cursor)
             self._position += 1
         self._position += 1
-        return next(self._cursor)
+        item = next(self._cursor)
+        if isinstance(item, DataError):
+            raise item
+        return item
 
     @property
     def stamps(self) -> np.ndarray:
         if self._stamps is None:
-            self._stamps = np.asarray([stamp for stamp, _ in self._messages()], dtype=np.float64)
+            self._stamps = np.asarray([stamp for stamp, _ in self._messages(strict=True)], dtype=np.float64)
         return self._stamps
 
     def _frame(self, stamped: tuple[float, Any], index: int) -> Frame:
@@ -253,7 +275,7 @@ class RosbagSequence(Sequence):
         return self._frame(self._message(index), index)
 
     def __iter__(self) -> Iterator[Frame]:
-        for index, stamped in enumerate(self._messages()):
+        for index, stamped in enumerate(self._messages(strict=True)):
             yield self._frame(stamped, index)
 
 

@@ -111,23 +111,35 @@ def _bag_with_stamps(tmp_path: Path, header_ns: list[int]) -> Path:
 
 
 @pytest.mark.parametrize("header_ns", [[0, 0, 0], [3 * 10**9, 2 * 10**9, 10**9]], ids=["zero", "backwards"])
-def test_header_stamps_that_do_not_increase(tmp_path: Path, header_ns: list[int]):
+def test_header_stamps_that_do_not_increase_are_an_error_at_open(tmp_path: Path, header_ns: list[int]):
     from odometry.base.errors import StampError
 
     bag = _bag_with_stamps(tmp_path, header_ns)
-    sequence = open_sequence(f"rosbag:{bag}")
     with pytest.raises(StampError, match="message 1 of /points: header stamp .* stamp=bag") as info:
-        sequence.stamps  # noqa: B018
+        open_sequence(f"rosbag:{bag}")
     assert info.value.path == str(bag) and info.value.frame == 1
-    sequence[0]  # the first message is readable; streaming stops at the second
-    with pytest.raises(StampError, match="message 1"):
-        list(sequence)
     # stamp=bag: the times the bag recorded, 1 ms apart.
     recorded = open_sequence(f"rosbag:{bag}?stamp=bag")
     np.testing.assert_allclose(recorded.stamps - T0, [0.0, 1e-3, 2e-3], atol=1e-6)
     assert [frame.stamp for frame in recorded] == list(recorded.stamps)
     with pytest.raises(ConfigError, match="stamp='receive': expected header or bag"):
         open_sequence(f"rosbag:{bag}?stamp=receive")
+
+
+def test_a_later_stamp_that_goes_back_fails_that_frame_only(tmp_path: Path):
+    from odometry.base.errors import StampError
+
+    bag = _bag_with_stamps(tmp_path, [10**9, 2 * 10**9, 15 * 10**8, 3 * 10**9])
+    sequence = open_sequence(f"rosbag:{bag}")
+    with pytest.raises(StampError, match="message 2 of /points") as info:
+        sequence.stamps  # noqa: B018
+    assert info.value.frame == 2
+    assert sequence[1].stamp == 2.0
+    with pytest.raises(StampError, match="message 2 of /points: header stamp 1.5 is not later .* \\(2.0\\)"):
+        sequence[2]
+    assert sequence[3].stamp == 3.0  # compared with the last good stamp; the stream goes on
+    with pytest.raises(StampError, match="message 2"):
+        list(sequence)
 
 
 def test_unknown_and_repeated_options_on_a_bag(tmp_path: Path):
