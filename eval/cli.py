@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from eval import commands
-from loopclosure.cli import version_option
+from loopclosure.cli import ClearErrors, version_option
 
 EXAMPLES = """Examples:
 
@@ -20,7 +20,7 @@ EXAMPLES = """Examples:
   loopclosure-eval sim preview "sim:town?seed=1" out/preview
 """
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, epilog=EXAMPLES)
+app = typer.Typer(cls=ClearErrors, add_completion=False, no_args_is_help=True, help=__doc__, epilog=EXAMPLES)
 
 
 @app.callback()
@@ -32,7 +32,9 @@ def main(version: bool = version_option("loopclosure-eval")) -> None:
 commands.register(app)
 
 
-sim_app = typer.Typer(add_completion=False, no_args_is_help=True, help="The LiDAR simulator: export and preview.")
+sim_app = typer.Typer(
+    cls=ClearErrors, add_completion=False, no_args_is_help=True, help="The LiDAR simulator: export and preview."
+)
 app.add_typer(sim_app, name="sim")
 
 
@@ -54,7 +56,7 @@ def sim_export(
 def sim_preview(
     uri: str = typer.Argument("sim:town", help="a sim: URI"),
     out_dir: str = typer.Argument(..., help="folder for world.png and scan_XXXXXX.png"),
-    frame: int = typer.Option(None, help="frame to show as range/intensity images (default: a third in)"),
+    frame: int = typer.Option(None, min=0, help="frame to show as range/intensity images (default: a third in)"),
 ) -> None:
     """Bird's-eye picture of the world with the route and revisits, and one scan as range/intensity images."""
     from odometry.datasets import open_sequence

@@ -13,6 +13,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from loopclosure.cli import positive
 from odometry.base.errors import LoopClosureError
 from odometry.base.files import write_json
 
@@ -55,7 +56,7 @@ def trajectory(
     est: Path = typer.Option(..., "--est", help="estimated trajectory, same format"),
     fmt: str = typer.Option("auto", "--format", help="kitti | tum | auto (by the number of columns)"),
     align: str = typer.Option("se3", help="se3 | sim3 | origin | none"),
-    max_diff: float = typer.Option(0.01, help="TUM: largest stamp difference (s) that associates two poses"),
+    max_diff: float = typer.Option(0.01, min=0, help="TUM: largest stamp difference (s) that associates two poses"),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
     plot: Path = typer.Option(None, "--plot", help="write a PNG of both trajectories (aligned) and the error"),
 ) -> None:
@@ -112,9 +113,13 @@ def _long_enough(poses: np.ndarray) -> bool:
 def loops(
     run: Path = typer.Argument(..., help="a SLAM run folder or its loops.csv"),
     gt_poses: Path = typer.Option(..., "--gt-poses", help="ground-truth poses of every frame (KITTI format)"),
-    revisit: float = typer.Option(3.0, help="a closure is correct when its frames are at most this far apart (m)"),
-    exclusion_s: float = typer.Option(30.0, help="revisits must be at least this many seconds apart"),
-    rate_hz: float = typer.Option(10.0, help="frame rate used for stamps when the run has no poses_tum.txt"),
+    revisit: float = typer.Option(
+        3.0, callback=positive, help="a closure is correct when its frames are at most this far apart (m)"
+    ),
+    exclusion_s: float = typer.Option(30.0, min=0, help="revisits must be at least this many seconds apart"),
+    rate_hz: float = typer.Option(
+        10.0, callback=positive, help="frame rate used for stamps when the run has no poses_tum.txt"
+    ),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
 ) -> None:
     """Precision and recall of the accepted loop closures, and how well descriptor distance separates loops."""
@@ -194,10 +199,12 @@ def recall(
     protocol: str = typer.Option("pnv", help="pnv | kitti | loops"),
     descriptor: str = typer.Option("scancontext", help="scancontext | minkunext-si"),
     weights: Path = typer.Option(None, help="MinkUNeXt-SI checkpoint (implies minkunext-si)"),
-    radius: float = typer.Option(None, help="true-positive radius (m); default: the paper's for the dataset"),
-    every: int = typer.Option(1, help="use every N-th scan"),
-    exclusion_s: float = typer.Option(30.0, help="loops: exclusion window (s)"),
-    revisit: float = typer.Option(3.0, help="loops: revisit radius (m)"),
+    radius: float = typer.Option(
+        None, callback=positive, help="true-positive radius (m); default: the paper's for the dataset"
+    ),
+    every: int = typer.Option(1, min=1, help="use every N-th scan"),
+    exclusion_s: float = typer.Option(30.0, min=0, help="loops: exclusion window (s)"),
+    revisit: float = typer.Option(3.0, callback=positive, help="loops: revisit radius (m)"),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
     plot: Path = typer.Option(None, "--plot", help="PNG: Recall@N curve (pnv, kitti) or PR curve (loops)"),
     save_gt: Path = typer.Option(None, "--save-gt", help="loops: write the ground truth used (.json or .npz)"),
@@ -346,7 +353,7 @@ def paper_tables(
     nclt: Path = typer.Option(None, help="NCLT root (date folders)"),
     arvc: Path = typer.Option(None, help="ARVC root (one folder per run)"),
     boxes: Path = typer.Option(None, help='JSON {"usyd": [[northing, easting, half_width], ...], ...}'),
-    every: int = typer.Option(1, help="use every N-th scan (quick looks; the paper uses all)"),
+    every: int = typer.Option(1, min=1, help="use every N-th scan (quick looks; the paper uses all)"),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
 ) -> None:
     """Recall@1 / Recall@1% tables laid out like the paper's (training, KITTI, NCLT/ARVC generalisation)."""
@@ -406,7 +413,7 @@ def compare(
     out: Path = typer.Option(Path("compare"), "--out", help="folder for the runs and report.md"),
     baselines: bool = typer.Option(True, help="also run kiss-slam 0.0.2 and map_closures 2.2.0"),
     create_venv: bool = typer.Option(False, help="build ~/.cache/loopclosure/baselines-venv if missing (~1 GB)"),
-    max_frames: int = typer.Option(None, help="our pipeline: only the first N frames"),
+    max_frames: int = typer.Option(None, min=1, help="our pipeline: only the first N frames"),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
 ) -> None:
     """All methods on one sequence: KISS-ICP odometry, ours + Scan Context / MinkUNeXt-SI, kiss-slam, MapClosures."""

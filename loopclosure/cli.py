@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 from rich.console import Console
 from rich.table import Table
+from typer.core import TyperGroup
 
 from loopclosure import __version__
 from odometry.base.errors import LoopClosureError
@@ -25,8 +26,32 @@ EXAMPLES = """Examples:
   loopclosure localize results/latest/map.lcmap "sim:campus?sessions=2&session=1"
 """
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, epilog=EXAMPLES)
 console = Console()
+
+
+class ClearErrors(TyperGroup):
+    """A command group whose commands end on bad input with one clear line and exit status 2, no traceback:
+    the library's `LoopClosureError`s, and the `OSError` of a file a command reads or writes (a commands's own
+    ``try`` may say more, such as where the outputs are)."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except LoopClosureError as err:
+            fail(err)
+        except OSError as err:
+            console.print(f"[bold red]error:[/] {err.filename}: {err.strerror}" if err.filename else f"error: {err}")
+            raise typer.Exit(2) from None
+
+
+def positive(value: float | None) -> float | None:
+    """Option callback: a number that must be above zero (a radius, a rate)."""
+    if value is not None and not value > 0:
+        raise typer.BadParameter(f"must be above 0, got {value}")
+    return value
+
+
+app = typer.Typer(cls=ClearErrors, add_completion=False, no_args_is_help=True, help=__doc__, epilog=EXAMPLES)
 
 #: The demo: the simulated town through a VLP-16, whose sweeps render and register fast enough for the whole
 #: 1.2 km drive (revisits included) to run in minutes on a laptop-class CPU. (``sim:town`` alone is an HDL-64E.)
@@ -77,7 +102,7 @@ OVERWRITE = typer.Option(
 @app.command()
 def info(
     uri: str = typer.Argument(..., help="sequence URI, e.g. kitti:/data/kitti?seq=00 or sim:town"),
-    max_frames: int = typer.Option(None, help="read at most this many frames, spread over the sequence"),
+    max_frames: int = typer.Option(None, min=1, help="read at most this many frames, spread over the sequence"),
 ) -> None:
     """Print a summary table of a sequence."""
     from odometry.base.progress import progress_bar
@@ -119,7 +144,7 @@ def slam(
     ),
     weights: Path = typer.Option(None, help="MinkUNeXt-SI checkpoint"),
     config: Path = typer.Option(None, "--config", help="YAML config (see dump-config)"),
-    max_frames: int = typer.Option(None, help="process only the first N frames"),
+    max_frames: int = typer.Option(None, min=1, help="process only the first N frames"),
     overwrite: bool = OVERWRITE,
 ) -> None:
     """Run LiDAR SLAM with loop closure and write poses, loops, pose graph, map and summary.
@@ -178,7 +203,7 @@ def localize(
         None, "--out", help="outputs folder; default: a new results/localize/<date>_<time>, linked as latest"
     ),
     config: Path = typer.Option(None, "--config", help="YAML config (front end settings are used)"),
-    max_frames: int = typer.Option(None, help="process only the first N frames"),
+    max_frames: int = typer.Option(None, min=1, help="process only the first N frames"),
     overwrite: bool = OVERWRITE,
 ) -> None:
     """Relocalise a new sequence against a saved map; prints one row per keyframe attempt, writes poses."""
@@ -220,7 +245,7 @@ def localize(
 @app.command()
 def train(
     config: Path = typer.Argument(..., help="training YAML, e.g. loopclosure/configs/train_sim_multisensor.yaml"),
-    epochs: int = typer.Option(None, help="override the config's epoch count"),
+    epochs: int = typer.Option(None, min=1, help="override the config's epoch count"),
 ) -> None:
     """Train MinkUNeXt-SI (resumes from OUT_DIR/last.pt). Multi-GPU/CPU: torchrun -m loopclosure.training."""
     from loopclosure.training.runner import train as train_from_config
@@ -233,7 +258,7 @@ def train(
         console.print(f"trained {len(results)} epoch(s); last loss {results[-1].loss:.4f}")
 
 
-map_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Saved keyframe maps: info, merge.")
+map_app = typer.Typer(cls=ClearErrors, add_completion=False, no_args_is_help=True, help="Saved keyframe maps.")
 app.add_typer(map_app, name="map")
 
 

@@ -82,3 +82,12 @@ def check_stamps(sequence: Sequence, count: int) -> None:
     if sequence.stamps_known:
         where = getattr(sequence, "uri", "") or sequence.name
         check_increasing(np.asarray(sequence.stamps)[:count], where, lambda k: f"frame {k}")
+
+
+def check_registered(skipped: list[tuple[int, str]], frames: int, where: str) -> None:
+    """A run whose every frame was skipped produced nothing useful: `DataError` with the first reason."""
+    if frames and len(skipped) == frames:
+        frame, reason = skipped[0]
+        raise DataError(
+            f"no frame could be registered: all {frames} were skipped (frame {frame}: {reason})", path=where
+        )

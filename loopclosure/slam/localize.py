@@ -19,7 +19,7 @@ import numpy as np
 from loopclosure.closer import LocalizationResult, LoopCloser
 from loopclosure.slam.config import SlamConfig
 from loopclosure.slam.descriptors import torch_threads
-from loopclosure.slam.frames import check_stamps, fill_unknown_stamps
+from loopclosure.slam.frames import check_registered, check_stamps, fill_unknown_stamps
 from loopclosure.slam.odometry_process import odometry_stream
 from loopclosure.slam.run_folder import outputs_folder
 from loopclosure.slam.timing import StageTimer
@@ -104,6 +104,7 @@ class Relocalisation:
         self.stamps: list[float] = []
         self.odometry: list[np.ndarray] = []
         self.map_from_odom: list[np.ndarray | None] = []
+        self.skipped: list[tuple[int, str]] = []
         self.T_map_odom: np.ndarray | None = None
         self.started = self.flushed = time.perf_counter()
 
@@ -118,7 +119,9 @@ class Relocalisation:
                     warnings.warn(f"writing the partial outputs failed: {write_err}", stacklevel=2)
                 raise
             with deferring_stops():
-                return self._write()
+                result = self._write()
+        check_registered(self.skipped, len(result.stamps), result.summary["sequence"])
+        return result
 
     def _steps(self, progress: bool) -> None:
         with (
@@ -128,6 +131,8 @@ class Relocalisation:
         ):
             task = bar.add_task("localize", total=self.count, unit="frames", visible=progress)
             for step in steps:
+                if step.skipped:
+                    self.skipped.append((step.frame_index, step.reason))
                 if step.keyframe is not None:
                     found = self.closer.localize(step.keyframe.points, step.keyframe.intensity)
                     self.attempts.append((step.frame_index, found))
@@ -151,6 +156,7 @@ class Relocalisation:
             "sequence": getattr(self.sequence, "uri", "") or self.sequence.name,
             "frames": len(stamps),
             "frames_in_sequence": len(self.sequence),
+            "frames_skipped": len(self.skipped),
             "keyframes_tried": len(result.attempts),
             "keyframes_localised": result.successes,
             "finished": finished and stopped is None,

@@ -28,14 +28,13 @@ from loopclosure.closer import LoopCloser
 from loopclosure.descriptor import Descriptor
 from loopclosure.slam.config import SlamConfig
 from loopclosure.slam.descriptors import slam_descriptor, torch_threads
-from loopclosure.slam.frames import check_stamps, fill_unknown_stamps
+from loopclosure.slam.frames import check_registered, check_stamps, fill_unknown_stamps
 from loopclosure.slam.odometry_process import odometry_stream
 from loopclosure.slam.outputs import RUN_FILES, write_outputs
 from loopclosure.slam.result import SlamResult
 from loopclosure.slam.run_folder import expected_output_bytes, outputs_folder
 from loopclosure.slam.summary import run_summary
 from loopclosure.slam.timing import StageTimer, TimedDescriptor
-from odometry.base.errors import DataError
 from odometry.base.geometry import invert
 from odometry.base.processes import deferring_stops, stop_on_signals, stopped_by
 from odometry.base.progress import progress_bar
@@ -82,12 +81,7 @@ class SlamPipeline:
                 self._finish_after(err)
                 raise
             result = self._finish()
-        if self.skipped and len(self.skipped) == len(result.poses):
-            frame, reason = self.skipped[0]
-            raise DataError(
-                f"no frame could be registered: all {len(self.skipped)} were skipped (frame {frame}: {reason})",
-                path=result.sequence,
-            )
+        check_registered(self.skipped, len(result.poses), result.sequence)
         return result
 
     # ----------------------------------------------------------------- the steps

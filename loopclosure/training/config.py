@@ -33,10 +33,10 @@ class DataConfig(YamlConfig):
         description="sequence URIs; a sim:campus?sessions=N URI without session= stands for all its sessions",
     )
     val: list[str] = Field(default_factory=list, description="validation URIs (else: the test regions of train)")
-    min_spacing_m: float = Field(5.0, description="keep one scan every this many metres along each sequence")
+    min_spacing_m: float = Field(5.0, ge=0, description="keep one scan every this many metres along each sequence")
     take_every: int = Field(1, ge=1, description="then keep every k-th of those scans (a quick smaller set)")
-    positive_radius_m: float = Field(10.0, description="positives lie within this distance (USyd/Oxford: 10)")
-    non_negative_radius_m: float = Field(25.0, description="negatives lie beyond this (USyd 25, Oxford 50)")
+    positive_radius_m: float = Field(10.0, gt=0, description="positives lie within this distance (USyd/Oxford: 10)")
+    non_negative_radius_m: float = Field(25.0, gt=0, description="negatives lie beyond this (USyd 25, Oxford 50)")
     positives_same_sensor: bool = Field(
         False,
         description="positives only between scans of one LiDAR model (another model's scans of the place are "
@@ -44,7 +44,7 @@ class DataConfig(YamlConfig):
         "protocol of eval.bench.recall. False: the paper's single-sensor setting, every near scan a positive",
     )
     test_regions: list[TestRegionConfig] = Field(default_factory=list, description="held-out places")
-    test_buffer_m: float = Field(10.0, description="elements this close to a test region are dropped")
+    test_buffer_m: float = Field(10.0, ge=0, description="elements this close to a test region are dropped")
     cache_dir: str | None = Field(
         "~/.cache/loopclosure/train", description="cache of the read/rendered scans (None: no cache)"
     )
@@ -52,16 +52,16 @@ class DataConfig(YamlConfig):
 
 
 class LossConfig(YamlConfig):
-    tau: float = 0.01
-    positives_per_query: int = 4
+    tau: float = Field(0.01, gt=0)
+    positives_per_query: int = Field(4, ge=1)
     similarity: Literal["euclidean", "cosine"] = "euclidean"
 
 
 class OptimConfig(YamlConfig):
-    lr: float = 1e-3
-    weight_decay: float = Field(1e-4, description="coupled L2 (Adam, not AdamW), as the authors")
+    lr: float = Field(1e-3, gt=0)
+    weight_decay: float = Field(1e-4, ge=0, description="coupled L2 (Adam, not AdamW), as the authors")
     milestones: list[int] = Field(default_factory=lambda: [250, 350], description="MultiStepLR epochs")
-    gamma: float = 0.1
+    gamma: float = Field(0.1, gt=0)
 
 
 class TrainConfig(YamlConfig):
@@ -70,13 +70,13 @@ class TrainConfig(YamlConfig):
     kind = "training config"
 
     seed: int = 42
-    epochs: int = 400
-    batch_size: int = Field(2048, description="global batch (all ranks together), even")
-    chunk_size: int = Field(16, description="clouds per forward pass (multi-staged backprop, BN population)")
-    val_chunk_size: int = 16
-    val_every: int = Field(1, description="validation recall every this many epochs (0: never)")
+    epochs: int = Field(400, ge=1)
+    batch_size: int = Field(2048, ge=2, description="global batch (all ranks together), even")
+    chunk_size: int = Field(16, ge=1, description="clouds per forward pass (multi-staged backprop, BN population)")
+    val_chunk_size: int = Field(16, ge=1)
+    val_every: int = Field(1, ge=0, description="validation recall every this many epochs (0: never)")
     device: str = Field("auto", description="auto: cuda when available, else cpu")
-    threads: int | None = Field(None, description="torch CPU threads (None: torch's default)")
+    threads: int | None = Field(None, ge=1, description="torch CPU threads (None: torch's default)")
     out_dir: str = Field("runs/minkunext-si", description="checkpoints, log.csv, final weights")
     final_weights: str | None = Field(None, description="also write the final model here (with header)")
     resume: bool = Field(True, description="continue from out_dir/last.pt when it exists")

@@ -13,6 +13,7 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import LightSource, ListedColormap  # noqa: E402
 from skimage.exposure import equalize_hist  # noqa: E402
 
+from odometry.base.errors import ConfigError  # noqa: E402
 from odometry.sim.materials import Material  # noqa: E402
 from odometry.sim.raycast import WorldScene  # noqa: E402
 
@@ -168,4 +169,6 @@ def preview(sequence, out_dir: str | Path, index: int | None = None) -> list[Pat
     """Write ``world.png`` and ``scan_XXXXXX.png`` into ``out_dir``."""
     out_dir = Path(out_dir)
     index = len(sequence) // 3 if index is None else index
+    if not 0 <= index < len(sequence):
+        raise ConfigError(f"frame {index} is not a frame of {sequence.name}, which has {len(sequence)}")
     return [plot_world(sequence, out_dir / "world.png"), plot_scan(sequence, index, out_dir / f"scan_{index:06d}.png")]
