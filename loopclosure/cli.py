@@ -289,8 +289,11 @@ def map_merge(
     """Merge a second session's map into the first (inter-session loops anchor it) and save the result."""
     from loopclosure.closer import LoopCloser
     from loopclosure.merge import merge_maps
+    from loopclosure.slam.run_folder import prepare_output_file
 
     try:
+        sizes = [path.stat().st_size for path in (first, second) if path.is_file()]
+        prepare_output_file(out, 2 * sum(sizes))  # before the merge: the new map is about both together
         merged = LoopCloser.load(first)
         links = merge_maps(merged, LoopCloser.load(second))
         merged.save(out)

@@ -80,6 +80,19 @@ def prepare_run_folder(
     return folder
 
 
+def prepare_output_file(path: str | os.PathLike[str], needed_bytes: int) -> Path:
+    """Check that a one-file output (a merged map) can be written at ``path`` before the work that makes it:
+    not a folder, its folder writable (created when missing), room on its disk."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputFolderError("is a folder: name the file to write", path=path)
+    with writing(path.parent, "folder"):
+        path.parent.mkdir(parents=True, exist_ok=True)
+    check_writable(path.parent)
+    check_room(path.parent, needed_bytes)
+    return path
+
+
 def temporary_files(folder: Path, run_files: Iterable[str]) -> list[Path]:
     """The temporary files of ``run_files`` in ``folder`` (left there by a run killed while writing)."""
     return sorted(p for name in run_files for p in folder.glob(f".{name}.*.tmp") if p.is_file())

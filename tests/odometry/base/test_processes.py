@@ -1,0 +1,161 @@
+"""Children that end with their parent (kernel parent-death signal, and the lifeline pipe where that is not
+available), and the stop signals of a run (SIGTERM / SIGHUP as Ctrl-C, deferred while outputs are written)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from odometry.base import processes
+from odometry.base.processes import StopRequested, deferring_stops, stop_on_signals, stopped_by
+
+ROOT = Path(__file__).resolve().parents[3]
+posix_only = pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="POSIX signals")
+
+# A parent that starts two tied children (one of which starts a tied grandchild), prints their pids, then
+# waits to be killed. ``sys.argv[1]`` == "pipe" leaves the kernel's parent-death signal out.
+FAMILY = """
+import multiprocessing, os, sys, time
+from odometry.base import processes
+
+def grandchild(line):
+    processes.tie_to_parent(line)
+    time.sleep(600)
+
+def child(line, pids):
+    processes.tie_to_parent(line)
+    context = multiprocessing.get_context("fork")
+    nested = context.Process(target=grandchild, args=(processes.lifeline(context),))
+    nested.start()
+    pids.put(nested.pid)
+    time.sleep(600)
+
+if __name__ == "__main__":
+    processes.USE_PRCTL = sys.argv[1] != "pipe"
+    context = multiprocessing.get_context(sys.argv[2])
+    pids = context.Queue()
+    kids = [context.Process(target=child, args=(processes.lifeline(context), pids)) for _ in range(2)]
+    for kid in kids:
+        kid.start()
+    family = [kid.pid for kid in kids] + [pids.get(timeout=60) for _ in kids]
+    print(" ".join(map(str, family)), flush=True)
+    time.sleep(600)
+"""
+
+
+def process_alive(pid: int) -> bool:
+    """The process exists and is not a zombie (a killed orphan may wait for its new parent to reap it)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return stat.rpartition(")")[2].split()[0] != "Z"
+
+
+def wait_until_gone(pids: list[int], timeout_s: float = 10.0) -> list[int]:
+    """The pids still alive after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        alive = [pid for pid in pids if process_alive(pid)]
+        if not alive:
+            return []
+        time.sleep(0.05)
+    return alive
+
+
+@posix_only
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
+@pytest.mark.parametrize(
+    ("tie", "start"), [("prctl", "fork"), ("pipe", "fork"), ("pipe", "spawn")], ids=["kernel", "pipe", "pipe-spawn"]
+)
+def test_children_and_grandchildren_end_when_the_parent_is_killed(tmp_path, tie, start):
+    script = tmp_path / "family.py"
+    script.write_text(FAMILY)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    parent = subprocess.Popen([sys.executable, str(script), tie, start], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        family = [int(pid) for pid in parent.stdout.readline().split()]
+        assert len(family) == 4 and all(process_alive(pid) for pid in family)
+        parent.kill()  # SIGKILL: no handler, no cleanup in the parent
+        parent.wait(timeout=30)
+        assert wait_until_gone(family) == []
+    finally:
+        parent.kill()
+        parent.wait()
+
+
+def test_a_child_whose_parent_died_before_the_tie_ends_at_once():
+    line = processes.lifeline()
+    line.parent_pid = -1  # as if the parent had gone before the child got to tie itself
+    pid = os.fork()
+    if pid == 0:  # the child
+        try:
+            processes.tie_to_parent(line)
+        finally:
+            os._exit(0)  # reached only if the tie did not end the child
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == processes.ORPHAN_EXIT_CODE
+
+
+@posix_only
+def test_sigterm_raises_stop_requested_inside_the_block_only():
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(StopRequested) as info:
+        with stop_on_signals():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler runs at the next bytecode: the sleep is cut short
+    assert info.value.signal_name == "SIGTERM" and stopped_by(info.value) == "SIGTERM"
+    assert isinstance(info.value, KeyboardInterrupt)  # so a stopped run is handled like Ctrl-C
+    assert signal.getsignal(signal.SIGTERM) == before
+    assert stopped_by(KeyboardInterrupt()) == "SIGINT" and stopped_by(ValueError("x")) == "error"
+
+
+@posix_only
+def test_an_application_handler_is_left_alone():
+    seen = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: seen.append(signum))
+    try:
+        with stop_on_signals():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.01)
+        assert seen == [signal.SIGTERM]
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+@posix_only
+def test_a_stop_during_writing_waits_for_the_block_to_end():
+    done = []
+    with pytest.raises(StopRequested):
+        with stop_on_signals():
+            with deferring_stops():
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.01)
+                done.append("written")  # the block goes on after the signal
+    assert done == ["written"]
+    with pytest.raises(KeyboardInterrupt):
+        with deferring_stops():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+            done.append("again")
+    assert done == ["written", "again"]
+
+
+@posix_only
+def test_a_second_ctrl_c_cuts_the_writing_short():
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with deferring_stops():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+            done.append("not reached")
+    assert done == []
+    assert signal.getsignal(signal.SIGINT) == signal.default_int_handler
