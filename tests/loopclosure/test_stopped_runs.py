@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _loop_world import GROUND_Z_OFFSET, world
+from _street import write_street
 from typer.testing import CliRunner
 
 from loopclosure.closer import LoopCloser
@@ -28,43 +28,17 @@ pytestmark = [
 ]
 
 ROOT = Path(__file__).resolve().parents[2]
-UNIQUE_SCANS = 60
 FRAMES = 4000  # far more than a test waits for: the runs are stopped long before their end
 # The CLI in a process of its own (the kernel's parent-death tie; tests/odometry/base/test_processes.py kills
 # process trees tied by the pipe alone).
 CLI = "from loopclosure.cli import app; app(prog_name='loopclosure')"
 
 
-def corridor_scans(folder: Path) -> Path:
-    """A drive down a street of box buildings, forth and back (a few unique scans, linked in drive order)."""
-    points = world(seed=3, side=200.0, boxes=160)
-    points = points[np.argsort(points[:, 0])]
-    rng = np.random.default_rng(1)
-    unique = folder / "unique"
-    unique.mkdir(parents=True)
-    for k in range(UNIQUE_SCANS):
-        x = 0.4 * k
-        lo, hi = np.searchsorted(points[:, 0], [x - 25, x + 25])
-        local = points[lo:hi] - [x, 0.0, 0.0]
-        reach = np.hypot(local[:, 0], local[:, 1])
-        ground = local[:, 2] < 0.1 - GROUND_Z_OFFSET
-        near = local[(reach < 25) & (~ground | (reach < 12))]
-        np.save(unique / f"{k:03d}.npy", (near + rng.normal(0, 0.02, near.shape)).astype(np.float32))
-    scans = folder / "scans"
-    scans.mkdir()
-    period = 2 * (UNIQUE_SCANS - 1)
-    for frame in range(FRAMES):
-        k = frame % period
-        k = k if k < UNIQUE_SCANS else period - k
-        (scans / f"{frame:06d}.npy").symlink_to(unique / f"{k:03d}.npy")
-    return scans
-
-
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """Two runs started together (their imports overlap): one to stop with SIGTERM, one to kill."""
     base = tmp_path_factory.mktemp("stopped")
-    scans = corridor_scans(base)
+    scans = write_street(base, FRAMES)
     config = base / "run.yaml"
     # Flushed often; a read-ahead worker, so that the run has a grandchild process as well as the odometry one.
     config.write_text(
