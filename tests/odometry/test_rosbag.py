@@ -167,3 +167,15 @@ def test_pointcloud2_layout_that_does_not_fit(change, match):
     with pytest.raises(FileFormatError, match=match) as info:
         pointcloud2_fields(msg, Path("run.bag"), 3)
     assert info.value.path == "run.bag" and "message 3" in str(info.value)
+
+
+def test_slam_on_a_bag_whose_header_stamps_are_all_zero_stops_before_the_first_frame(tmp_path: Path):
+    from typer.testing import CliRunner
+
+    from loopclosure.cli import app
+
+    bag = _bag_with_stamps(tmp_path, [0, 0, 0])
+    result = CliRunner().invoke(app, ["slam", f"rosbag:{bag}", "--out", str(tmp_path / "out")], env={"COLUMNS": "500"})
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert "message 1 of /points: header stamp 0.0 is not later than the one before it" in result.output
+    assert "stamp=bag" in result.output and not (tmp_path / "out").exists()
