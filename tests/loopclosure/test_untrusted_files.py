@@ -202,12 +202,9 @@ BAD_CONFIGS = {
     "a key given twice": (b"read_workers: 1\nseed: 1\nread_workers: 2\n", "key 'read_workers' is given twice", "slam"),
     "a nested key given twice": (b"data:\n  take_every: 2\n  take_every: 5\n", "'take_every' is given twice", "train"),
     "an unhashable key": (b"? [1, 2]\n: 3\n", "unhashable|not valid YAML", "both"),
-    "a .nan radius": (
-        b"data:\n  positive_radius_m: .nan\n",
-        "data.positive_radius_m is nan, expected a finite",
-        "train",
-    ),
-    "a 'nan' text radius": (b"data:\n  positive_radius_m: nan\n", "data.positive_radius_m is nan", "train"),
+    # The radius must be above 0, which NaN is not: the range check names it before the finite-number check.
+    "a .nan radius": (b"data:\n  positive_radius_m: .nan\n", r"positive_radius_m\s+Input should be greater", "train"),
+    "a 'nan' text radius": (b"data:\n  positive_radius_m: nan\n", r"positive_radius_m\s+.*input_value='nan'", "train"),
     "an infinite jitter": (b"augment:\n  jitter_sigma: .inf\n", "augment.jitter_sigma is inf", "train"),
     "a .nan threshold": (b"loop_closer:\n  detector:\n    max_descriptor_distance: .nan\n", "input_value=nan", "slam"),
     "a threshold of -1": (b"loop_closer:\n  detector:\n    max_descriptor_distance: -1\n", "greater than 0", "slam"),
