@@ -37,7 +37,7 @@ def iter_frames(sequence: Sequence, count: int, workers: int = 0) -> Iterator[tu
         return
     ahead = 3 * workers
     context = process_context()
-    with ProcessPoolExecutor(workers, context, initializer=tie_to_parent, initargs=(lifeline(context),)) as pool:
+    with ProcessPoolExecutor(workers, context, initializer=tie_to_parent, initargs=(lifeline(context), True)) as pool:
         pending: dict[int, Future] = {}
         try:
             for index in range(count):

@@ -140,7 +140,7 @@ class ScanSet:
         ]
         context = multiprocessing.get_context("spawn")
         # The renderers end with this process, however it ends (odometry.base.processes).
-        with context.Pool(min(workers, len(jobs)), tie_to_parent, (lifeline(context),)) as pool:
+        with context.Pool(min(workers, len(jobs)), tie_to_parent, (lifeline(context), True)) as pool:
             for done in pool.imap_unordered(_cache_sequence_frames, jobs):
                 if progress is not None:
                     progress(done)

@@ -7,7 +7,7 @@ with the `Lifeline` its parent made for it. From then on it ends when its parent
 is not available a thread of the child watches a pipe whose only writer is the parent and ends the child at
 end-of-file (the kernel closes the writer when the parent dies). A child ignores SIGINT, SIGTERM and SIGHUP,
 which reach the whole process group from a terminal or a service manager: its parent handles them and tells it
-to stop.
+to stop (a pool worker lets SIGTERM end it: its pool stops it that way).
 
 In the parent, `stop_on_signals` makes SIGTERM and SIGHUP raise `StopRequested` (a ``KeyboardInterrupt``), so
 that a run stopped by ``kill``, ``docker stop`` or a closed terminal keeps its work exactly as after Ctrl-C;
@@ -136,10 +136,16 @@ def lifeline(context=None) -> Lifeline:
     return Lifeline(os.getpid(), reader, writer if forked else None)
 
 
-def tie_to_parent(line: Lifeline) -> None:
+def tie_to_parent(line: Lifeline, pool_worker: bool = False) -> None:
     """Called first in a child: end when the parent ends, however it ends; leave Ctrl-C, SIGTERM and SIGHUP to
-    the parent (see the module docstring)."""
-    for signum in (signal.SIGINT, *STOP_SIGNALS):
+    the parent (see the module docstring).
+
+    ``pool_worker``: a worker of a ``multiprocessing`` pool keeps SIGTERM's default action, because the pool
+    ends its workers with SIGTERM (``Pool.terminate`` holds the task queue's lock until they are gone, so a
+    worker that ignored it would hang its parent); such a worker keeps no work of its own to save.
+    """
+    ignored = (signal.SIGINT, *(s for s in STOP_SIGNALS if not (pool_worker and s == signal.SIGTERM)))
+    for signum in ignored:
         signal.signal(signum, signal.SIG_IGN)
     if line.writer is not None:
         line.writer.close()

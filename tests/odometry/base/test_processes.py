@@ -159,3 +159,32 @@ def test_a_second_ctrl_c_cuts_the_writing_short():
             done.append("not reached")
     assert done == []
     assert signal.getsignal(signal.SIGINT) == signal.default_int_handler
+
+
+# A pool whose workers are tied to this process, ended by ``with`` (``Pool.terminate``) while one worker is idle.
+POOL = """
+import multiprocessing, time
+from odometry.base import processes
+
+def job(x):
+    time.sleep(0.05 * x)
+    return x
+
+if __name__ == "__main__":
+    context = multiprocessing.get_context("spawn")
+    for attempt in range(3):
+        with context.Pool(2, processes.tie_to_parent, (processes.lifeline(context), True)) as pool:
+            print(sum(pool.imap_unordered(job, [3, 1, 2])), flush=True)
+"""
+
+
+@posix_only
+def test_a_pool_of_tied_workers_ends_when_the_pool_is_terminated(tmp_path):
+    # Pool.terminate holds the task queue's lock until SIGTERM has ended every worker: a tied pool worker that
+    # ignored SIGTERM, as the odometry process does, hung its parent here on the first attempt.
+    script = tmp_path / "pool.py"
+    script.write_text(POOL)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["6", "6", "6"]
