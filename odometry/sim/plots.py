@@ -100,12 +100,7 @@ def plot_world(sequence, path: str | Path, resolution_m: float = 0.4) -> Path:
     ax.set_ylabel("y [m]")
     ax.set_title(f"{sequence.name}: {len(sequence)} frames, {sequence.path_length():.0f} m")
     ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def scan_images(sequence, index: int) -> tuple[np.ndarray, np.ndarray]:
@@ -157,12 +152,7 @@ def plot_scan(sequence, index: int, path: str | Path) -> Path:
         ax.set_ylim(-50, 50)
         ax.set_title(f"frame {index} from above, coloured by {title}", fontsize=9)
     fig.suptitle(f"{sequence.name} frame {index}: {len(frame)} points")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def preview(sequence, out_dir: str | Path, index: int | None = None) -> list[Path]:
@@ -172,3 +162,12 @@ def preview(sequence, out_dir: str | Path, index: int | None = None) -> list[Pat
     if not 0 <= index < len(sequence):
         raise ConfigError(f"frame {index} is not a frame of {sequence.name}, which has {len(sequence)}")
     return [plot_world(sequence, out_dir / "world.png"), plot_scan(sequence, index, out_dir / f"scan_{index:06d}.png")]
+
+
+def _save(fig, path) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
