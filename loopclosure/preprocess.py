@@ -242,11 +242,6 @@ def _raise_nonfinite(bad_points: int, bad_intensity: int, count: int, frame: int
         raise NonFiniteError("intensity holds NaN or inf values", frame=frame)
 
 
-def range_mask(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
-    ranges = np.linalg.norm(points, axis=1)
-    return (ranges >= min_range) & (ranges <= max_range)
-
-
 def to_spherical(points: np.ndarray, phi_offset_deg: float = 0.0) -> np.ndarray:
     """(N, 3) Cartesian -> (N, 3) [r m, theta deg in [0, 360), arccos(z / r) deg - phi_offset_deg].
 
