@@ -1,8 +1,8 @@
 """Kernel maps: for every output row and kernel offset, the input row it takes (or none).
 
-Built on CPU by one hash lookup per (output row, offset) into the input set's table (``build_neighbor_map``),
-on CUDA from sorted keys with one ``searchsorted`` per column of offsets (``build_kernel_map``); either form
-gives the other on demand.
+Built from the sets' sorted keys: on CPU by merging the output rows' keys with the input set's, one cursor per
+offset (``build_neighbor_map``), on CUDA with one ``searchsorted`` per column of offsets (``build_kernel_map``);
+either form gives the other on demand.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from loopclosure.sparse import kernels, parallel
 from loopclosure.sparse.keys import SortedIndex
 from odometry.base.errors import ConfigError
 
-_MAP_BLOCK_ROWS = 8192  # rows of the neighbour search per task
+_MAP_BLOCK_ROWS = 8192  # output rows (sorted positions) of the neighbour search per task
 
 
 @functools.lru_cache(maxsize=64)
@@ -197,30 +197,46 @@ def build_kernel_map(
 
 
 def build_neighbor_map(index: SortedIndex, in_coordinates: torch.Tensor, out_coordinates: torch.Tensor | None, offsets):
-    """The CPU form of ``build_kernel_map``: every (output row, offset) looked up in the input set's hash table."""
+    """The CPU form of ``build_kernel_map``: the output rows' keys, sorted, merged with the input set's sorted
+    keys once per offset."""
     same_set = out_coordinates is None
     n_in = in_coordinates.shape[0]
-    query = index.linearizer.keys(in_coordinates if same_set else out_coordinates).numpy()
-    n_out, volume = query.shape[0], offsets.shape[0]
+    n_out = n_in if same_set else out_coordinates.shape[0]
+    volume = offsets.shape[0]
     identity = None
     if same_set:
         zero = (offsets == 0).all(1).nonzero().flatten()
         identity = int(zero[0]) if zero.numel() else None
     table = np.full((n_out, volume), -1, dtype=np.int32)
     if n_in and n_out:
-        keys, rows, shift = index.hash_table
+        keys, rows = index.keys.numpy(), index.rows32
+        if same_set:
+            query_keys, query_rows = keys, rows
+        else:
+            query_keys, query_rows = _sorted_keys(index.linearizer.keys(out_coordinates).numpy())
         deltas = index.linearizer.delta(offsets).numpy()
         # Within one set, row j is row i's neighbour at -d exactly when i is j's at d: look up one of each pair.
         mirror = _mirror(offsets) if same_set else None
         columns = np.array([k for k in range(volume) if mirror is None or k <= mirror[k]], dtype=np.int64)
         spans = parallel.blocks(n_out, _MAP_BLOCK_ROWS)
         parallel.run_blocks(
-            spans, lambda a, b: kernels.neighbor_table(keys, rows, shift, query, deltas, columns, table, a, b)
+            spans,
+            lambda a, b: kernels.sorted_neighbor_table(
+                keys, rows, query_keys, query_rows, deltas, columns, table, a, b
+            ),
         )
         if mirror is not None:
             pairs = np.array([(k, mirror[k]) for k in columns if mirror[k] != k], dtype=np.int64).reshape(-1, 2)
             kernels.mirror_columns(table, pairs)
     return KernelMap(n_in, n_out, volume, identity, neighbors=table)
+
+
+def _sorted_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``keys`` ascending and the int32 row of each (strided output sets are built sorted: no sort then)."""
+    if len(keys) < 2 or bool((keys[1:] >= keys[:-1]).all()):
+        return keys, np.arange(len(keys), dtype=np.int32)
+    order = np.argsort(keys, kind="stable")
+    return keys[order], order.astype(np.int32)
 
 
 def _by_source_row(sources: torch.Tensor, targets: torch.Tensor, n_sources: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -2,8 +2,8 @@
 
 Coordinates are integer rows ``[batch, c0, c1, ..., c_{D-1}]``; a set at tensor stride ``s`` holds multiples
 of ``s``. Rows are linearised into int64 keys (batch most significant) inside a padded box, so that adding a
-kernel offset to a row is adding a constant to its key; a set's keys are kept sorted (``SortedIndex``, for
-``searchsorted`` on CUDA) and in a hash table (CPU).
+kernel offset to a row is adding a constant to its key; a set's keys are kept sorted (``SortedIndex``: merged
+with the queries' sorted keys on CPU, ``searchsorted`` on CUDA).
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from loopclosure.sparse import kernels
 from odometry.base.errors import ConfigError, DataError
 
 _INT64_KEY_LIMIT = 2**62  # headroom below 2**63 so that key + offset delta never overflows
@@ -130,9 +129,9 @@ class SortedIndex:
         return SortedIndex(linearizer, keys, order, pad)
 
     @functools.cached_property
-    def hash_table(self) -> tuple[np.ndarray, np.ndarray, np.uint64]:
-        """The keys in a hash table (CPU), for ``neighbor_table``."""
-        return kernels.hash_table(self.keys.numpy(), self.order.to(torch.int32).numpy())
+    def rows32(self) -> np.ndarray:
+        """``order`` as int32 numpy (CPU), the values of ``kernels.sorted_neighbor_table``."""
+        return self.order.to(torch.int32).numpy()
 
     def contains_box(self, bounds: tuple[torch.Tensor, torch.Tensor] | None, reach: torch.Tensor) -> bool:
         """Whether rows within ``bounds`` (per-column min, max; None: no rows) moved by up to ``reach`` per spatial
