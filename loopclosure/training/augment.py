@@ -62,7 +62,8 @@ class Augmenter:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Per-element transforms: jitter, point removal, translation, block removal."""
         cfg = self.config
-        coords = coords + np.clip(rng.normal(0.0, cfg.jitter_sigma, coords.shape), -cfg.jitter_clip, cfg.jitter_clip)
+        jitter = rng.normal(0.0, cfg.jitter_sigma, coords.shape)
+        coords = coords + np.clip(jitter, -cfg.jitter_clip, cfg.jitter_clip, out=jitter)
         removed = np.zeros(len(coords), dtype=bool)
         n_remove = int(len(coords) * rng.uniform(0.0, cfg.remove_max_ratio))
         removed[rng.choice(len(coords), size=n_remove, replace=False)] = True
@@ -94,7 +95,7 @@ class Augmenter:
 
     def _drop(self, coords: np.ndarray, features: np.ndarray, removed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.config.space == "cartesian" or not removed.any():
-            return coords[~removed], features[~removed]
+            return np.compress(~removed, coords, axis=0), features[~removed]
         coords = coords.copy()
         coords[removed] = 0.0  # the authors zero removed rows; they all land in the origin voxel
         return coords, features
