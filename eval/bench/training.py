@@ -45,10 +45,12 @@ def measure(trainer: Trainer, steps: int) -> dict[str, float]:
     batches = trainer.sampler.batches()
     if len(batches) < steps + 1:
         raise SystemExit(f"only {len(batches)} batches in this data: ask for fewer --steps or more --sequences")
-    trainer.train_step(batches[0], 0)
     timed = range(1, steps + 1)
     with trainer.voxel_source() as source:  # the loader processes, when the config has them
-        voxel_batches = source.batches([trainer.batch_job(batches[step], step) for step in timed])
+        voxel_batches = iter(source.batches([trainer.batch_job(batches[step], step) for step in range(steps + 1)]))
+        # Warm-up step (compilation, caches, the loaders' start-up) through the same source, so that the
+        # timed steps find the loaders running and the next batches on their way.
+        trainer.train_step(batches[0], 0, next(voxel_batches))
         wall, cpu = time.perf_counter(), time.process_time()
         for step, voxels in zip(timed, voxel_batches, strict=True):
             trainer.train_step(batches[step], step, voxels)
