@@ -21,6 +21,7 @@ from loopclosure.training.augment import Augmenter
 from loopclosure.training.tuples import sequence_positions
 from odometry.base.errors import DataError
 from odometry.base.files import atomic_write
+from odometry.base.processes import Lifeline, lifeline, tie_to_parent
 from odometry.base.sensors import SensorProfile
 
 
@@ -131,8 +132,6 @@ class ScanSet:
                         progress(1)
             return
         import multiprocessing
-
-        from odometry.base.processes import lifeline, tie_to_parent
 
         jobs = [
             (self.sequences[k].uri, [int(self.frame[i]) for i in elements], [self.cache_path(i) for i in elements])
@@ -302,7 +301,8 @@ class BatchPrefetcher:
 
         portable = VoxelBatcher(batcher.scans.cached(), batcher.preprocess, batcher.augmenter)
         context = multiprocessing.get_context("spawn")
-        self._pool = context.Pool(workers, initializer=_set_worker_batcher, initargs=(portable,))
+        # The loaders end with this process, however it ends (odometry.base.processes).
+        self._pool = context.Pool(workers, initializer=_set_worker_batcher, initargs=(portable, lifeline(context)))
         self.depth = max(depth, workers)
 
     def batches(self, jobs: Sequence[tuple[Sequence[int], Sequence[int], int]]) -> Iterator[list[Voxels]]:
@@ -328,7 +328,8 @@ class BatchPrefetcher:
 _worker_batcher: VoxelBatcher | None = None
 
 
-def _set_worker_batcher(batcher: VoxelBatcher) -> None:
+def _set_worker_batcher(batcher: VoxelBatcher, line: Lifeline) -> None:
+    tie_to_parent(line, pool_worker=True)
     global _worker_batcher
     _worker_batcher = batcher
 

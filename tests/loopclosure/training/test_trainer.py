@@ -1,3 +1,10 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -318,3 +325,56 @@ def test_batches_voxelised_by_loader_processes_train_bit_identically(tmp_path):
     prefetched.run()
     for key, value in inline.model.state_dict().items():
         assert torch.equal(prefetched.model.state_dict()[key], value), key
+
+
+# Starts a trainer's loader processes, has them voxelise a batch and then busy (an idle pool worker ends anyway
+# when its parent's pipe closes), prints their pids and waits to be killed.
+LOADERS = """
+import sys, time
+from pathlib import Path
+sys.path.insert(0, sys.argv[1])
+from test_trainer import sessions, small_config, toy
+from loopclosure.training.trainer import Trainer
+
+if __name__ == "__main__":
+    root = Path(sys.argv[2])
+    config = small_config(root, data={**small_config(root).data.model_dump(), "loader_workers": 2})
+    trainer = Trainer(config, model=toy(), sequences=sessions(), quiet=True)
+    trainer.fill_caches()
+    batches = trainer.sampler.batches()
+    source = trainer.voxel_source()
+    next(iter(source.batches([trainer.batch_job(batches[0], 0)])))
+    busy = [source._pool.apply_async(time.sleep, (600,)) for _ in range(2)]  # as if voxelising a long batch
+    time.sleep(1)
+    print("loaders", *(p.pid for p in source._pool._pool), flush=True)
+    time.sleep(600)
+"""
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="POSIX signals")
+def test_loader_processes_end_when_the_training_process_is_killed(tmp_path):
+    script = tmp_path / "loaders.py"
+    script.write_text(LOADERS)
+    here = Path(__file__).resolve().parent
+    env = {**os.environ, "PYTHONPATH": str(here.parents[2])}
+    trainer = subprocess.Popen(
+        [sys.executable, str(script), str(here), str(tmp_path / "run")], env=env, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        line = next(line for line in trainer.stdout if line.startswith("loaders"))  # past the progress output
+        loaders = [int(p) for p in line.split()[1:]]
+        assert len(loaders) == 2 and all(Path(f"/proc/{p}").exists() for p in loaders)
+    finally:
+        trainer.kill()
+        trainer.wait()
+    deadline = time.monotonic() + 30
+    while any(_running(p) for p in loaders) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_running(p) for p in loaders)
+
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
