@@ -26,7 +26,8 @@ from odometry.sim.agents import AgentBoxes, town_agents
 from odometry.sim.layout import CAMPUS, TOWN, TownLayout, TownStyle
 from odometry.sim.routes import Route, drive_through
 from odometry.sim.sensors import SimSensor, make_sim_sensor
-from odometry.sim.world import World, WorldVariant, build_town
+from odometry.sim.town import build_town
+from odometry.sim.world import World, WorldVariant
 
 SCENARIOS = ("town", "campus", "trajectory")
 
