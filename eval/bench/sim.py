@@ -1,26 +1,43 @@
 """Simulator benchmark: seconds per scan per sensor, wall time of the default demo sequence, and the
-realism check: KISS-ICP odometry on ``sim:town`` (HDL-64E) should drift like on real data (KITTI segment
-translation error between 0.3 % and 3 %) and never diverge.
+realism checks: plain KISS-ICP (default config, max range of the sensor) should drift on simulated drives
+as it does on real data, and never diverge.
 
-    python -m eval.bench.sim [--quick] [--json PATH]
+    python -m eval.bench.sim [--quick] [--json PATH] [--data DIR] [--routes 00,08]
+
+- ``sim:town`` (HDL-64E, motion-distorted scans with per-point times): KITTI segment translation error
+  between 0.3 % and 3 %.
+- KITTI's real routes (``sim:trajectory`` on ``DIR/kitti_gt_poses/RR.txt``, HDL-64E): position error after
+  80 frames under 1 m (``kiss_icp_error_80_m_RR``) and a segment error between 0.3 % and 1.5 %
+  (``kiss_icp_segment_error_pct_RR``; real KITTI: 0.49 % on average), with the worst 100 m segment as the
+  sign of a divergence (``kiss_icp_worst_100m_pct_RR``). The scans are rendered deskewed and read without
+  per-point times, which is what KITTI's odometry scans are and how KISS-ICP reads them. ``DIR`` defaults
+  to ``$LOOPCLOSURE_TEST_DATA``; without it the routes are skipped.
 
 ``--quick`` times fewer scans, estimates the demo wall time from the per-scan time (marked so in the JSON:
-``demo_sequence_estimated`` = 1) and runs KISS-ICP on the first 250 frames only (about 200 m).
+``demo_sequence_estimated`` = 1), runs KISS-ICP on the first 250 frames of the town and on the first
+`QUICK_ROUTE_FRAMES` of each route (too short for a segment error on most routes: NaN there).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
+from pathlib import Path
 
 import numpy as np
 
 from eval.bench.common import machine_info, print_table, write_json
+from eval.metrics.trajectory import kitti_segment_error, kitti_segments
 from loopclosure.progress import progress_bar
 from odometry.datasets import open_sequence
 
 DEMO_URI = "sim:town"  # what `loopclosure slam` runs by default
 SENSORS = ("hdl64", "vlp16", "hdl32", "os1_128")
+ROUTES = tuple(f"{k:02d}" for k in range(11))
+ROUTE_URI = "sim:trajectory?poses={poses}&sensor=hdl64&deskewed=1"
+QUICK_ROUTE_FRAMES = 80
+ERROR_AFTER_FRAMES = 80
 
 
 def seconds_per_scan(sensor: str, frames: int) -> tuple[float, int]:
@@ -35,53 +52,85 @@ def seconds_per_scan(sensor: str, frames: int) -> tuple[float, int]:
     return float(np.median(times)), seq.sim_sensor.beams * seq.sim_sensor.columns
 
 
-def kiss_icp_run(uri: str, frames: int | None) -> dict:
-    """Generate the frames and run KISS-ICP (default config, max range of the sensor) on them."""
+def kiss_icp_run(uri: str, frames: int | None, label: str) -> dict:
+    """Generate the frames (world build included) and run KISS-ICP on them; its errors against ground truth."""
     from kiss_icp.config import load_config
     from kiss_icp.kiss_icp import KissICP
-    from kiss_icp.metrics import sequence_error
 
     from odometry.sim.sequence import _SCENES
 
     _SCENES.clear()  # time the world build too
-    seq = open_sequence(uri if frames is None else f"{uri}?frames={frames}")
+    start = time.perf_counter()
+    seq = open_sequence(uri if frames is None else f"{uri}{'&' if '?' in uri else '?'}frames={frames}")
     config = load_config(None)
     config.data.max_range = seq.sensor.max_range
     config.data.min_range = seq.sensor.min_range
     config.mapping.voxel_size = config.data.max_range / 100.0
     odometry = KissICP(config)
-    estimates, render_s, icp_s = [], 0.0, 0.0
+    estimates, icp_s = [], 0.0
     with progress_bar() as bar:
-        task = bar.add_task(f"KISS-ICP on {seq.name}", total=len(seq), unit="frames")
+        task = bar.add_task(f"KISS-ICP on {label}", total=len(seq), unit="frames")
         for index in range(len(seq)):
-            start = time.perf_counter()
             frame = seq[index]
-            render_s += time.perf_counter() - start
-            start = time.perf_counter()
-            odometry.register_frame(frame.points, frame.times)
-            icp_s += time.perf_counter() - start
+            tick = time.perf_counter()
+            odometry.register_frame(frame.points, np.array([]) if frame.times is None else frame.times)
+            icp_s += time.perf_counter() - tick
             estimates.append(odometry.last_pose.copy())
             bar.advance(task)
-    gt = seq.gt_poses
-    gt = np.linalg.inv(gt[0]) @ gt
+    generate_s = time.perf_counter() - start - icp_s
+    gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses
     est = np.asarray(estimates)
-    t_err, r_err = sequence_error(gt, est)
+    segments = kitti_segment_error(gt, est)
+    hundred = kitti_segments(gt, est, lengths=(100.0,))
     deviation = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
     return {
         "frames": len(seq),
         "path_m": seq.path_length(),
-        "generate_s": render_s,
+        "generate_s": generate_s,
         "icp_s": icp_s,
-        "t_err_pct": float(t_err),
-        "r_err_deg_per_100m": float(r_err) * 100.0,
+        "t_err_pct": segments["t_pct"],
+        "r_err_deg_per_100m": segments["r_deg_per_100m"],
+        "worst_100m_pct": float(hundred[:, 2].max() * 100.0) if len(hundred) else float("nan"),
         "max_deviation_m": float(deviation.max()),
+        "error_80_m": float(deviation[ERROR_AFTER_FRAMES - 1]) if len(seq) >= ERROR_AFTER_FRAMES else float("nan"),
     }
+
+
+def route_figures(data: Path, routes: tuple[str, ...], quick: bool) -> tuple[dict[str, float], list[tuple]]:
+    figures: dict[str, float] = {}
+    rows = []
+    for route in routes:
+        poses = data / "kitti_gt_poses" / f"{route}.txt"
+        run = kiss_icp_run(ROUTE_URI.format(poses=poses), QUICK_ROUTE_FRAMES if quick else None, f"route {route}")
+        for name, key in (
+            ("error_80_m", "error_80_m"),
+            ("segment_error_pct", "t_err_pct"),
+            ("rotation_error_deg_per_100m", "r_err_deg_per_100m"),
+            ("worst_100m_pct", "worst_100m_pct"),
+            ("max_deviation_m", "max_deviation_m"),
+            ("frames", "frames"),
+        ):
+            figures[f"kiss_icp_{name}_{route}"] = float(run[key])
+        figures[f"sim_s_per_frame_{route}"] = run["generate_s"] / run["frames"]
+        rows.append(
+            (
+                f"route {route}",
+                run["error_80_m"],
+                run["t_err_pct"],
+                run["worst_100m_pct"],
+                run["max_deviation_m"],
+                f"{run['frames']} frames, {run['path_m']:.0f} m, {run['generate_s']:.0f} s to render",
+            )
+        )
+    return figures, rows
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer scans, estimated demo time, 250-frame KISS-ICP")
+    parser.add_argument("--quick", action="store_true", help="fewer scans, estimated demo time, short KISS-ICP runs")
     parser.add_argument("--json", default=None, help="write the figures here")
+    parser.add_argument("--data", default=os.environ.get("LOOPCLOSURE_TEST_DATA"), help="folder with kitti_gt_poses/")
+    parser.add_argument("--routes", default=",".join(ROUTES), help="comma-separated KITTI routes to drive")
     args = parser.parse_args()
 
     figures: dict[str, float] = {}
@@ -91,7 +140,7 @@ def main() -> None:
         figures[f"s_per_scan_{sensor}"] = seconds
         rows.append((f"s_per_scan_{sensor}", seconds, f"{rays} rays"))
 
-    demo = kiss_icp_run(DEMO_URI, 250 if args.quick else None)
+    demo = kiss_icp_run(DEMO_URI, 250 if args.quick else None, "sim:town")
     full = open_sequence(DEMO_URI)
     if args.quick:
         figures["demo_sequence_s"] = demo["generate_s"] / demo["frames"] * len(full)
@@ -115,6 +164,15 @@ def main() -> None:
         ("kiss_icp_s_per_frame", figures["kiss_icp_s_per_frame"], ""),
     ]
     print_table("simulator", ["figure", "value", "note"], rows)
+
+    if args.data is None:
+        print("KITTI routes skipped: pass --data DIR (with kitti_gt_poses/) or set LOOPCLOSURE_TEST_DATA")
+    else:
+        routes = tuple(route.strip() for route in args.routes.split(",") if route.strip())
+        route_figs, route_rows = route_figures(Path(args.data), routes, args.quick)
+        figures.update(route_figs)
+        headers = ["route", "error after 80 frames [m]", "segment error [%]", "worst 100 m [%]", "max dev [m]", "run"]
+        print_table("KISS-ICP on KITTI's routes (targets: < 1 m, 0.3-1.5 %)", headers, route_rows)
     write_json(args.json, figures, machine_info())
 
 

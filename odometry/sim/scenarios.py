@@ -4,9 +4,9 @@
   other way round.
 - ``sim:campus?sessions=N&session=k``: N drives over overlapping routes of one campus; between sessions the
   season (leaf density), the parked cars and the people and traffic change. GPS-like positions.
-- ``sim:trajectory?poses=FILE``: a town generated along a recorded KITTI or TUM trajectory; ``format``
+- ``sim:trajectory?poses=FILE``: streets generated along a recorded KITTI or TUM trajectory; ``format``
   (auto|kitti|tum) says which, ``frame`` (auto|cam|zup) whether its poses are KITTI's camera frame (auto: a
-  KITTI file is, a TUM file is z-up).
+  KITTI file is, a TUM file is z-up); ``start=K`` skips its first K poses.
 
 Options common to all: ``seed`` (int), ``sensor`` (vlp16|hdl32|hdl64|os1_128), ``columns``, ``frames``
 (truncate), ``length_m``, ``deskewed`` (0|1), ``noise`` (range sigma, metres), ``calib`` (0|1: per-beam
@@ -42,7 +42,7 @@ _COMMON = {"seed", "sensor", "columns", "frames", "length_m", "deskewed", "noise
 _ALLOWED = {
     "town": _COMMON,
     "campus": _COMMON | {"sessions", "session"},
-    "trajectory": _COMMON | {"poses", "format", "frame"},
+    "trajectory": _COMMON | {"poses", "format", "frame", "start"},
 }
 #: Every option of some scenario (`parse_options` then checks those of the scenario named).
 OPTIONS = frozenset().union(*_ALLOWED.values())
@@ -67,6 +67,7 @@ class SimOptions:
     poses: str | None = None
     format: str = "auto"
     frame: str = "auto"
+    start: int = 0
 
 
 def _as_int(key: str, text: str) -> int:
@@ -104,7 +105,7 @@ def parse_options(scenario: str, options: dict[str, str]) -> SimOptions:
         raise ConfigError(f"sim:{name} does not take option(s) {', '.join(unknown)}; it takes {sorted(_ALLOWED[name])}")
     get = options.get
     values: dict = {"scenario": name}
-    for key in ("seed", "columns", "frames", "sessions", "session"):
+    for key in ("seed", "columns", "frames", "sessions", "session", "start"):
         if get(key) is not None:
             values[key] = _as_int(key, get(key))
     for key in ("length_m", "noise"):

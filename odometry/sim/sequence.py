@@ -48,7 +48,7 @@ class SimSequence(Sequence):
 
     slow_reads = True
     #: Changes whenever the same URI renders differently, so that scan caches keyed by URI are not reused.
-    render_version = "2"
+    render_version = "3"
 
     def __init__(self, plan: Plan, sensor: SimSensor, opts: SimOptions):
         self.plan = plan

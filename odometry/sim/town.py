@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from odometry.sim.buildings import building
 from odometry.sim.layout import BlockKind, Terrain, TownLayout
 from odometry.sim.materials import Material
 from odometry.sim.world import (
@@ -14,7 +15,6 @@ from odometry.sim.world import (
     World,
     WorldVariant,
     boxes,
-    building,
     cars,
     fence,
     flat_rects,

@@ -1,15 +1,21 @@
-"""``sim:trajectory?poses=FILE``: a town generated along a recorded trajectory.
+"""``sim:trajectory?poses=FILE``: streets generated along a recorded trajectory.
 
 The file is a KITTI pose file (12 values per line, 10 Hz) or a TUM trajectory (``stamp tx ty tz qx qy qz
 qw``). KITTI ground truth is in the cam0 frame (x right, y down, z forward); with ``frame=auto`` (the default)
 KITTI files are turned into a z-up vehicle frame (x forward, y left) by ``V = C @ P @ inv(C)`` with
 ``C`` the cam -> vehicle rotation, so the first pose stays the identity; TUM files are taken as z-up already
-(``frame=cam`` or ``frame=zup`` overrides). The poses are used as the sensor poses: the road lies
-`MOUNT_HEIGHT_M` below them.
+(``frame=cam`` or ``frame=zup`` overrides). The poses are used as the sensor poses.
 
-The world is a street along the path: a road with lane markings under it (the path keeps to the right
-lane), sidewalks, then buildings, trees, lamp posts, signs and parked cars on both sides wherever they
-keep clear of every part of the road, so revisited stretches share one set of objects.
+Ground truth: the file's horizontal path and orientations, with each height replaced by the road surface
+under it plus `MOUNT_HEIGHT_M` (`odometry.sim.ground` says how that surface is fitted to the file's heights
+and orientations, and why). One fit per file, so a frame's ground truth does not depend on the window.
+
+The window: ``start=K`` skips the first K poses (frame 0 is then a sweep that ends at pose K+1) and
+``frames=N`` renders N frames. The world is built along the window and `LEAD_M` of road before and after
+it (the file's own path where it has one, a straight road beyond its ends): a recording starts in motion,
+in the middle of a street. The streets (`odometry.sim.street`, `odometry.sim.lots`): a road with lane
+markings under the path (the path keeps to the right lane), side streets branching off it, and along every
+road a parking lane, a sidewalk and lots, with the irregular spacing of real streets.
 """
 
 from __future__ import annotations
@@ -22,22 +28,15 @@ from scipy.spatial import cKDTree
 
 from loopclosure.errors import ConfigError, DataError, FileFormatError
 from loopclosure.geometry import read_trajectory
+from loopclosure.sensors import get_sensor
+from odometry.sim.ground import GridTerrain, RoadFit, fit_road, path_samples
 from odometry.sim.layout import TOWN
+from odometry.sim.lots import lay_out, side_streets
 from odometry.sim.materials import Material
 from odometry.sim.routes import RecordedRoute
 from odometry.sim.scenarios import Plan, SimOptions
-from odometry.sim.sensors import MOUNT_HEIGHT_M
-from odometry.sim.world import (
-    PAINT_LIFT_M,
-    MeshBuilder,
-    World,
-    building,
-    cars,
-    quads,
-    signs,
-    street_lights,
-    trees,
-)
+from odometry.sim.street import Polyline, mark_revisits
+from odometry.sim.world import PAINT_LIFT_M, MeshBuilder, World, quads
 
 #: cam0 axes -> vehicle axes: x_vehicle = z_cam, y_vehicle = -x_cam, z_vehicle = -y_cam.
 CAM_TO_VEHICLE = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
@@ -45,23 +44,12 @@ CAM_TO_VEHICLE = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1
 ROAD_HALF_M = TOWN.road_half_width_m
 SIDEWALK_M = TOWN.sidewalk_m
 LANE_M = TOWN.lane_offset_m
+#: Ground is built this far from every road.
 CORRIDOR_M = 90.0
-
-
-class PathTerrain:
-    """Ground height near a path: inverse-distance blend of the road heights at the nearest path samples."""
-
-    def __init__(self, xy: np.ndarray, z: np.ndarray):
-        self.tree = cKDTree(xy)
-        self.z = z
-
-    def height(self, x, y) -> np.ndarray:
-        x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
-        k = min(8, len(self.z))
-        dist, idx = self.tree.query(np.column_stack([x.ravel(), y.ravel()]), k=k)
-        dist, idx = dist.reshape(-1, k), idx.reshape(-1, k)
-        weights = 1.0 / (dist + 5.0) ** 2
-        return ((self.z[idx] * weights).sum(axis=1) / weights.sum(axis=1)).reshape(x.shape)
+#: Road built before and after the rendered window.
+LEAD_M = 120.0
+#: How far side streets reach from the main road, at most (the ground fit covers them).
+SIDE_REACH_M = 110.0
 
 
 def load_poses(path: str, fmt: str = "auto", frame: str = "auto") -> tuple[np.ndarray, np.ndarray]:
@@ -84,131 +72,63 @@ def load_poses(path: str, fmt: str = "auto", frame: str = "auto") -> tuple[np.nd
     return stamps - stamps[0], poses
 
 
-def _road_samples(route: RecordedRoute, spacing: float = 2.0):
-    """Path resampled every ``spacing`` metres: (xy (N, 2) of the road centre, tangent (N, 2), ground z)."""
-    times = np.linspace(0.0, route.duration, max(int(route.duration * 20), 2))
-    poses = route.pose_at(times)
-    xy = poses[:, :2, 3]
-    step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(step)])
-    if s[-1] < spacing:
+def _extend(s: np.ndarray, xy: np.ndarray, start: float, end: float, spacing: float = 1.0):
+    """Arc lengths from ``start`` to ``end`` and the path ``xy`` (given at arc lengths ``s``) there, going
+    straight on beyond its ends."""
+    grid = np.arange(start, end + 1e-9, spacing)
+    out = np.column_stack([np.interp(grid, s, xy[:, k]) for k in range(2)])
+    for beyond, anchor, other in ((grid < s[0], 0, min(5, len(s) - 1)), (grid > s[-1], -1, max(-6, -len(s)))):
+        if beyond.any():
+            direction = xy[anchor] - xy[other]
+            direction /= max(float(np.linalg.norm(direction)), 1e-9)
+            out[beyond] = xy[anchor] + np.abs(grid[beyond] - s[anchor])[:, None] * direction
+    return grid, out
+
+
+def _fit(stamps: np.ndarray, poses: np.ndarray) -> RoadFit:
+    """The road surface of the whole file (ground truth must not depend on the window)."""
+    s, samples = path_samples(stamps, poses)
+    if s[-1] < 2.0:
         raise DataError(f"trajectory covers only {s[-1]:.1f} m; the simulator needs a drive")
-    grid = np.arange(0.0, s[-1], spacing)
-    moving = np.concatenate([[True], step > 1e-6])
-    x = np.interp(grid, s[moving], xy[moving, 0])
-    y = np.interp(grid, s[moving], xy[moving, 1])
-    z = np.interp(grid, s[moving], poses[moving, 2, 3]) - MOUNT_HEIGHT_M
-    path = np.column_stack([x, y])
-    tangent = np.gradient(path, axis=0)
+    _, ends = _extend(s, samples[:, :2, 3], -LEAD_M, s[-1] + LEAD_M, spacing=4.0)
+    return fit_road(stamps, poses, CORRIDOR_M + SIDE_REACH_M + 10.0, extra_xy=ends)
+
+
+def _main_street(stamps: np.ndarray, poses: np.ndarray, window: tuple[float, float]) -> Polyline:
+    """Road centre line (the path's right lane is the path) over the window and `LEAD_M` either side."""
+    s, samples = path_samples(stamps, poses, spacing=1.0)
+    times = np.interp(s, *_arc_time(stamps, poses))
+    first, last = np.interp(window, times, s)
+    grid, xy = _extend(s, samples[:, :2, 3], first - LEAD_M, last + LEAD_M)
+    tangent = np.gradient(xy, axis=0)
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
-    left = np.column_stack([-tangent[:, 1], tangent[:, 0]])
-    return path + LANE_M * left, tangent, z
+    speed = np.gradient(s) / np.maximum(np.gradient(times), 1e-3)
+    return Polyline(xy + LANE_M * np.column_stack([-tangent[:, 1], tangent[:, 0]]), np.interp(grid, s, speed))
 
 
-def build_corridor(route: RecordedRoute, seed: int) -> World:
-    """The world along the route (see the module docstring)."""
+def _arc_time(stamps: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(arc length, stamp) pairs of the moving poses, increasing."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1))])
+    moving = np.concatenate([[True], np.diff(s) > 1e-6])
+    return s[moving], stamps[moving]
+
+
+def build_streets(terrain: GridTerrain, main: Polyline, seed: int) -> World:
+    """The world along ``main`` (see the module docstring)."""
     rng = np.random.default_rng([seed, 271])
-    centre, tangent, z = _road_samples(route)
-    terrain = PathTerrain(centre, z)
-    road = cKDTree(centre)
-    left = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+    streets = [main, *side_streets([main], rng)]
+    mark_revisits(streets)
+    road = cKDTree(np.vstack([street.resampled(1.0) for street in streets]))
+    everything = np.vstack([street.xy for street in streets])
+    bounds = (*(everything.min(axis=0) - CORRIDOR_M), *(everything.max(axis=0) + CORRIDOR_M))
     mesh = MeshBuilder()
-    bounds = (*(centre.min(axis=0) - CORRIDOR_M), *(centre.max(axis=0) + CORRIDOR_M))
     _ground(mesh, terrain, road, bounds)
-    _markings(mesh, terrain, centre, tangent, left)
-    taken = _Occupancy()
-    last_placed: dict[str, float] = {}
-    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre, axis=0), axis=1))])
-    for k in range(len(centre)):
-        for side in (-1.0, 1.0):
-            _place_along(
-                mesh, rng, terrain, road, taken, centre[k], tangent[k], side * left[k], travelled[k], last_placed, side
-            )
+    _markings(mesh, terrain, main.xy, main.tangent, np.column_stack([-main.tangent[:, 1], main.tangent[:, 0]]))
+    lay_out(mesh, terrain, streets, bounds, rng)
     return mesh.build(terrain, bounds)
 
 
-class _Occupancy:
-    """Discs already taken by objects, hashed on a grid so that each check looks at nearby cells only."""
-
-    CELL_M = 40.0  # more than the sum of two building radii
-
-    def __init__(self) -> None:
-        self.cells: dict[tuple[int, int], list[tuple[float, float, float]]] = {}
-
-    def _cell(self, xy) -> tuple[int, int]:
-        return int(np.floor(xy[0] / self.CELL_M)), int(np.floor(xy[1] / self.CELL_M))
-
-    def free(self, xy: np.ndarray, radius: float) -> bool:
-        cx, cy = self._cell(xy)
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                for x, y, r in self.cells.get((cx + dx, cy + dy), ()):
-                    if np.hypot(xy[0] - x, xy[1] - y) < r + radius:
-                        return False
-        return True
-
-    def take(self, xy: np.ndarray, radius: float) -> None:
-        self.cells.setdefault(self._cell(xy), []).append((float(xy[0]), float(xy[1]), float(radius)))
-
-
-def _clear_of_road(road: cKDTree, points: np.ndarray, clearance: float) -> bool:
-    dist, _ = road.query(np.atleast_2d(points))
-    return bool(np.all(dist > clearance))
-
-
-def _place_along(mesh, rng, terrain, road, taken: _Occupancy, centre, tangent, outward, s, last, side) -> None:
-    """Try each kind of roadside object at this path sample on one side, each at its own spacing."""
-    key = "L" if side > 0 else "R"
-    curb = ROAD_HALF_M
-    yaw = float(np.arctan2(tangent[1], tangent[0]))
-
-    def due(kind: str, spacing: float) -> bool:
-        return s - last.get(kind + key, -1e9) >= spacing
-
-    if due("building", rng.uniform(14.0, 30.0)):
-        width, depth = rng.uniform(10.0, 26.0), rng.uniform(10.0, 18.0)
-        setback = rng.uniform(0.5, 4.0)
-        mid = centre + (curb + SIDEWALK_M + setback + depth / 2) * outward
-        radius = 0.5 * np.hypot(width, depth)
-        corners = mid + np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) @ np.diag([width / 2, depth / 2]) @ np.array(
-            [tangent, outward]
-        )
-        if taken.free(mid, radius) and _clear_of_road(road, np.vstack([corners, mid]), curb + SIDEWALK_M):
-            local = MeshBuilder()
-            heights = terrain.height(corners[:, 0], corners[:, 1])
-            rect = np.array([-width / 2, -depth / 2, width / 2, depth / 2])
-            building(local, rect, heights, rng, int(rng.integers(2, 7)), TOWN.floor_height_m)
-            mesh.add_placed(local, float(np.arctan2(outward[1], outward[0])) - np.pi / 2, mid)
-            taken.take(mid, radius)
-            last["building" + key] = s
-    if due("tree", rng.uniform(8.0, 14.0)):
-        xy = centre + (curb + 0.9) * outward
-        if taken.free(xy, 1.0) and _clear_of_road(road, xy, curb + 0.5):
-            trees(mesh, xy[None], terrain.height(xy[None, 0], xy[None, 1]) + 0.15, rng, 1.0)
-            taken.take(xy, 1.5)
-            last["tree" + key] = s
-    if due("lamp", 30.0):
-        xy = centre + (curb + 0.4) * outward
-        if taken.free(xy, 0.5) and _clear_of_road(road, xy, curb):
-            street_lights(mesh, xy[None], terrain.height(xy[None, 0], xy[None, 1]) + 0.15, -outward[None])
-            taken.take(xy, 0.5)
-            last["lamp" + key] = s
-    if due("sign", rng.uniform(60.0, 140.0)):
-        xy = centre + (curb + 0.5) * outward
-        if taken.free(xy, 0.5) and _clear_of_road(road, xy, curb):
-            signs(mesh, xy[None], terrain.height(xy[None, 0], xy[None, 1]) + 0.15, -side * tangent[None], rng)
-            taken.take(xy, 0.5)
-            last["sign" + key] = s
-    if due("car", rng.uniform(6.0, 16.0)):
-        xy = centre + (curb - 1.1) * outward
-        # Parked cars sit in the parking lane: clear of every driving line (1.75 m right of centre).
-        if rng.random() < 0.5 and taken.free(xy, 2.5) and _clear_of_road(road, xy, curb - 2.0):
-            cars(mesh, xy[None], terrain.height(xy[None, 0], xy[None, 1]), np.array([yaw]), rng)
-            taken.take(xy, 2.5)
-        last["car" + key] = s
-
-
-def _ground(mesh: MeshBuilder, terrain: PathTerrain, road: cKDTree, bounds, step: float = 2.0) -> None:
+def _ground(mesh: MeshBuilder, terrain, road: cKDTree, bounds, step: float = 2.0) -> None:
     """Ground cells within the corridor: asphalt on the road, concrete sidewalk (a curb higher), grass beyond."""
     x0, y0, x1, y1 = bounds
     gx, gy = np.meshgrid(np.arange(x0, x1 + step, step), np.arange(y0, y1 + step, step), indexing="ij")
@@ -227,7 +147,7 @@ def _ground(mesh: MeshBuilder, terrain: PathTerrain, road: cKDTree, bounds, step
     mesh.add(quads(corners[inside]), np.repeat(material[inside], 2).astype(np.uint8))
 
 
-def _markings(mesh: MeshBuilder, terrain: PathTerrain, centre, tangent, left) -> None:
+def _markings(mesh: MeshBuilder, terrain, centre, tangent, left) -> None:
     """Dashed centre line (3 m of every 9 m) and solid lines between driving and parking lanes."""
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre, axis=0), axis=1))])
     dash = (s % 9.0) < 3.0
@@ -248,20 +168,21 @@ def plan_trajectory(opts: SimOptions) -> Plan:
     from odometry.sim.agents import AgentBoxes
 
     stamps, poses = load_poses(opts.poses, opts.format, opts.frame)
-    if opts.frames is not None:
-        # Build the world only along the part of the trajectory that will be rendered.
-        keep = stamps <= (opts.frames + 2) / 10.0 + 1.0
-        keep[: max(2, int(keep.sum()))] = True
-        stamps, poses = stamps[keep], poses[keep]
+    if not 0 <= opts.start < len(poses) - 1:
+        raise ConfigError(f"start={opts.start}: the trajectory has {len(poses)} poses")
+    fit = _fit(stamps, poses)
+    stamps, poses = stamps[opts.start :] - stamps[opts.start], fit.poses[opts.start :]
     route = RecordedRoute(stamps, poses)
+    sweep = 1.0 / get_sensor(opts.sensor).rate_hz
+    end = route.duration if opts.frames is None else min(route.duration, (opts.frames + 1) * sweep)
+    main = _main_street(stamps, poses, (0.0, end))
     path = Path(opts.poses).resolve()
-    key = ("trajectory", str(path), path.stat().st_mtime_ns, opts.frame, opts.format, opts.seed)
-    agents = AgentBoxes.empty()
+    key = ("trajectory", str(path), path.stat().st_mtime_ns, opts.frame, opts.format, opts.seed, opts.start, end)
     return Plan(
         f"sim-trajectory-{path.stem}-{opts.seed}",
         route,
         key,
-        partial(build_corridor, route, opts.seed),
-        agents,
+        partial(build_streets, fit.terrain, main, opts.seed),
+        AgentBoxes.empty(),
         opts.seed,
     )

@@ -1,0 +1,286 @@
+"""The lots behind a street's sidewalk, one kind at a time, and the side streets between them.
+
+Each ``lot_*`` function lays one lot on one side of a street from arc length ``s`` and returns how much
+of the street it used; a lot that does not fit (another road, another object) uses a little and leaves a
+gap, as real streets have.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from odometry.sim.buildings import building
+from odometry.sim.layout import TOWN
+from odometry.sim.materials import Material
+from odometry.sim.street import (
+    OPEN_ROAD_SPEED_MPS,
+    PROPERTY_M,
+    URBAN,
+    Polyline,
+    StreetBuilder,
+    StreetStyle,
+    quad,
+    square,
+)
+from odometry.sim.world import CURB_HEIGHT_M, MeshBuilder, boxes, fence, trees
+
+#: Buildings keep this far from every road's centre line (the sidewalk's far edge, less a little).
+BUILDING_CLEARANCE_M = PROPERTY_M - 0.3
+
+
+def front_line(street: Polyline, side: float, s0: float, s1: float, offset: float):
+    """The segment a -> b parallel to the street at ``offset`` beyond the property line, and the unit
+    vector pointing away from the road."""
+    (a, b), _ = street.at(np.array([s0, s1]), side * (PROPERTY_M + offset))
+    chord = b - a
+    away = side * np.array([-chord[1], chord[0]]) / max(float(np.linalg.norm(chord)), 1e-9)
+    return a, b, away
+
+
+def put_building(b: StreetBuilder, corners: np.ndarray, away: np.ndarray, floors: int) -> None:
+    """A building with relief on the quad ``corners`` (front edge first), its front facing the road."""
+    width = float(np.linalg.norm(corners[1] - corners[0]))
+    depth = float(np.linalg.norm(corners[3] - corners[0]))
+    centre = corners.mean(axis=0)
+    yaw = float(np.arctan2(away[1], away[0])) - np.pi / 2
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = np.array(
+        [[-width / 2, -depth / 2], [width / 2, -depth / 2], [width / 2, depth / 2], [-width / 2, depth / 2]]
+    )
+    world = centre + local @ np.array([[c, s], [-s, c]])
+    part = MeshBuilder()
+    rect = np.array([-width / 2, -depth / 2, width / 2, depth / 2])
+    building(part, rect, b.ground(world), b.rng, floors, TOWN.floor_height_m, relief=True)
+    b.mesh.add_placed(part, yaw, centre)
+
+
+def try_building(b: StreetBuilder, street, side, s0, s1, setback, depth, floors) -> bool:
+    a, e, away = front_line(street, side, s0, s1, setback)
+    corners = quad(a, e, away, 0.0, depth)
+    if not b.place(corners, BUILDING_CLEARANCE_M):
+        return False
+    put_building(b, corners, away, floors)
+    return True
+
+
+def boundary(b: StreetBuilder, a: np.ndarray, e: np.ndarray, away: np.ndarray, kind: str) -> None:
+    """A fence, hedge or low wall along a -> e (on the property line)."""
+    if kind == "none" or not b.place(quad(a, e, away, 0.0, 0.4), BUILDING_CLEARANCE_M - 0.2):
+        return
+    if kind == "fence":
+        fence(b.mesh, a + 0.2 * away, e + 0.2 * away, b.terrain, CURB_HEIGHT_M)
+        return
+    length = float(np.linalg.norm(e - a))
+    yaw = float(np.arctan2(e[1] - a[1], e[0] - a[0]))
+    middle = 0.5 * (a + e) + 0.2 * away
+    if kind == "hedge":
+        size, material = [length, 0.8, b.rng.uniform(1.0, 1.9)], Material.FOLIAGE
+    else:
+        size, material = [length, 0.3, b.rng.uniform(0.5, 1.2)], Material.BRICK
+    b.mesh.add(boxes(middle[None], b.ground(middle) + CURB_HEIGHT_M - 0.1, size, yaw), material)
+
+
+def _boundary_kind(rng: np.random.Generator) -> str:
+    return str(rng.choice(["fence", "hedge", "wall", "none"], p=[0.35, 0.3, 0.15, 0.2]))
+
+
+def lot_terrace(b: StreetBuilder, street: Polyline, side: float, s: float, style: StreetStyle) -> float:
+    rng = b.rng
+    width = rng.uniform(8.0, 22.0)
+    setback = (rng.uniform(0.0, 0.8) if rng.random() < 0.75 else rng.uniform(1.5, 4.0)) + rng.uniform(*style.setback_m)
+    if not try_building(b, street, side, s, s + width, setback, rng.uniform(10.0, 16.0), int(rng.integers(2, 7))):
+        return 2.0
+    gap = rng.random()
+    return width + (0.0 if gap < 0.45 else rng.uniform(0.8, 3.0) if gap < 0.85 else rng.uniform(3.0, 8.0))
+
+
+def lot_house(b: StreetBuilder, street: Polyline, side: float, s: float, style: StreetStyle) -> float:
+    """A house behind a front yard, with a gate, maybe a driveway with a car or a garage, maybe a tree."""
+    rng = b.rng
+    lot = rng.uniform(12.0, 20.0)
+    house = rng.uniform(7.0, min(12.0, lot - 3.5))
+    setback = rng.uniform(3.0, 7.0) + rng.uniform(*style.setback_m)
+    start = s + rng.uniform(0.5, lot - house - 0.5)
+    if not try_building(
+        b, street, side, start, start + house, setback, rng.uniform(8.0, 12.0), int(rng.integers(1, 4))
+    ):
+        return 2.0
+    # The front boundary, broken by the gate and, where the side yard is wide enough, the driveway.
+    cuts = [(start + house / 2 - 0.6, start + house / 2 + 0.6)]
+    drive = None
+    if start - s > 3.4:
+        drive = (s + 0.2, s + 3.2)
+    elif s + lot - start - house > 3.4:
+        drive = (s + lot - 3.2, s + lot - 0.2)
+    if drive is not None:
+        cuts.append(drive)
+    kind = _boundary_kind(rng)
+    edges = [s] + [v for cut in sorted(cuts) for v in cut] + [s + lot]
+    for u, v in zip(edges[::2], edges[1::2], strict=True):
+        if v - u > 1.0:
+            a, e, away = front_line(street, side, u, v, 0.1)
+            boundary(b, a, e, away, kind)
+    if drive is not None:
+        a, e, away = front_line(street, side, *drive, 1.0)
+        if rng.random() < 0.5:  # a car on the driveway
+            corners = quad(a, e, away, 0.0, 4.8)
+            if b.place(corners, BUILDING_CLEARANCE_M):
+                middle = corners.mean(axis=0)
+                b.park(middle, b.ground(middle)[0] + CURB_HEIGHT_M, np.arctan2(away[1], away[0]))
+        elif rng.random() < 0.6:  # a garage at its end
+            corners = quad(a, e, away, setback, setback + 6.0)
+            if b.place(corners, BUILDING_CLEARANCE_M):
+                middle = corners.mean(axis=0)
+                yaw = float(np.arctan2(away[1], away[0]))
+                b.mesh.add(boxes(middle[None], b.ground(middle), [6.0, 3.2, 2.7], yaw), Material.CONCRETE)
+    if rng.random() < 0.4:
+        front_tree(b, street, side, s + rng.uniform(1.0, lot - 1.0), rng.uniform(1.5, max(setback - 1.0, 1.6)))
+    return lot
+
+
+def front_tree(b: StreetBuilder, street: Polyline, side: float, s: float, offset: float) -> None:
+    (xy,), _ = street.at(s, side * (PROPERTY_M + offset))
+    if b.place(square(xy, 0.8), BUILDING_CLEARANCE_M - 1.0):
+        trees(b.mesh, xy[None], b.ground(xy) + CURB_HEIGHT_M, b.rng, 1.0)
+
+
+def lot_yard(b: StreetBuilder, street: Polyline, side: float, s: float, style: StreetStyle) -> float:
+    """A walled or fenced yard with a shed, a tree or two and maybe a few cars."""
+    rng = b.rng
+    width = rng.uniform(10.0, 25.0)
+    kind = str(rng.choice(["fence", "wall", "hedge"]))
+    gate = rng.uniform(1.0, width - 5.0)
+    for u, v in ((s, s + gate), (s + gate + 4.0, s + width)):
+        if v - u > 1.0:
+            a, e, away = front_line(street, side, u, v, 0.1)
+            boundary(b, a, e, away, kind)
+    a, e, away = front_line(street, side, s + width - 5.0, s + width - 1.0, rng.uniform(6.0, 12.0))
+    corners = quad(a, e, away, 0.0, 3.0)
+    if b.place(corners, BUILDING_CLEARANCE_M):
+        middle = corners.mean(axis=0)
+        b.mesh.add(
+            boxes(middle[None], b.ground(middle) + CURB_HEIGHT_M, [4.0, 3.0, 2.4], np.arctan2(*(e - a)[::-1])),
+            Material.METAL,
+        )
+    for _ in range(int(rng.integers(0, 3))):
+        front_tree(b, street, side, s + rng.uniform(1.0, width - 1.0), rng.uniform(2.0, 12.0))
+    for k in range(int(rng.integers(0, 4))):
+        a, e, away = front_line(street, side, s + 2.0 + 2.8 * k, s + 4.0 + 2.8 * k, 2.0)
+        corners = quad(a, e, away, 0.0, 4.6)
+        if b.place(corners, BUILDING_CLEARANCE_M):
+            middle = corners.mean(axis=0)
+            b.park(middle, b.ground(middle)[0] + CURB_HEIGHT_M, np.arctan2(away[1], away[0]))
+    return width
+
+
+def lot_green(b: StreetBuilder, street: Polyline, side: float, s: float, style: StreetStyle) -> float:
+    rng = b.rng
+    width = rng.uniform(10.0, 30.0)
+    for _ in range(int(rng.integers(2, 7))):
+        front_tree(
+            b, street, side, s + rng.uniform(1.0, width - 1.0), rng.uniform(2.0, 16.0) + rng.uniform(*style.setback_m)
+        )
+    if rng.random() < 0.3:
+        a, e, away = front_line(street, side, s, s + width, 0.1)
+        boundary(b, a, e, away, "hedge")
+    return width
+
+
+def lot_parking(b: StreetBuilder, street: Polyline, side: float, s: float, style: StreetStyle) -> float:
+    """A small car park: a row of cars at right angles to the street."""
+    rng = b.rng
+    width = rng.uniform(14.0, 30.0)
+    taken = rng.uniform(0.4, 0.95)
+    for k in range(int(width // 2.7)):
+        if rng.random() > taken:
+            continue
+        a, e, away = front_line(street, side, s + 2.7 * k + 0.4, s + 2.7 * k + 2.3, 1.0)
+        corners = quad(a, e, away, 0.0, 4.8)
+        if b.place(corners, BUILDING_CLEARANCE_M):
+            middle = corners.mean(axis=0)
+            yaw = np.arctan2(away[1], away[0]) + (np.pi if rng.random() < 0.5 else 0.0)
+            b.park(middle, b.ground(middle)[0] + CURB_HEIGHT_M, yaw)
+    return width
+
+
+def lot_gap(b: StreetBuilder, street: Polyline, side: float, s: float, style: StreetStyle) -> float:
+    return b.rng.uniform(2.0, 8.0)
+
+
+LOTS = {
+    "terrace": lot_terrace,
+    "house": lot_house,
+    "yard": lot_yard,
+    "green": lot_green,
+    "parking": lot_parking,
+    "gap": lot_gap,
+}
+
+
+def frontage(b: StreetBuilder, street: Polyline, side: float) -> None:
+    """Lots along one side of ``street``, and a second row of buildings and trees behind them."""
+    rng = b.rng
+    for s0, s1, style in b.stretches(street):
+        names = [name for name, _ in style.lots]
+        weights = np.array([weight for _, weight in style.lots])
+        s = s0 + rng.uniform(0.0, 4.0)
+        while s < s1:
+            if not street.fresh_at(s):
+                s += 2.0
+                continue
+            start = s
+            s += LOTS[names[rng.choice(len(names), p=weights / weights.sum())]](b, street, side, s, style)
+            if rng.random() < 0.5:  # the second row
+                depth = rng.uniform(18.0, 32.0) + rng.uniform(*style.setback_m)
+                try_building(
+                    b,
+                    street,
+                    side,
+                    start,
+                    start + rng.uniform(10.0, 24.0),
+                    depth,
+                    rng.uniform(10.0, 16.0),
+                    int(rng.integers(2, 6)),
+                )
+            elif rng.random() < 0.4:
+                front_tree(b, street, side, start + rng.uniform(0.0, 10.0), rng.uniform(16.0, 30.0))
+
+
+def side_streets(streets: list[Polyline], rng: np.random.Generator, style: StreetStyle = URBAN) -> list[Polyline]:
+    """Streets branching off at right angles every `StreetStyle.side_street_m` (not on open roads), each
+    ending before it comes within two road widths of another road."""
+    road = cKDTree(np.vstack([street.resampled(1.0) for street in streets]))
+    out: list[Polyline] = []
+    mouths: list[np.ndarray] = []
+    for street in streets:
+        for side in (1.0, -1.0):
+            s = rng.uniform(*style.side_street_m) / 2
+            while s < street.length - 10.0:
+                (start,), (tangent,) = street.at(s)
+                fresh = all(np.linalg.norm(start - m) > style.side_street_m[0] for m in mouths)
+                if fresh and street.fresh_at(s) and street.speed_at(s) <= OPEN_ROAD_SPEED_MPS:
+                    away = side * np.array([-tangent[1], tangent[0]])
+                    reach = np.arange(0.0, rng.uniform(50.0, 110.0), 1.0)
+                    xy = start + reach[:, None] * away
+                    distance = np.minimum.reduce([road.query(xy)[0]] + [cKDTree(o.xy).query(xy)[0] for o in out])
+                    # Beyond its mouth, the street stops where another road comes closer than its own start.
+                    blocked = (reach > PROPERTY_M + 4.0) & (distance < np.minimum(reach - 1.0, 2 * PROPERTY_M))
+                    end = int(np.argmax(blocked)) if blocked.any() else len(reach)
+                    if end > 25:
+                        out.append(Polyline(xy[:end]))
+                        mouths.append(start)
+                s += rng.uniform(*style.side_street_m)
+    return out
+
+
+def lay_out(mesh: MeshBuilder, terrain, streets: list[Polyline], bounds, rng: np.random.Generator) -> None:
+    """Kerbside and lots along every side of every street, the main streets first."""
+    builder = StreetBuilder(mesh, terrain, streets, bounds, rng)
+    for street in streets:
+        for side in (1.0, -1.0):
+            builder.kerbside(street, side)
+    for street in streets:
+        for side in (1.0, -1.0):
+            frontage(builder, street, side)
+    builder.finish()

@@ -1,0 +1,133 @@
+"""Streets along a recorded path: objects keep off the road, a street driven twice is built once, facades
+have depth, and a scan is held along the street about as firmly as a real KITTI scan is (and no more)."""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from kiss_icp.config import load_config
+from kiss_icp.kiss_icp import KissICP
+from scipy.spatial import cKDTree
+
+from loopclosure.geometry import write_tum_poses
+from odometry.datasets import open_sequence
+from odometry.sim.buildings import building
+from odometry.sim.materials import Material
+from odometry.sim.raycast import WorldScene
+from odometry.sim.sequence import scene_for
+from odometry.sim.world import MeshBuilder
+
+GROUND = [Material.ASPHALT, Material.PAINT, Material.CONCRETE, Material.GRASS]
+
+
+def _write_drive(path: Path, xy: np.ndarray, rate_hz: float = 10.0) -> Path:
+    """A level TUM trajectory through ``xy`` (one pose per sample), heading along the path."""
+    heading = np.gradient(xy, axis=0)
+    yaw = np.arctan2(heading[:, 1], heading[:, 0])
+    poses = np.repeat(np.eye(4)[None], len(xy), axis=0)
+    c, s = np.cos(yaw), np.sin(yaw)
+    poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = c, -s, s, c
+    poses[:, :2, 3] = xy
+    poses[:, 2, 3] = 1.73
+    write_tum_poses(path, np.arange(len(xy)) / rate_hz, poses)
+    return path
+
+
+def _s_curve(count: int, step: float) -> np.ndarray:
+    s = np.arange(count) * step
+    return np.column_stack([s, 25.0 * np.sin(s / 60.0)])
+
+
+def _registration_information(points: np.ndarray, voxel: float = 1.8) -> tuple[float, float]:
+    """Point-to-plane information of a scan along its x and y axes: sum of n_x^2 and n_y^2 over one
+    keypoint per ``voxel`` (as KISS-ICP samples its source), normals from the 12 nearest points."""
+    points = points[(np.linalg.norm(points, axis=1) > 2.5) & (np.linalg.norm(points, axis=1) < 100.0)]
+    _, first = np.unique(np.floor(points / voxel).astype(np.int64), axis=0, return_index=True)
+    keypoints = points[np.sort(first)]
+    _, neighbours = cKDTree(points).query(keypoints, k=12)
+    centred = points[neighbours] - points[neighbours].mean(axis=1, keepdims=True)
+    values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
+    normal = vectors[:, :, 0]
+    planar = values[:, 1] > 4 * values[:, 0]
+    return float(np.sum(normal[planar, 0] ** 2)), float(np.sum(normal[planar, 1] ** 2))
+
+
+@pytest.fixture(scope="module")
+def street(tmp_path_factory):
+    path = _write_drive(tmp_path_factory.mktemp("street") / "s.tum", _s_curve(400, 1.0))
+    return open_sequence(f"sim:trajectory?poses={path}&sensor=hdl64&deskewed=1")
+
+
+def test_objects_keep_off_the_driving_lanes(street):
+    world = scene_for(street.plan).world
+    centre = street.gt_poses[:, :2, 3] + 1.75 * street.gt_poses[:, :2, 1]  # the path keeps to the right lane
+    vertices = world.triangles.reshape(-1, 3).astype(np.float64)
+    ground = world.terrain.height(vertices[:, 0], vertices[:, 1])
+    # Anything at the height of a car body, that is not the road surface itself.
+    solid = ~np.isin(np.repeat(world.materials, 3), GROUND) & (vertices[:, 2] - ground < 1.9)
+    distance, _ = cKDTree(centre).query(vertices[solid, :2])
+    span = np.linalg.norm(vertices[solid, :2] - street.gt_poses[0, :2, 3], axis=1) > 30.0  # beyond the lead-in
+    assert distance[span].min() > 3.4  # two 3.5 m lanes, less a few centimetres of a mirror
+
+
+def test_a_street_driven_twice_is_built_once(tmp_path):
+    there = _s_curve(300, 1.0)
+    tangent = np.gradient(there[::-1], axis=0)
+    back = there[::-1] + 3.5 * np.column_stack([tangent[:, 1], -tangent[:, 0]])  # the other lane
+    one_way = open_sequence(f"sim:trajectory?poses={_write_drive(tmp_path / 'a.tum', there)}&sensor=vlp16")
+    drive = _write_drive(tmp_path / "b.tum", np.vstack([there, back]))
+    both = open_sequence(f"sim:trajectory?poses={drive}&sensor=vlp16")
+    assert len(scene_for(both.plan).world) < 1.25 * len(scene_for(one_way.plan).world)
+
+
+def test_relief_facades_have_depth_and_plain_ones_do_not():
+    rng = np.random.default_rng(3)
+    depths = {}
+    for relief in (False, True):
+        mesh = MeshBuilder()
+        building(mesh, np.array([0.0, 0.0, 30.0, 12.0]), np.zeros(4), rng, 4, 3.2, relief=relief)
+        scene = WorldScene(mesh.build(None, (0.0, 0.0, 30.0, 12.0)))
+        along = np.linspace(2.0, 28.0, 400)
+        z = 0.15 + 0.9 + 0.5 + 3.2 * np.arange(3)  # half a metre above each storey's sills
+        origins = np.column_stack([np.repeat(along, 3), np.full(1200, -5.0), np.tile(z, 400)])
+        distance, _ = scene.cast(origins, np.tile([0.0, 1.0, 0.0], (1200, 1)))
+        depths[relief] = distance[np.isfinite(distance)]
+    assert np.ptp(depths[False]) < 0.05  # glass just in front of a flat wall
+    assert np.ptp(depths[True]) > 0.14  # window reveals between piers
+
+
+def test_a_scan_is_held_along_the_street_as_real_scans_are(street):
+    along, across = zip(*(_registration_information(street[k].points) for k in (30, 120, 250)), strict=True)
+    # Real KITTI HDL-64E scans (00 and 05, frames 0-9) give 200-320 along the street by this measure and
+    # 250-340 across it; the corridor of facades this simulator built before gave 50-115 along.
+    assert 150 < np.mean(along) < 450
+    assert 0.6 < np.mean(along) / np.mean(across) < 1.6
+
+
+@pytest.mark.skipif(not os.environ.get("LOOPCLOSURE_TEST_DATA"), reason="needs LOOPCLOSURE_TEST_DATA (real KITTI)")
+def test_along_street_information_matches_real_kitti():
+    root = Path(os.environ["LOOPCLOSURE_TEST_DATA"])
+    real = []
+    for name in ("00", "05"):
+        seq = open_sequence(f"kitti:{root / 'kitti' / 'sequences' / name}")
+        real += [_registration_information(seq[k].points.astype(np.float64))[0] for k in (0, 9)]
+    sim = open_sequence(f"sim:trajectory?poses={root / 'kitti_gt_poses' / '00.txt'}&sensor=hdl64&frames=60&deskewed=1")
+    simulated = [_registration_information(sim[k].points)[0] for k in (0, 30, 59)]
+    assert 0.6 < np.mean(simulated) / np.mean(real) < 1.6
+
+
+def test_kiss_icp_picks_up_the_motion_of_a_street_entered_at_speed(street):
+    # The route starts at 10 m/s, as a recording does; KISS-ICP starts from rest.
+    config = load_config(None)
+    config.data.max_range = street.sensor.max_range
+    config.mapping.voxel_size = street.sensor.max_range / 100.0
+    odometry = KissICP(config)
+    estimates = []
+    for index in range(60):
+        odometry.register_frame(street[index].points, np.array([]))
+        estimates.append(odometry.last_pose.copy())
+    gt = np.linalg.inv(street.gt_poses[0]) @ street.gt_poses[:60]
+    error = np.linalg.norm(np.asarray(estimates)[:, :2, 3] - gt[:, :2, 3], axis=1)
+    assert gt[-1, 0, 3] > 50.0
+    assert error.max() < 0.5  # the corridor of flat facades let it stand still while the car drove 10 m
