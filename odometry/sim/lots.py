@@ -122,6 +122,7 @@ def lot_house(b: StreetBuilder, street: Polyline, side: float, s: float, style: 
             a, e, away = front_line(street, side, u, v, 0.1)
             boundary(b, a, e, away, kind)
     if drive is not None:
+        b.keep_clear(street, side, drive[0] - 1.0, drive[1] + 1.0)
         a, e, away = front_line(street, side, *drive, 1.0)
         if rng.random() < 0.5:  # a car on the driveway
             corners = quad(a, e, away, 0.0, 4.8)
@@ -275,12 +276,12 @@ def side_streets(streets: list[Polyline], rng: np.random.Generator, style: Stree
 
 
 def lay_out(mesh: MeshBuilder, terrain, streets: list[Polyline], bounds, rng: np.random.Generator) -> None:
-    """Kerbside and lots along every side of every street, the main streets first."""
+    """Lots, then the kerbside (which keeps the driveways clear), along every side of every street."""
     builder = StreetBuilder(mesh, terrain, streets, bounds, rng)
     for street in streets:
         for side in (1.0, -1.0):
-            builder.kerbside(street, side)
+            frontage(builder, street, side)
     for street in streets:
         for side in (1.0, -1.0):
-            frontage(builder, street, side)
+            builder.kerbside(street, side)
     builder.finish()

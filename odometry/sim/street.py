@@ -133,7 +133,8 @@ def mark_revisits(streets: list[Polyline], radius: float = 4.0, gap_m: float = 3
 
 
 class Occupancy:
-    """What is taken, on a raster: each placed object's footprint (convex quads)."""
+    """What is taken, on a raster: each placed object's footprint (parallelograms a, b, c, d: a-b and a-d
+    are its sides)."""
 
     def __init__(self, bounds: tuple[float, float, float, float], cell: float = 0.5):
         self.origin = np.array(bounds[:2], dtype=np.float64)
@@ -150,13 +151,14 @@ class Occupancy:
         if np.any(hi < lo):
             return np.zeros(0, int), np.zeros(0, int)
         ii, jj = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1), indexing="ij")
-        centre = self.origin + (np.column_stack([ii.ravel(), jj.ravel()]) + 0.5) * self.cell
-        edges = np.roll(corners, -1, axis=0) - corners
-        area = np.sum(corners[:, 0] * np.roll(corners[:, 1], -1) - np.roll(corners[:, 0], -1) * corners[:, 1])
-        side = np.sign(area) if area != 0 else 1.0
-        rel = centre[:, None, :] - corners[None]
-        inside = np.all(side * (edges[None, :, 0] * rel[..., 1] - edges[None, :, 1] * rel[..., 0]) >= 0, axis=1)
-        return ii.ravel()[inside], jj.ravel()[inside]
+        ii, jj = ii.ravel(), jj.ravel()
+        rel = self.origin + (np.column_stack([ii, jj]) + 0.5) * self.cell - corners[0]
+        # The quads are parallelograms: inside where both coordinates along their sides lie in [0, 1].
+        inside = np.ones(len(ii), bool)
+        for side in (corners[1] - corners[0], corners[3] - corners[0]):
+            u = rel @ side / max(float(side @ side), 1e-12)
+            inside &= (u >= 0.0) & (u <= 1.0)
+        return ii[inside], jj[inside]
 
     def claim(self, corners: np.ndarray) -> bool:
         """Take the quad's cells if none of them is taken yet; whether it was free."""
@@ -184,6 +186,14 @@ class StreetBuilder:
         self.road = cKDTree(np.vstack([street.resampled(1.0) for street in streets]))
         self.occupancy = Occupancy(bounds)
         self._cars: list[tuple[float, float, float, float]] = []
+        self._no_parking: dict[tuple[int, float], list[tuple[float, float]]] = {}
+
+    def keep_clear(self, street: Polyline, side: float, s0: float, s1: float) -> None:
+        """No parking between ``s0`` and ``s1`` on this side (a driveway)."""
+        self._no_parking.setdefault((id(street), side), []).append((s0, s1))
+
+    def may_park(self, street: Polyline, side: float, s0: float, s1: float) -> bool:
+        return all(s1 < a or s0 > b for a, b in self._no_parking.get((id(street), side), ()))
 
     def park(self, xy: np.ndarray, z: float, yaw: float) -> None:
         """A car standing at ``xy`` on height ``z``, facing ``yaw`` (built all at once by `finish`)."""
@@ -247,12 +257,12 @@ class StreetBuilder:
         s = s0 + rng.uniform(0.0, 3.0)
         while s < s1 and share > 0:
             length = 5.3 if rng.random() < 0.12 else rng.uniform(3.8, 4.9)
-            if rng.random() < share and street.fresh_at(s):
+            if rng.random() < share and street.fresh_at(s) and self.may_park(street, side, s, s + length):
                 middle, tangent = street.at(s + length / 2, side * PARKING_OFFSET_M)
                 middle, tangent = middle[0], tangent[0]
                 left = np.array([-tangent[1], tangent[0]])
                 corners = quad(middle - length / 2 * tangent, middle + length / 2 * tangent, left, -1.0, 1.0)
-                if self.place(corners, PARKING_OFFSET_M - 1.0):
+                if self.place(corners, PARKING_OFFSET_M - 1.1):  # clear of every driving lane
                     # Cars face the traffic of their own side (right-hand traffic).
                     yaw = np.arctan2(tangent[1], tangent[0]) + (np.pi if side > 0 else 0.0)
                     self.park(middle, self.ground(middle)[0], yaw)
