@@ -21,12 +21,17 @@ class _Boxes:
     def __init__(self) -> None:
         self.parts: dict[Material, list[tuple]] = {}
 
-    def add(self, material: Material, centre, z0: float, size, yaw: float) -> None:
-        self.parts.setdefault(material, []).append((centre, z0, size, yaw))
+    def add(self, material: Material, centres, z0, sizes, yaw: float) -> None:
+        """K boxes: centres (K, 2), bottoms z0 (K,) or scalar, sizes (K, 3) or (3,)."""
+        centres = np.atleast_2d(np.asarray(centres, dtype=np.float64))
+        count = len(centres)
+        z0 = np.broadcast_to(np.asarray(z0, dtype=np.float64), (count,))
+        sizes = np.broadcast_to(np.asarray(sizes, dtype=np.float64), (count, 3))
+        self.parts.setdefault(material, []).append((centres, z0, sizes, np.full(count, yaw)))
 
     def flush(self, mesh: MeshBuilder) -> None:
         for material, items in self.parts.items():
-            centres, z0, sizes, yaws = (np.array(column, dtype=np.float64) for column in zip(*items, strict=True))
+            centres, z0, sizes, yaws = (np.concatenate(column) for column in zip(*items, strict=True))
             mesh.add(boxes(centres, z0, sizes, yaws), material)
 
 
@@ -43,10 +48,13 @@ class _Wall:
         a = np.asarray(a, dtype=np.float64)
         return self.start + a[..., None] * self.along + (out - self.reveal) * self.normal
 
-    def box(self, material: Material, a0: float, a1: float, z0: float, z1: float, out0: float, out1: float) -> None:
-        """A box from ``a0`` to ``a1`` along the wall and ``out0`` to ``out1`` beyond the core's face."""
+    def box(self, material: Material, a0, a1, z0: float, z1: float, out0: float, out1: float) -> None:
+        """Boxes from ``a0`` to ``a1`` (scalars or arrays) along the wall, ``z0`` to ``z1`` high and ``out0``
+        to ``out1`` beyond the core's face."""
+        a0, a1 = np.atleast_1d(np.asarray(a0, dtype=np.float64)), np.atleast_1d(np.asarray(a1, dtype=np.float64))
         middle = self.point(0.5 * (a0 + a1), 0.5 * (out0 + out1))
-        self.parts.add(material, middle, z0, [a1 - a0, out1 - out0, z1 - z0], self.yaw)
+        sizes = np.column_stack([a1 - a0, np.full(len(a0), out1 - out0), np.full(len(a0), z1 - z0)])
+        self.parts.add(material, middle, z0, sizes, self.yaw)
 
 
 def _walls(rect: np.ndarray, reveal: float, parts: _Boxes) -> list[_Wall]:
@@ -187,19 +195,18 @@ def relief_building(
                 wall.box(material, 0.0, wall.length, z0, z1, 0.0, reveal)
         for bottom, upper, half in levels:  # piers between the openings, glass at the back of each
             cuts = np.concatenate([[0.0], np.column_stack([offsets - half, offsets + half]).ravel(), [wall.length]])
-            for a0, a1 in zip(cuts[::2], cuts[1::2], strict=True):
-                wall.box(material, a0, a1, bottom, upper, 0.0, reveal)
+            wall.box(material, cuts[::2], cuts[1::2], bottom, upper, 0.0, reveal)
             left, right = wall.point(offsets - half, 0.01), wall.point(offsets + half, 0.01)
             low, high = np.full(count, bottom), np.full(count, upper)
             corners = [np.column_stack(c) for c in ((left, low), (right, low), (right, high), (left, high))]
             glass.append(np.stack(corners, axis=1))
         if balconies:
-            for k in np.flatnonzero(rng.random(count) < 0.5):
-                a0, a1 = offsets[k] - window_w / 2 - 0.5, offsets[k] + window_w / 2 + 0.5
-                for floor in range(1, floors):
-                    z = ground + floor * fh
-                    wall.box(Material.CONCRETE, a0, a1, z, z + 0.15, reveal, reveal + 1.2)
-                    wall.box(Material.METAL, a0, a1, z + 0.15, z + 1.1, reveal + 1.15, reveal + 1.2)
+            chosen = offsets[rng.random(count) < 0.5]
+            a0, a1 = chosen - window_w / 2 - 0.5, chosen + window_w / 2 + 0.5
+            for floor in range(1, floors):
+                z = ground + floor * fh
+                wall.box(Material.CONCRETE, a0, a1, z, z + 0.15, reveal, reveal + 1.2)
+                wall.box(Material.METAL, a0, a1, z + 0.15, z + 1.1, reveal + 1.15, reveal + 1.2)
         if bay_window and count >= 3:
             k = int(rng.integers(0, count))
             a0, a1 = offsets[k] - bay / 2 + 0.2, offsets[k] + bay / 2 - 0.2

@@ -23,7 +23,7 @@ from odometry.sim.street import (
     quad,
     square,
 )
-from odometry.sim.world import CURB_HEIGHT_M, MeshBuilder, boxes, fence, trees
+from odometry.sim.world import CURB_HEIGHT_M, MeshBuilder, boxes, fence
 
 #: Buildings keep this far from every road's centre line (the sidewalk's far edge, less a little).
 BUILDING_CLEARANCE_M = PROPERTY_M - 0.3
@@ -143,7 +143,7 @@ def lot_house(b: StreetBuilder, street: Polyline, side: float, s: float, style: 
 def front_tree(b: StreetBuilder, street: Polyline, side: float, s: float, offset: float) -> None:
     (xy,), _ = street.at(s, side * (PROPERTY_M + offset))
     if b.place(square(xy, 0.8), BUILDING_CLEARANCE_M - 1.0):
-        trees(b.mesh, xy[None], b.ground(xy) + CURB_HEIGHT_M, b.rng, 1.0)
+        b.plant(xy)
 
 
 def lot_yard(b: StreetBuilder, street: Polyline, side: float, s: float, style: StreetStyle) -> float:

@@ -185,7 +185,9 @@ class StreetBuilder:
         self.mesh, self.terrain, self.streets, self.rng = mesh, terrain, streets, rng
         self.road = cKDTree(np.vstack([street.resampled(1.0) for street in streets]))
         self.occupancy = Occupancy(bounds)
+        # Cars and trees are built all at once by `finish`: (x, y, ground height, yaw) each.
         self._cars: list[tuple[float, float, float, float]] = []
+        self._trees: list[tuple[float, float, float, float]] = []
         self._no_parking: dict[tuple[int, float], list[tuple[float, float]]] = {}
 
     def keep_clear(self, street: Polyline, side: float, s0: float, s1: float) -> None:
@@ -196,13 +198,20 @@ class StreetBuilder:
         return all(s1 < a or s0 > b for a, b in self._no_parking.get((id(street), side), ()))
 
     def park(self, xy: np.ndarray, z: float, yaw: float) -> None:
-        """A car standing at ``xy`` on height ``z``, facing ``yaw`` (built all at once by `finish`)."""
+        """A car standing at ``xy`` on height ``z``, facing ``yaw``."""
         self._cars.append((float(xy[0]), float(xy[1]), float(z), float(yaw)))
+
+    def plant(self, xy: np.ndarray) -> None:
+        """A tree at ``xy``, on a sidewalk or a lot (a curb above the road)."""
+        self._trees.append((float(xy[0]), float(xy[1]), float(self.ground(xy)[0]) + CURB_HEIGHT_M, 0.0))
 
     def finish(self) -> None:
         if self._cars:
             x, y, z, yaw = np.array(self._cars).T
             cars(self.mesh, np.column_stack([x, y]), z, yaw, self.rng)
+        if self._trees:
+            x, y, z, _ = np.array(self._trees).T
+            trees(self.mesh, np.column_stack([x, y]), z, self.rng, 1.0)
 
     # ---- placement checks ----
 
@@ -281,7 +290,7 @@ class StreetBuilder:
     def sidewalk_tree(self, street: Polyline, side: float, s: float) -> None:
         xy = self.sidewalk_point(street, side, s, 0.9, 0.7)
         if xy is not None:
-            trees(self.mesh, xy[None], self.ground(xy) + CURB_HEIGHT_M, self.rng, 1.0)
+            self.plant(xy)
 
     def lamp(self, street: Polyline, side: float, s: float) -> None:
         xy = self.sidewalk_point(street, side, s, 0.4, 0.3)

@@ -48,8 +48,6 @@ LANE_M = TOWN.lane_offset_m
 CORRIDOR_M = 90.0
 #: Road built before and after the rendered window.
 LEAD_M = 120.0
-#: How far side streets reach from the main road, at most (the ground fit covers them).
-SIDE_REACH_M = 110.0
 
 
 def load_poses(path: str, fmt: str = "auto", frame: str = "auto") -> tuple[np.ndarray, np.ndarray]:
@@ -91,7 +89,8 @@ def _fit(stamps: np.ndarray, poses: np.ndarray) -> RoadFit:
     if s[-1] < 2.0:
         raise DataError(f"trajectory covers only {s[-1]:.1f} m; the simulator needs a drive")
     _, ends = _extend(s, samples[:, :2, 3], -LEAD_M, s[-1] + LEAD_M, spacing=4.0)
-    return fit_road(stamps, poses, CORRIDOR_M + SIDE_REACH_M + 10.0, extra_xy=ends)
+    # Beyond the corridor the surface keeps the height of its edge (the far ends of side streets).
+    return fit_road(stamps, poses, CORRIDOR_M + 10.0, extra_xy=ends)
 
 
 def _main_street(stamps: np.ndarray, poses: np.ndarray, window: tuple[float, float]) -> Polyline:
@@ -171,11 +170,11 @@ def plan_trajectory(opts: SimOptions) -> Plan:
     if not 0 <= opts.start < len(poses) - 1:
         raise ConfigError(f"start={opts.start}: the trajectory has {len(poses)} poses")
     fit = _fit(stamps, poses)
-    stamps, poses = stamps[opts.start :] - stamps[opts.start], fit.poses[opts.start :]
-    route = RecordedRoute(stamps, poses)
+    offset = stamps[opts.start]
+    route = RecordedRoute(stamps[opts.start :] - offset, fit.poses[opts.start :])
     sweep = 1.0 / get_sensor(opts.sensor).rate_hz
     end = route.duration if opts.frames is None else min(route.duration, (opts.frames + 1) * sweep)
-    main = _main_street(stamps, poses, (0.0, end))
+    main = _main_street(stamps, fit.poses, (offset, offset + end))
     path = Path(opts.poses).resolve()
     key = ("trajectory", str(path), path.stat().st_mtime_ns, opts.frame, opts.format, opts.seed, opts.start, end)
     return Plan(
