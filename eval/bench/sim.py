@@ -67,12 +67,14 @@ def kiss_icp_run(uri: str, frames: int | None, label: str) -> dict:
     config.data.min_range = seq.sensor.min_range
     config.mapping.voxel_size = config.data.max_range / 100.0
     odometry = KissICP(config)
-    estimates, icp_s = [], 0.0
+    estimates, icp_s, first_frame_s = [], 0.0, 0.0
     with progress_bar() as bar:
         task = bar.add_task(f"KISS-ICP on {label}", total=len(seq), unit="frames")
         for index in range(len(seq)):
             frame = seq[index]
             tick = time.perf_counter()
+            if index == 0:
+                first_frame_s = tick - start  # opening the sequence and building its world
             odometry.register_frame(frame.points, np.array([]) if frame.times is None else frame.times)
             icp_s += time.perf_counter() - tick
             estimates.append(odometry.last_pose.copy())
@@ -87,12 +89,16 @@ def kiss_icp_run(uri: str, frames: int | None, label: str) -> dict:
         "frames": len(seq),
         "path_m": seq.path_length(),
         "generate_s": generate_s,
+        "world_s": first_frame_s,
+        "render_s_per_frame": (generate_s - first_frame_s) / max(len(seq) - 1, 1),
         "icp_s": icp_s,
         "t_err_pct": segments["t_pct"],
         "r_err_deg_per_100m": segments["r_deg_per_100m"],
         "worst_100m_pct": float(hundred[:, 2].max() * 100.0) if len(hundred) else float("nan"),
         "max_deviation_m": float(deviation.max()),
         "error_80_m": float(deviation[ERROR_AFTER_FRAMES - 1]) if len(seq) >= ERROR_AFTER_FRAMES else float("nan"),
+        "estimates": est,
+        "ground_truth": gt,
     }
 
 
@@ -111,7 +117,8 @@ def route_figures(data: Path, routes: tuple[str, ...], quick: bool) -> tuple[dic
             ("frames", "frames"),
         ):
             figures[f"kiss_icp_{name}_{route}"] = float(run[key])
-        figures[f"sim_s_per_frame_{route}"] = run["generate_s"] / run["frames"]
+        figures[f"sim_world_s_{route}"] = run["world_s"]
+        figures[f"sim_s_per_frame_{route}"] = run["render_s_per_frame"]
         rows.append(
             (
                 f"route {route}",
@@ -119,7 +126,8 @@ def route_figures(data: Path, routes: tuple[str, ...], quick: bool) -> tuple[dic
                 run["t_err_pct"],
                 run["worst_100m_pct"],
                 run["max_deviation_m"],
-                f"{run['frames']} frames, {run['path_m']:.0f} m, {run['generate_s']:.0f} s to render",
+                f"{run['frames']} frames, {run['path_m']:.0f} m; world {run['world_s']:.0f} s, "
+                f"{run['render_s_per_frame']:.3f} s/frame",
             )
         )
     return figures, rows

@@ -30,11 +30,15 @@ BUILDING_CLEARANCE_M = PROPERTY_M - 0.3
 
 
 def front_line(street: Polyline, side: float, s0: float, s1: float, offset: float):
-    """The segment a -> b parallel to the street at ``offset`` beyond the property line, and the unit
-    vector pointing away from the road."""
+    """The segment a -> b facing the street from ``s0`` to ``s1`` at ``offset`` beyond the property line,
+    and the unit vector pointing away from the road. Outside a bend the offset line is longer than the
+    street it faces; the segment keeps the street's length there (a lot is not stretched round a corner)."""
     (a, b), _ = street.at(np.array([s0, s1]), side * (PROPERTY_M + offset))
     chord = b - a
-    away = side * np.array([-chord[1], chord[0]]) / max(float(np.linalg.norm(chord)), 1e-9)
+    length = max(float(np.linalg.norm(chord)), 1e-9)
+    if length > s1 - s0:
+        b = a + chord * (s1 - s0) / length
+    away = side * np.array([-chord[1], chord[0]]) / length
     return a, b, away
 
 

@@ -36,7 +36,7 @@ from odometry.sim.materials import Material
 from odometry.sim.routes import RecordedRoute
 from odometry.sim.scenarios import Plan, SimOptions
 from odometry.sim.street import Polyline, mark_revisits
-from odometry.sim.world import PAINT_LIFT_M, MeshBuilder, World, quads
+from odometry.sim.world import CURB_HEIGHT_M, PAINT_LIFT_M, MeshBuilder, World, quads
 
 #: cam0 axes -> vehicle axes: x_vehicle = z_cam, y_vehicle = -x_cam, z_vehicle = -y_cam.
 CAM_TO_VEHICLE = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
@@ -122,28 +122,54 @@ def build_streets(terrain: GridTerrain, main: Polyline, seed: int) -> World:
     bounds = (*(everything.min(axis=0) - CORRIDOR_M), *(everything.max(axis=0) + CORRIDOR_M))
     mesh = MeshBuilder()
     _ground(mesh, terrain, road, bounds)
+    _sidewalks(mesh, terrain, streets, road)
     _markings(mesh, terrain, main.xy, main.tangent, np.column_stack([-main.tangent[:, 1], main.tangent[:, 0]]))
     lay_out(mesh, terrain, streets, bounds, rng)
     return mesh.build(terrain, bounds)
 
 
 def _ground(mesh: MeshBuilder, terrain, road: cKDTree, bounds, step: float = 2.0) -> None:
-    """Ground cells within the corridor: asphalt on the road, concrete sidewalk (a curb higher), grass beyond."""
+    """Ground cells within the corridor: asphalt at road level near every road, grass a curb higher beyond.
+
+    The grid does not draw the curb: on a 2 m grid it would zig-zag along every road that is not parallel
+    to the grid's axes, giving the scans steps along the road that real curbs do not have. The cells where
+    the grid rises to the lawn's height lie under the sidewalk ribbons of `_sidewalks`.
+    """
     x0, y0, x1, y1 = bounds
     gx, gy = np.meshgrid(np.arange(x0, x1 + step, step), np.arange(y0, y1 + step, step), indexing="ij")
     dist, _ = road.query(np.column_stack([gx.ravel(), gy.ravel()]))
     dist = dist.reshape(gx.shape)
-    gz = terrain.height(gx, gy) + np.where(dist > ROAD_HALF_M, 0.15, 0.0)
+    low = dist < ROAD_HALF_M + np.sqrt(2.0) * step  # every cell holding a road point stays at road level
+    gz = terrain.height(gx, gy) + np.where(low, 0.0, CURB_HEIGHT_M)
     verts = np.stack([gx, gy, gz], axis=-1)
     corners = np.stack([verts[:-1, :-1], verts[1:, :-1], verts[1:, 1:], verts[:-1, 1:]], axis=2).reshape(-1, 4, 3)
     cell_dist = (dist[:-1, :-1] + dist[1:, :-1] + dist[1:, 1:] + dist[:-1, 1:]).ravel() / 4
     inside = cell_dist < CORRIDOR_M
-    material = np.where(
-        cell_dist < ROAD_HALF_M,
-        Material.ASPHALT,
-        np.where(cell_dist < ROAD_HALF_M + SIDEWALK_M, Material.CONCRETE, Material.GRASS),
-    )
+    material = np.where(cell_dist < ROAD_HALF_M + np.sqrt(2.0) * step, Material.ASPHALT, Material.GRASS)
     mesh.add(quads(corners[inside]), np.repeat(material[inside], 2).astype(np.uint8))
+
+
+def _sidewalks(mesh: MeshBuilder, terrain, streets: list[Polyline], road: cKDTree, step: float = 2.0) -> None:
+    """Along both sides of every street: the curb face, the sidewalk and a lawn strip, a curb above the road
+    and following the street exactly; cut where another road crosses them (junctions, side streets)."""
+    offsets = (ROAD_HALF_M, ROAD_HALF_M + SIDEWALK_M, ROAD_HALF_M + SIDEWALK_M + 3.0)
+    for street in streets:
+        s = np.append(np.arange(0.0, street.length, step), street.length)
+        for side in (1.0, -1.0):
+            edges = [street.at(s, side * offset)[0] for offset in offsets]
+            for near, far, material in ((edges[0], edges[1], Material.CONCRETE), (edges[1], edges[2], Material.GRASS)):
+                xy = np.stack([near[:-1], near[1:], far[1:], far[:-1]], axis=1)
+                distance, _ = road.query(xy.reshape(-1, 2))
+                keep = np.all(distance.reshape(-1, 4) > ROAD_HALF_M - 0.05, axis=1)
+                z = terrain.height(xy[..., 0], xy[..., 1]) + CURB_HEIGHT_M + 0.005
+                mesh.add(quads(np.concatenate([xy, z[..., None]], axis=-1)[keep]), material)
+            kerb = edges[0]
+            distance, _ = road.query(kerb)
+            keep = (distance[:-1] > ROAD_HALF_M - 0.05) & (distance[1:] > ROAD_HALF_M - 0.05)
+            z = terrain.height(kerb[:, 0], kerb[:, 1])
+            bottom, top = np.column_stack([kerb, z]), np.column_stack([kerb, z + CURB_HEIGHT_M + 0.005])
+            face = np.stack([bottom[:-1], bottom[1:], top[1:], top[:-1]], axis=1)[keep]
+            mesh.add(quads(face), Material.CONCRETE)
 
 
 def _markings(mesh: MeshBuilder, terrain, centre, tangent, left) -> None:
