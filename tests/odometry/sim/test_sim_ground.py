@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from loopclosure.errors import ConfigError
 from loopclosure.geometry import write_tum_poses
 from odometry.datasets import open_sequence
 from odometry.sim.ground import GridTerrain, fit_road
@@ -118,3 +119,11 @@ def test_the_sensor_sees_the_road_its_pose_stands_on(tmp_path):
         (gx, gy, height), *_ = np.linalg.lstsq(design, near[:, 2], rcond=None)
         assert height == pytest.approx(-MOUNT_HEIGHT_M, abs=0.05)
         assert np.degrees(np.arctan(np.hypot(gx, gy))) < 0.5
+
+
+def test_a_start_beyond_the_file_is_refused(tmp_path):
+    stamps, poses = _drive(50, 5.0, np.full(50, MOUNT_HEIGHT_M), np.zeros(50))
+    path = tmp_path / "short.tum"
+    write_tum_poses(path, stamps, poses)
+    with pytest.raises(ConfigError, match="start=60: the trajectory has 50 poses"):
+        open_sequence(f"sim:trajectory?poses={path}&start=60")

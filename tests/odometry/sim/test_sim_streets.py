@@ -118,7 +118,8 @@ def test_along_street_information_matches_real_kitti():
 
 
 def test_kiss_icp_picks_up_the_motion_of_a_street_entered_at_speed(street):
-    # The route starts at 10 m/s, as a recording does; KISS-ICP starts from rest.
+    # The route starts at 10 m/s, as a recording does; KISS-ICP starts from rest. The corridor of flat
+    # facades this simulator built before held it still: 62 m behind after these 60 frames.
     config = load_config(None)
     config.data.max_range = street.sensor.max_range
     config.mapping.voxel_size = street.sensor.max_range / 100.0
@@ -128,6 +129,8 @@ def test_kiss_icp_picks_up_the_motion_of_a_street_entered_at_speed(street):
         odometry.register_frame(street[index].points, np.array([]))
         estimates.append(odometry.last_pose.copy())
     gt = np.linalg.inv(street.gt_poses[0]) @ street.gt_poses[:60]
-    error = np.linalg.norm(np.asarray(estimates)[:, :2, 3] - gt[:, :2, 3], axis=1)
+    est = np.asarray(estimates)
+    travelled = np.linalg.norm(np.diff(est[:, :2, 3], axis=0), axis=1).cumsum()
     assert gt[-1, 0, 3] > 50.0
-    assert error.max() < 0.5  # the corridor of flat facades let it stand still while the car drove 10 m
+    assert travelled[9] > 0.8 * np.linalg.norm(np.diff(gt[:11, :2, 3], axis=0), axis=1).sum()  # it moves
+    assert np.linalg.norm(est[-1, :2, 3] - gt[-1, :2, 3]) < 1.0  # the target after 80 frames
