@@ -237,17 +237,9 @@ def frontage(b: StreetBuilder, street: Polyline, side: float) -> None:
             start = s
             s += LOTS[names[rng.choice(len(names), p=weights / weights.sum())]](b, street, side, s, style)
             if rng.random() < 0.5:  # the second row
-                depth = rng.uniform(18.0, 32.0) + rng.uniform(*style.setback_m)
-                try_building(
-                    b,
-                    street,
-                    side,
-                    start,
-                    start + rng.uniform(10.0, 24.0),
-                    depth,
-                    rng.uniform(10.0, 16.0),
-                    int(rng.integers(2, 6)),
-                )
+                offset = rng.uniform(18.0, 32.0) + rng.uniform(*style.setback_m)
+                width, depth, floors = rng.uniform(10.0, 24.0), rng.uniform(10.0, 16.0), int(rng.integers(2, 6))
+                try_building(b, street, side, start, start + width, offset, depth, floors)
             elif rng.random() < 0.4:
                 front_tree(b, street, side, start + rng.uniform(0.0, 10.0), rng.uniform(16.0, 30.0))
 

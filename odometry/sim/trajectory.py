@@ -115,6 +115,7 @@ def _arc_time(stamps: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.nda
 def build_streets(terrain: GridTerrain, main: Polyline, seed: int) -> World:
     """The world along ``main`` (see the module docstring)."""
     rng = np.random.default_rng([seed, 271])
+    mark_revisits([main])  # no side street branches off a stretch driven before
     streets = [main, *side_streets([main], rng)]
     mark_revisits(streets)
     road = cKDTree(np.vstack([street.resampled(1.0) for street in streets]))
