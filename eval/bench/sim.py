@@ -2,7 +2,7 @@
 realism checks: plain KISS-ICP (default config, max range of the sensor) should drift on simulated drives
 as it does on real data, and never diverge.
 
-    python -m eval.bench.sim [--quick] [--json PATH] [--data DIR] [--routes 00,08]
+    python -m eval.bench.sim [--quick] [--json PATH] [--data DIR] [--routes 00,08] [--plot PNG]
 
 - ``sim:town`` (HDL-64E, motion-distorted scans with per-point times): KITTI segment translation error
   between 0.3 % and 3 %.
@@ -102,12 +102,15 @@ def kiss_icp_run(uri: str, frames: int | None, label: str) -> dict:
     }
 
 
-def route_figures(data: Path, routes: tuple[str, ...], quick: bool) -> tuple[dict[str, float], list[tuple]]:
+def route_figures(data: Path, routes: tuple[str, ...], quick: bool) -> tuple[dict[str, float], list[tuple], dict]:
+    """Figures and table rows of KISS-ICP on each route, and the runs themselves (for the plot)."""
     figures: dict[str, float] = {}
     rows = []
+    runs = {}
     for route in routes:
         poses = data / "kitti_gt_poses" / f"{route}.txt"
         run = kiss_icp_run(ROUTE_URI.format(poses=poses), QUICK_ROUTE_FRAMES if quick else None, f"route {route}")
+        runs[route] = run
         for name, key in (
             ("error_80_m", "error_80_m"),
             ("segment_error_pct", "t_err_pct"),
@@ -130,7 +133,34 @@ def route_figures(data: Path, routes: tuple[str, ...], quick: bool) -> tuple[dic
                 f"{run['render_s_per_frame']:.3f} s/frame",
             )
         )
-    return figures, rows
+    return figures, rows, runs
+
+
+def plot_routes(runs: dict, path: str) -> None:
+    """Ground truth and KISS-ICP from above, one panel per route, with its figures in the title."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    columns = min(len(runs), 4)
+    rows = int(np.ceil(len(runs) / columns))
+    fig, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 4.2 * rows), dpi=100, squeeze=False)
+    for ax in axes.ravel()[len(runs) :]:
+        ax.axis("off")
+    for ax, (route, run) in zip(axes.ravel(), runs.items(), strict=False):
+        gt, est = run["ground_truth"][:, :2, 3], run["estimates"][:, :2, 3]
+        ax.plot(gt[:, 0], gt[:, 1], color="#455a64", lw=1.2, label="ground truth")
+        ax.plot(est[:, 0], est[:, 1], color="#e65100", lw=0.9, label="KISS-ICP")
+        ax.set_aspect("equal", adjustable="datalim")
+        figures = f"{run['error_80_m']:.2f} m after 80, {run['t_err_pct']:.2f} %, max {run['max_deviation_m']:.1f} m"
+        ax.set_title(f"{route}: {figures}", fontsize=8)
+        ax.tick_params(labelsize=6)
+    axes.ravel()[0].legend(fontsize=7)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def main() -> None:
@@ -139,6 +169,7 @@ def main() -> None:
     parser.add_argument("--json", default=None, help="write the figures here")
     parser.add_argument("--data", default=os.environ.get("LOOPCLOSURE_TEST_DATA"), help="folder with kitti_gt_poses/")
     parser.add_argument("--routes", default=",".join(ROUTES), help="comma-separated KITTI routes to drive")
+    parser.add_argument("--plot", default=None, help="PNG of each route's ground truth and KISS-ICP from above")
     args = parser.parse_args()
 
     figures: dict[str, float] = {}
@@ -177,8 +208,10 @@ def main() -> None:
         print("KITTI routes skipped: pass --data DIR (with kitti_gt_poses/) or set LOOPCLOSURE_TEST_DATA")
     else:
         routes = tuple(route.strip() for route in args.routes.split(",") if route.strip())
-        route_figs, route_rows = route_figures(Path(args.data), routes, args.quick)
+        route_figs, route_rows, runs = route_figures(Path(args.data), routes, args.quick)
         figures.update(route_figs)
+        if args.plot:
+            plot_routes(runs, args.plot)
         headers = ["route", "error after 80 frames [m]", "segment error [%]", "worst 100 m [%]", "max dev [m]", "run"]
         print_table("KISS-ICP on KITTI's routes (targets: < 1 m, 0.3-1.5 %)", headers, route_rows)
     write_json(args.json, figures, machine_info())
