@@ -27,12 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.bench.common import machine_info, print_table, write_json
-from eval.metrics.trajectory import kitti_segment_error, kitti_segments
-from loopclosure.progress import progress_bar
+from eval.bench.common import machine_info, print_table, save_benchmark
+from odometry.base.progress import progress_bar
+from odometry.base.trajectory_metrics import kitti_segment_error, kitti_segments
 from odometry.datasets import open_sequence
 
-DEMO_URI = "sim:town"  # what `loopclosure slam` runs by default
+# The town with its default HDL-64E (`loopclosure slam` without argument renders it with a VLP-16).
+DEMO_URI = "sim:town"
 SENSORS = ("hdl64", "vlp16", "hdl32", "os1_128")
 ROUTES = tuple(f"{k:02d}" for k in range(11))
 ROUTE_URI = "sim:trajectory?poses={poses}&sensor=hdl64&deskewed=1"
@@ -53,13 +54,15 @@ def seconds_per_scan(sensor: str, frames: int) -> tuple[float, int]:
 
 
 def kiss_icp_run(uri: str, frames: int | None, label: str) -> dict:
-    """Generate the frames (world build included) and run KISS-ICP on them; its errors against ground truth."""
+    """Generate the frames and run KISS-ICP (default config, max range of the sensor) on them; its errors
+    against the ground truth.
+
+    The first frame builds the world, so ``generate_s`` and ``world_s`` include the build when nothing
+    rendered this world before in the process (`main` runs the town first; each route is a world of its own).
+    """
     from kiss_icp.config import load_config
     from kiss_icp.kiss_icp import KissICP
 
-    from odometry.sim.sequence import _SCENES
-
-    _SCENES.clear()  # time the world build too
     start = time.perf_counter()
     seq = open_sequence(uri if frames is None else f"{uri}{'&' if '?' in uri else '?'}frames={frames}")
     config = load_config(None)
@@ -172,6 +175,8 @@ def main() -> None:
     parser.add_argument("--plot", default=None, help="PNG of each route's ground truth and KISS-ICP from above")
     args = parser.parse_args()
 
+    # First, in a process that has rendered nothing yet: its time includes building the world.
+    demo = kiss_icp_run(DEMO_URI, 250 if args.quick else None, "sim:town")
     figures: dict[str, float] = {}
     rows = []
     for sensor in SENSORS:
@@ -179,7 +184,6 @@ def main() -> None:
         figures[f"s_per_scan_{sensor}"] = seconds
         rows.append((f"s_per_scan_{sensor}", seconds, f"{rays} rays"))
 
-    demo = kiss_icp_run(DEMO_URI, 250 if args.quick else None, "sim:town")
     full = open_sequence(DEMO_URI)
     if args.quick:
         figures["demo_sequence_s"] = demo["generate_s"] / demo["frames"] * len(full)
@@ -214,7 +218,7 @@ def main() -> None:
             plot_routes(runs, args.plot)
         headers = ["route", "error after 80 frames [m]", "segment error [%]", "worst 100 m [%]", "max dev [m]", "run"]
         print_table("KISS-ICP on KITTI's routes (targets: < 1 m, 0.3-1.5 %)", headers, route_rows)
-    write_json(args.json, figures, machine_info())
+    save_benchmark(args.json, figures, machine_info())
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ threads: 2
 out_dir: runs/minkunext_si_sim
 final_weights: null
 resume: true
+shuffle_points: true       # shuffle each scan before quantisation, as the authors do
 data:
   train:
     - "sim:campus?seed=101&sessions=4&session=0&sensor=vlp16&length_m=400"
@@ -76,6 +77,7 @@ data:
       box: [18.0, -165.0, 78.0, -105.0]
   test_buffer_m: 10.0
   cache_dir: ~/.cache/loopclosure/train
+  loader_workers: 1         # augment and voxelise the next batches in a second process while a step trains
 model:
   width: 0.25               # paper: 1.0 (43.5 M parameters; this is about 1.7 M)
   decoder_stages: 1         # paper: 3; pooling at tensor stride 8 instead of 2
@@ -85,7 +87,6 @@ preprocess:
   coordinates: spherical
   feature: intensity
   quantization: [1.0, 4.0, 3.75]    # paper: [0.1 m, 2.0 deg, 1.875 deg]; coarser = ~10x fewer voxels
-  shuffle: true
   max_range: 60.0
   equalize: always          # one intensity scale for all four sensors
 augment:

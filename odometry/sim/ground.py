@@ -31,7 +31,7 @@ from scipy import ndimage, sparse
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
-from loopclosure.geometry import interpolate_poses
+from odometry.base.geometry import interpolate_poses
 from odometry.sim.sensors import MOUNT_HEIGHT_M
 
 GRID_M = 4.0

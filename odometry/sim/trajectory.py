@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from loopclosure.errors import ConfigError, DataError, FileFormatError
-from loopclosure.geometry import read_trajectory
-from loopclosure.sensors import get_sensor
+from odometry.base.errors import ConfigError, DataError, FileFormatError
+from odometry.base.pose_files import read_trajectory
+from odometry.base.sensors import get_sensor
 from odometry.sim.ground import GridTerrain, RoadFit, fit_road, path_samples
 from odometry.sim.layout import TOWN
 from odometry.sim.lots import lay_out, side_streets

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from loopclosure.errors import ConfigError
-from loopclosure.geometry import write_tum_poses
+from odometry.base.errors import ConfigError
+from odometry.base.pose_files import write_tum_poses
 from odometry.datasets import open_sequence
 from odometry.sim.ground import GridTerrain, fit_road
 from odometry.sim.materials import Material

@@ -10,7 +10,7 @@ from kiss_icp.config import load_config
 from kiss_icp.kiss_icp import KissICP
 from scipy.spatial import cKDTree
 
-from loopclosure.geometry import write_tum_poses
+from odometry.base.pose_files import write_tum_poses
 from odometry.datasets import open_sequence
 from odometry.sim.buildings import building
 from odometry.sim.materials import Material
