@@ -2,7 +2,8 @@
 realism checks: plain KISS-ICP (default config, max range of the sensor) should drift on simulated drives
 as it does on real data, and never diverge.
 
-    python -m eval.bench.sim [--quick] [--json PATH] [--data DIR] [--routes 00,08] [--plot PNG]
+    python -m eval.bench.sim [--quick] [--json PATH] [--data DIR] [--routes 00,08] [--frames N] [--start K]
+                             [--plot PNG]
 
 - ``sim:town`` (HDL-64E, motion-distorted scans with per-point times): KITTI segment translation error
   between 0.3 % and 3 %.
@@ -15,7 +16,10 @@ as it does on real data, and never diverge.
 
 ``--quick`` times fewer scans, estimates the demo wall time from the per-scan time (marked so in the JSON:
 ``demo_sequence_estimated`` = 1), runs KISS-ICP on the first 250 frames of the town and on the first
-`QUICK_ROUTE_FRAMES` of each route (too short for a segment error on most routes: NaN there).
+`QUICK_ROUTE_FRAMES` of each route (too short for a segment error on most routes: NaN there). A route's
+window is otherwise the whole route, or ``--frames N`` from pose ``--start K`` (``kiss_icp_frames_RR`` and
+``kiss_icp_start_RR`` say which window gave the figures): the segment error needs windows longer than 100 m,
+and KITTI's segments run to 800 m.
 """
 
 from __future__ import annotations
@@ -105,14 +109,18 @@ def kiss_icp_run(uri: str, frames: int | None, label: str) -> dict:
     }
 
 
-def route_figures(data: Path, routes: tuple[str, ...], quick: bool) -> tuple[dict[str, float], list[tuple], dict]:
-    """Figures and table rows of KISS-ICP on each route, and the runs themselves (for the plot)."""
+def route_figures(
+    data: Path, routes: tuple[str, ...], frames: int | None, start: int = 0
+) -> tuple[dict[str, float], list[tuple], dict]:
+    """Figures and table rows of KISS-ICP on each route (``frames`` from pose ``start``; None: to the route's
+    end), and the runs themselves (for the plot)."""
     figures: dict[str, float] = {}
     rows = []
     runs = {}
     for route in routes:
         poses = data / "kitti_gt_poses" / f"{route}.txt"
-        run = kiss_icp_run(ROUTE_URI.format(poses=poses), QUICK_ROUTE_FRAMES if quick else None, f"route {route}")
+        uri = ROUTE_URI.format(poses=poses) + (f"&start={start}" if start else "")
+        run = kiss_icp_run(uri, frames, f"route {route}")
         runs[route] = run
         for name, key in (
             ("error_80_m", "error_80_m"),
@@ -123,6 +131,7 @@ def route_figures(data: Path, routes: tuple[str, ...], quick: bool) -> tuple[dic
             ("frames", "frames"),
         ):
             figures[f"kiss_icp_{name}_{route}"] = float(run[key])
+        figures[f"kiss_icp_start_{route}"] = float(start)
         figures[f"sim_world_s_{route}"] = run["world_s"]
         figures[f"sim_s_per_frame_{route}"] = run["render_s_per_frame"]
         rows.append(
@@ -132,7 +141,7 @@ def route_figures(data: Path, routes: tuple[str, ...], quick: bool) -> tuple[dic
                 run["t_err_pct"],
                 run["worst_100m_pct"],
                 run["max_deviation_m"],
-                f"{run['frames']} frames, {run['path_m']:.0f} m; world {run['world_s']:.0f} s, "
+                f"{run['frames']} frames from {start}, {run['path_m']:.0f} m; world {run['world_s']:.0f} s, "
                 f"{run['render_s_per_frame']:.3f} s/frame",
             )
         )
@@ -166,26 +175,19 @@ def plot_routes(runs: dict, path: str) -> None:
     plt.close(fig)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer scans, estimated demo time, short KISS-ICP runs")
-    parser.add_argument("--json", default=None, help="write the figures here")
-    parser.add_argument("--data", default=os.environ.get("LOOPCLOSURE_TEST_DATA"), help="folder with kitti_gt_poses/")
-    parser.add_argument("--routes", default=",".join(ROUTES), help="comma-separated KITTI routes to drive")
-    parser.add_argument("--plot", default=None, help="PNG of each route's ground truth and KISS-ICP from above")
-    args = parser.parse_args()
-
+def town_figures(quick: bool) -> tuple[dict[str, float], list[tuple]]:
+    """Seconds per scan per sensor, the demo's wall time and KISS-ICP on the town: figures and table rows."""
     # First, in a process that has rendered nothing yet: its time includes building the world.
-    demo = kiss_icp_run(DEMO_URI, 250 if args.quick else None, "sim:town")
+    demo = kiss_icp_run(DEMO_URI, 250 if quick else None, "sim:town")
     figures: dict[str, float] = {}
     rows = []
     for sensor in SENSORS:
-        seconds, rays = seconds_per_scan(sensor, 3 if args.quick else 20)
+        seconds, rays = seconds_per_scan(sensor, 3 if quick else 20)
         figures[f"s_per_scan_{sensor}"] = seconds
         rows.append((f"s_per_scan_{sensor}", seconds, f"{rays} rays"))
 
     full = open_sequence(DEMO_URI)
-    if args.quick:
+    if quick:
         figures["demo_sequence_s"] = demo["generate_s"] / demo["frames"] * len(full)
         figures["demo_sequence_estimated"] = 1.0
     else:
@@ -198,7 +200,7 @@ def main() -> None:
     figures["kiss_icp_max_deviation_m_town"] = demo["max_deviation_m"]
     figures["kiss_icp_frames_town"] = float(demo["frames"])
     figures["kiss_icp_s_per_frame"] = demo["icp_s"] / demo["frames"]
-    note = "estimated from the per-frame time" if args.quick else "measured"
+    note = "estimated from the per-frame time" if quick else "measured"
     rows += [
         ("demo_sequence_s", figures["demo_sequence_s"], f"{len(full)} frames, {full.path_length():.0f} m, {note}"),
         ("kiss_icp_segment_error_pct_town", demo["t_err_pct"], f"on {demo['frames']} frames ({demo['path_m']:.0f} m)"),
@@ -206,13 +208,32 @@ def main() -> None:
         ("kiss_icp_max_deviation_m_town", demo["max_deviation_m"], "largest position error against ground truth"),
         ("kiss_icp_s_per_frame", figures["kiss_icp_s_per_frame"], ""),
     ]
-    print_table("simulator", ["figure", "value", "note"], rows)
+    return figures, rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer scans, estimated demo time, short KISS-ICP runs")
+    parser.add_argument("--json", default=None, help="write the figures here")
+    parser.add_argument("--data", default=os.environ.get("LOOPCLOSURE_TEST_DATA"), help="folder with kitti_gt_poses/")
+    parser.add_argument("--routes", default=",".join(ROUTES), help="comma-separated KITTI routes to drive")
+    parser.add_argument("--frames", type=int, default=None, help="frames per route (default: all; --quick: 80)")
+    parser.add_argument("--start", type=int, default=0, help="first pose of each route's window")
+    parser.add_argument("--routes-only", action="store_true", help="skip the sensor timings and the town")
+    parser.add_argument("--plot", default=None, help="PNG of each route's ground truth and KISS-ICP from above")
+    args = parser.parse_args()
+
+    figures: dict[str, float] = {}
+    if not args.routes_only:
+        figures, rows = town_figures(args.quick)
+        print_table("simulator", ["figure", "value", "note"], rows)
 
     if args.data is None:
         print("KITTI routes skipped: pass --data DIR (with kitti_gt_poses/) or set LOOPCLOSURE_TEST_DATA")
     else:
         routes = tuple(route.strip() for route in args.routes.split(",") if route.strip())
-        route_figs, route_rows, runs = route_figures(Path(args.data), routes, args.quick)
+        frames = args.frames or (QUICK_ROUTE_FRAMES if args.quick else None)
+        route_figs, route_rows, runs = route_figures(Path(args.data), routes, frames, args.start)
         figures.update(route_figs)
         if args.plot:
             plot_routes(runs, args.plot)

@@ -2,6 +2,9 @@
 slope its own pitch implies, wherever the file's heights say otherwise; and a frame's ground truth does not
 depend on which frames are rendered."""
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -12,6 +15,7 @@ from odometry.datasets import open_sequence
 from odometry.sim.ground import GridTerrain, fit_road
 from odometry.sim.materials import Material
 from odometry.sim.sensors import MOUNT_HEIGHT_M
+from odometry.sim.trajectory import load_poses
 
 
 def _drive(count: int, speed: float, heights: np.ndarray, pitch_deg: np.ndarray, yaw_rate: float = 0.0):
@@ -127,3 +131,33 @@ def test_a_start_beyond_the_file_is_refused(tmp_path):
     write_tum_poses(path, stamps, poses)
     with pytest.raises(ConfigError, match="start=60: the trajectory has 50 poses"):
         open_sequence(f"sim:trajectory?poses={path}&start=60")
+
+
+def _slope_minus_pitch_deg(poses: np.ndarray, baseline_m: float = 10.0) -> np.ndarray:
+    """Per pose: the path's slope over the next ``baseline_m`` of horizontal travel, less the elevation of the
+    forward axis over it (a constant, the mount's pitch, where heights and orientations agree)."""
+    xy, z = poses[:, :2, 3], poses[:, 2, 3]
+    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    first = np.arange(len(poses))
+    last = np.searchsorted(travelled, travelled + baseline_m)
+    first, last = first[last < len(poses)], last[last < len(poses)]
+    slope = np.arctan2(z[last] - z[first], travelled[last] - travelled[first])
+    forward = 0.5 * (poses[first, :3, 0] + poses[last, :3, 0])
+    elevation = np.arctan2(forward[:, 2], np.linalg.norm(forward[:, :2], axis=1))
+    return np.degrees(slope - elevation)
+
+
+@pytest.mark.skipif(not os.environ.get("LOOPCLOSURE_TEST_DATA"), reason="needs LOOPCLOSURE_TEST_DATA (KITTI poses)")
+def test_kitti_08_ground_truth_agrees_with_its_own_orientations():
+    # The official 08 climbs 14 m over its first 80 frames (26 m of road) under a camera pitched < 1 deg.
+    path = Path(os.environ["LOOPCLOSURE_TEST_DATA"]) / "kitti_gt_poses" / "08.txt"
+    _, file_poses = load_poses(str(path))
+    gt = open_sequence(f"sim:trajectory?poses={path}&frames=400").gt_poses
+    # gt_poses[k] is the pose at the end of sweep k: the file's pose k + 1.
+    np.testing.assert_allclose(gt[:, :2, 3], file_poses[1:401, :2, 3], atol=1e-6)
+    in_file = _slope_minus_pitch_deg(file_poses[1:401])
+    simulated = _slope_minus_pitch_deg(gt)
+    assert np.abs(in_file - np.median(in_file)).max() > 20.0  # the file's heights contradict its pitch,
+    assert np.abs(simulated - np.median(simulated)).max() < 1.5  # the simulated ones follow it
+    assert file_poses[80, 2, 3] - file_poses[1, 2, 3] > 13.0
+    assert abs(gt[79, 2, 3] - gt[0, 2, 3]) < 1.0
