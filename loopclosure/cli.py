@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import typer
 from rich.console import Console
 from rich.table import Table
+from typer.core import TyperGroup
 
 from loopclosure import __version__
 from odometry.base.errors import LoopClosureError
@@ -24,8 +26,32 @@ EXAMPLES = """Examples:
   loopclosure localize results/latest/map.lcmap "sim:campus?sessions=2&session=1"
 """
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, epilog=EXAMPLES)
 console = Console()
+
+
+class ClearErrors(TyperGroup):
+    """A command group whose commands end on bad input with one clear line and exit status 2, no traceback:
+    the library's `LoopClosureError`s, and the `OSError` of a file a command reads or writes (a commands's own
+    ``try`` may say more, such as where the outputs are)."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except LoopClosureError as err:
+            fail(err)
+        except OSError as err:
+            console.print(f"[bold red]error:[/] {err.filename}: {err.strerror}" if err.filename else f"error: {err}")
+            raise typer.Exit(2) from None
+
+
+def positive(value: float | None) -> float | None:
+    """Option callback: a number that must be above zero (a radius, a rate)."""
+    if value is not None and not value > 0:
+        raise typer.BadParameter(f"must be above 0, got {value}")
+    return value
+
+
+app = typer.Typer(cls=ClearErrors, add_completion=False, no_args_is_help=True, help=__doc__, epilog=EXAMPLES)
 
 #: The demo: the simulated town through a VLP-16, whose sweeps render and register fast enough for the whole
 #: 1.2 km drive (revisits included) to run in minutes on a laptop-class CPU. (``sim:town`` alone is an HDL-64E.)
@@ -48,24 +74,45 @@ def main(version: bool = version_option("loopclosure")) -> None:
     """LiDAR SLAM with loop closure, sequence info, relocalisation, saved maps and training."""
 
 
-def fail(err: LoopClosureError) -> None:
+def fail(err: LoopClosureError, out: list[Path] | None = None) -> None:
+    """A clear error (exit status 2); ``out``: the outputs folder of a run that had started, which holds the
+    outputs of the frames processed before the error."""
     console.print(f"[bold red]error:[/] {err}")
+    if out:
+        console.print(f"the outputs of the frames processed before it are in {out[0]}/")
     raise typer.Exit(2)
+
+
+def stopped(err: KeyboardInterrupt, out: list[Path]) -> None:
+    """A run stopped by Ctrl-C, SIGTERM or SIGHUP: where its outputs are; the exit status of that signal."""
+    from odometry.base.processes import stopped_by
+
+    name = stopped_by(err)
+    where = f": the outputs of the frames processed so far are in {out[0]}/" if out else ""
+    console.print(f"[bold yellow]stopped by {name}[/]{where}")
+    raise typer.Exit(128 + signal.Signals[name].value)
+
+
+#: The --overwrite option of the commands that write an outputs folder.
+OVERWRITE = typer.Option(
+    False, "--overwrite", help="replace the outputs of an earlier run in --out (its files only; others stay)"
+)
 
 
 @app.command()
 def info(
     uri: str = typer.Argument(..., help="sequence URI, e.g. kitti:/data/kitti?seq=00 or sim:town"),
-    max_frames: int = typer.Option(None, help="read at most this many frames, spread over the sequence"),
+    max_frames: int = typer.Option(None, min=1, help="read at most this many frames, spread over the sequence"),
 ) -> None:
     """Print a summary table of a sequence."""
     from odometry.base.progress import progress_bar
     from odometry.datasets import open_sequence
+    from odometry.frame import frames_to_read
     from odometry.summary import summarize
 
     try:
         sequence = open_sequence(uri)
-        total = len(sequence) if max_frames is None else min(max_frames, len(sequence))
+        total = frames_to_read(sequence, max_frames)
         with progress_bar(transient=True) as bar:
             task = bar.add_task("reading", total=total, unit="frames")
             summary = summarize(sequence, max_frames, progress=lambda: bar.advance(task))
@@ -97,27 +144,36 @@ def slam(
     ),
     weights: Path = typer.Option(None, help="MinkUNeXt-SI checkpoint"),
     config: Path = typer.Option(None, "--config", help="YAML config (see dump-config)"),
-    max_frames: int = typer.Option(None, help="process only the first N frames"),
+    max_frames: int = typer.Option(None, min=1, help="process only the first N frames"),
+    overwrite: bool = OVERWRITE,
 ) -> None:
-    """Run LiDAR SLAM with loop closure and write poses, loops, pose graph, map and summary."""
+    """Run LiDAR SLAM with loop closure and write poses, loops, pose graph, map and summary.
+
+    The outputs folder is checked before the first frame; during the run the poses, loops and summary are
+    flushed to it (output.flush_every_s); Ctrl-C or SIGTERM stops the run with the outputs of the frames done.
+    """
     from loopclosure.slam import run_slam
     from loopclosure.slam.descriptors import slam_descriptor
-    from loopclosure.slam.outputs import new_run_folder
     from loopclosure.slam.summary import summary_rows
     from odometry.datasets import open_sequence
 
+    folder: list[Path] = []
     try:
         cfg = _slam_config(config)
         sequence = open_sequence(uri)
         chosen = slam_descriptor(descriptor, weights, sequence.sensor)
-        out = new_run_folder() if out is None else out
-        console.print(f"SLAM on [bold]{uri}[/] with {chosen.name}; outputs in {out}/")
-        result = run_slam(sequence, cfg, out, descriptor=chosen, max_frames=max_frames)
+
+        def started(path: Path) -> None:
+            folder.append(path)
+            console.print(f"SLAM on [bold]{uri}[/] with {chosen.name}; outputs in {path}/")
+
+        result = run_slam(
+            sequence, cfg, out, descriptor=chosen, max_frames=max_frames, overwrite=overwrite, started=started
+        )
     except LoopClosureError as err:
-        fail(err)
-    except KeyboardInterrupt:
-        console.print(f"[bold yellow]interrupted:[/] outputs of the frames processed so far are in {out}/")
-        raise typer.Exit(130) from None
+        fail(err, folder)
+    except KeyboardInterrupt as err:
+        stopped(err, folder)
     table = Table(title=f"SLAM: {uri}", show_header=False)
     for key, value in summary_rows(result.summary):
         table.add_row(key, value)
@@ -147,17 +203,22 @@ def localize(
         None, "--out", help="outputs folder; default: a new results/localize/<date>_<time>, linked as latest"
     ),
     config: Path = typer.Option(None, "--config", help="YAML config (front end settings are used)"),
-    max_frames: int = typer.Option(None, help="process only the first N frames"),
+    max_frames: int = typer.Option(None, min=1, help="process only the first N frames"),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """Relocalise a new sequence against a saved map; prints one row per keyframe attempt, writes poses."""
     from loopclosure.slam import run_localize
-    from loopclosure.slam.outputs import new_run_folder
 
+    folder: list[Path] = []
     try:
-        out = new_run_folder(Path("results") / "localize") if out is None else out
-        result = run_localize(map_file, uri, _slam_config(config), out, max_frames=max_frames)
+        cfg = _slam_config(config)
+        result = run_localize(
+            map_file, uri, cfg, out, max_frames=max_frames, overwrite=overwrite, started=folder.append
+        )
     except LoopClosureError as err:
-        fail(err)
+        fail(err, folder)
+    except KeyboardInterrupt as err:
+        stopped(err, folder)
     table = Table(title=f"localize {uri} in {map_file}")
     for column in ("frame", "found", "map keyframe", "rmse (m)", "inliers", "x", "y", "z"):
         table.add_column(column)
@@ -177,13 +238,14 @@ def localize(
                 f"{z:.2f}",
             )
     console.print(table)
-    console.print(f"{result.successes} of {len(result.attempts)} keyframes localised; poses in {out}/poses_tum.txt")
+    done = f"{result.successes} of {len(result.attempts)} keyframes localised"
+    console.print(f"{done}; poses in {result.out_dir}/poses_tum.txt")
 
 
 @app.command()
 def train(
     config: Path = typer.Argument(..., help="training YAML, e.g. loopclosure/configs/train_sim_multisensor.yaml"),
-    epochs: int = typer.Option(None, help="override the config's epoch count"),
+    epochs: int = typer.Option(None, min=1, help="override the config's epoch count"),
 ) -> None:
     """Train MinkUNeXt-SI (resumes from OUT_DIR/last.pt). Multi-GPU/CPU: torchrun -m loopclosure.training."""
     from loopclosure.training.runner import train as train_from_config
@@ -196,7 +258,7 @@ def train(
         console.print(f"trained {len(results)} epoch(s); last loss {results[-1].loss:.4f}")
 
 
-map_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Saved keyframe maps: info, merge.")
+map_app = typer.Typer(cls=ClearErrors, add_completion=False, no_args_is_help=True, help="Saved keyframe maps.")
 app.add_typer(map_app, name="map")
 
 
@@ -227,8 +289,11 @@ def map_merge(
     """Merge a second session's map into the first (inter-session loops anchor it) and save the result."""
     from loopclosure.closer import LoopCloser
     from loopclosure.merge import merge_maps
+    from loopclosure.slam.run_folder import prepare_output_file
 
     try:
+        sizes = [path.stat().st_size for path in (first, second) if path.is_file()]
+        prepare_output_file(out, 2 * sum(sizes))  # before the merge: the new map is about both together
         merged = LoopCloser.load(first)
         links = merge_maps(merged, LoopCloser.load(second))
         merged.save(out)
