@@ -17,9 +17,9 @@ as it does on real data, and never diverge.
 ``--quick`` times fewer scans, estimates the demo wall time from the per-scan time (marked so in the JSON:
 ``demo_sequence_estimated`` = 1), runs KISS-ICP on the first 250 frames of the town and on the first
 `QUICK_ROUTE_FRAMES` of each route (too short for a segment error on most routes: NaN there). A route's
-window is otherwise the whole route, or ``--frames N`` from pose ``--start K`` (``kiss_icp_frames_RR`` and
-``kiss_icp_start_RR`` say which window gave the figures): the segment error needs windows longer than 100 m,
-and KITTI's segments run to 800 m.
+window is otherwise the whole route, or ``--frames N`` from pose ``--start K`` (``kiss_icp_frames_RR``,
+``kiss_icp_start_RR`` and ``kiss_icp_path_m_RR`` say which window gave the figures): the segment error
+needs windows longer than 100 m, and KITTI's segments run to 800 m.
 """
 
 from __future__ import annotations
@@ -129,6 +129,7 @@ def route_figures(
             ("worst_100m_pct", "worst_100m_pct"),
             ("max_deviation_m", "max_deviation_m"),
             ("frames", "frames"),
+            ("path_m", "path_m"),
         ):
             figures[f"kiss_icp_{name}_{route}"] = float(run[key])
         figures[f"kiss_icp_start_{route}"] = float(start)
