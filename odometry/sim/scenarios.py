@@ -12,9 +12,9 @@
     as long as the car stays on the two driving lanes, 1 m clear of the parked cars (-0.75 <= X <= 4.25);
   - ``drive=d`` (default 0) is another drive of the same route and session: the driver's speeds, lane wander
     and body motion, the traffic and people, the sensor noise and the GPS errors are drawn anew.
-- ``sim:trajectory?poses=FILE``: a town generated along a recorded KITTI or TUM trajectory; ``format``
+- ``sim:trajectory?poses=FILE``: streets generated along a recorded KITTI or TUM trajectory; ``format``
   (auto|kitti|tum) says which, ``frame`` (auto|cam|zup) whether its poses are KITTI's camera frame (auto: a
-  KITTI file is, a TUM file is z-up).
+  KITTI file is, a TUM file is z-up); ``start=K`` skips its first K poses.
 
 Options common to all: ``seed`` (int), ``sensor`` (vlp16|hdl32|hdl64|os1_128), ``columns``, ``frames``
 (truncate), ``length_m``, ``deskewed`` (0|1), ``noise`` (range sigma, metres), ``calib`` (0|1: per-beam
@@ -34,7 +34,8 @@ from odometry.sim.agents import AgentBoxes, town_agents
 from odometry.sim.layout import CAMPUS, TOWN, TownLayout, TownStyle
 from odometry.sim.routes import Route, drive_through
 from odometry.sim.sensors import SimSensor, make_sim_sensor
-from odometry.sim.world import World, WorldVariant, build_town
+from odometry.sim.town import build_town
+from odometry.sim.world import World, WorldVariant
 
 SCENARIOS = ("town", "campus", "trajectory")
 
@@ -49,7 +50,7 @@ _COMMON = {"seed", "sensor", "columns", "frames", "length_m", "deskewed", "noise
 _ALLOWED = {
     "town": _COMMON,
     "campus": _COMMON | {"sessions", "session", "route", "reverse", "lane_m", "drive"},
-    "trajectory": _COMMON | {"poses", "format", "frame"},
+    "trajectory": _COMMON | {"poses", "format", "frame", "start"},
 }
 #: Every option of some scenario (`parse_options` then checks those of the scenario named).
 OPTIONS = frozenset().union(*_ALLOWED.values())
@@ -78,6 +79,7 @@ class SimOptions:
     poses: str | None = None
     format: str = "auto"
     frame: str = "auto"
+    start: int = 0
 
 
 def _as_int(key: str, text: str) -> int:
@@ -115,7 +117,7 @@ def parse_options(scenario: str, options: dict[str, str]) -> SimOptions:
         raise ConfigError(f"sim:{name} does not take option(s) {', '.join(unknown)}; it takes {sorted(_ALLOWED[name])}")
     get = options.get
     values: dict = {"scenario": name}
-    for key in ("seed", "columns", "frames", "sessions", "session", "route", "drive"):
+    for key in ("seed", "columns", "frames", "sessions", "session", "route", "drive", "start"):
         if get(key) is not None:
             values[key] = _as_int(key, get(key))
     for key in ("length_m", "noise", "lane_m"):
