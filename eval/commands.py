@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import typer
+from rich import box
 from rich.console import Console
 from rich.table import Table
 
@@ -25,9 +26,10 @@ def fail(err: Exception) -> None:
 
 
 def show(title: str, headers: list[str], rows: list[list]) -> None:
-    table = Table(title=title)
+    """A table without column rules, numbers right-aligned: a table of 6-8 columns still reads at 80."""
+    table = Table(title=title, box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False, collapse_padding=True)
     for header in headers:
-        table.add_column(header)
+        table.add_column(header, justify="left" if header == headers[0] else "right")
     for row in rows:
         table.add_row(*(_fmt(v) for v in row))
     console.print(table)
@@ -57,11 +59,11 @@ def trajectory(
     align: str = typer.Option("se3", help="se3 | sim3 | origin | none"),
     max_diff: float = typer.Option(0.01, help="TUM: largest stamp difference (s) that associates two poses"),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
-    plot: Path = typer.Option(None, "--plot", help="write a PNG of both trajectories (aligned) and the error"),
+    plot: Path = typer.Option(None, "--plot", help="PNG: both trajectories (aligned), the error and height along them"),
 ) -> None:
     """ATE (after alignment), RPE (1 frame, 100 m) and the KITTI devkit segment error of an estimate."""
     from odometry.base.pose_files import read_trajectory
-    from odometry.base.trajectory_metrics import align_trajectory, associate, rpe, trajectory_figures
+    from odometry.base.trajectory_metrics import associate, rpe, trajectory_figures
 
     try:
         gt_stamps, gt_poses = read_trajectory(gt, fmt)
@@ -87,17 +89,11 @@ def trajectory(
     show(f"{est.name} vs {gt.name}", ["metric", "rmse / value", "mean", "median", "max", "over"], rows)
     save_figures(json_path, figures)
     if plot is not None:
-        from eval import plots
-        from odometry.base.trajectory_metrics import absolute_errors
+        from odometry.base.trajectory_plot import Track, save_trajectory_figure, trajectory_figure
 
-        aligned = align_trajectory(pair.gt, pair.est, align)[0]
-        plots.plot_trajectories({"ground truth": pair.gt, f"estimate ({align})": aligned}, plot, title=est.name)
-        errors = absolute_errors(pair.gt, aligned)[0]
-        times = pair.stamps if pair.stamps is not None else np.arange(len(errors), dtype=float)
-        error_plot = plot.with_name(f"{plot.stem}_error{plot.suffix}")
-        xlabel = "time (s)" if pair.stamps is not None else "frame"
-        plots.plot_trajectory_error(times, errors, error_plot, f"{est.name}: ATE ({align}) along the run", xlabel)
-        console.print(f"wrote {plot} and {error_plot}")
+        track = Track(f"{est.name}", pair.est, "ours")
+        figure = trajectory_figure([track], pair.gt, f"{est.name} vs {gt.name} ({len(pair.gt)} poses)", align=align)
+        console.print(f"wrote {save_trajectory_figure(figure, plot)}")
 
 
 def _long_enough(poses: np.ndarray) -> bool:
@@ -111,55 +107,60 @@ def _long_enough(poses: np.ndarray) -> bool:
 
 def loops(
     run: Path = typer.Argument(..., help="a SLAM run folder or its loops.csv"),
-    gt_poses: Path = typer.Option(..., "--gt-poses", help="ground-truth poses of every frame (KITTI format)"),
-    revisit: float = typer.Option(3.0, help="a closure is correct when its frames are at most this far apart (m)"),
-    exclusion_s: float = typer.Option(30.0, help="revisits must be at least this many seconds apart"),
-    rate_hz: float = typer.Option(10.0, help="frame rate used for stamps when the run has no poses_tum.txt"),
+    gt_poses: Path = typer.Option(
+        None, "--gt-poses", help="ground truth of every frame, KITTI format (default: the run's gt_poses_kitti.txt)"
+    ),
+    revisit: float = typer.Option(5.0, help="a frame revisits a place this close (m) to an earlier one"),
+    exclusion_m: float = typer.Option(30.0, help="... that lies at least this far back along the route (m)"),
+    window_m: float = typer.Option(20.0, help="revisits are windows of this much travel (m), each closed or missed"),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
 ) -> None:
-    """Precision and recall of the accepted loop closures, and how well descriptor distance separates loops."""
-    from eval.groundtruth import LoopParams, loop_ground_truth
-    from eval.metrics.loops import binary_pr_curve, loop_precision_recall
+    """True and false accepted loops (by relative pose), missed revisits, and how descriptor distance ranks
+    the candidates."""
+    from eval.metrics.loops import RevisitParams, distance_pr_curve, score_closures
     from eval.runfiles import read_loops_csv
     from odometry.base.errors import DataError
-    from odometry.base.pose_files import read_kitti_poses, read_tum_poses
+    from odometry.base.pose_files import read_kitti_poses
 
     try:
         csv_path = run / "loops.csv" if run.is_dir() else run
         table = read_loops_csv(csv_path)
-        gt = read_kitti_poses(gt_poses)
-        tum = csv_path.parent / "poses_tum.txt"
-        stamps = read_tum_poses(tum)[0] if tum.is_file() else np.arange(len(gt)) / rate_hz
-        if len(stamps) != len(gt):
-            stamps = np.arange(len(gt)) / rate_hz
-        truth = loop_ground_truth(gt[:, :3, 3], stamps, LoopParams(revisit_radius=revisit, exclusion_s=exclusion_s))
+        gt_file = gt_poses or csv_path.parent / "gt_poses_kitti.txt"
+        if not gt_file.is_file():
+            raise DataError("no ground truth: the run folder has no gt_poses_kitti.txt; give --gt-poses", path=gt_file)
+        gt = read_kitti_poses(gt_file)
+        params = RevisitParams(radius_m=revisit, exclude_recent_m=exclusion_m, window_m=window_m)
+        scores = score_closures(gt, *table.accepted_loops(), params)
         frames = np.column_stack([table.query_frame, table.match_frame])
-        if len(frames) and frames.max() >= len(gt):
-            raise DataError(f"loops name frame {frames.max()} but the ground truth has {len(gt)} poses", path=csv_path)
-        scores = loop_precision_recall(
-            table.accepted_frames, truth.positions, np.flatnonzero(truth.is_revisit), revisit
-        )
-        gaps = np.linalg.norm(gt[frames[:, 0], :3, 3] - gt[frames[:, 1], :3, 3], axis=1)
-        correct = gaps <= revisit
+        # Candidates, before verification, are a question of place recognition: is the match the same place?
+        same_place = np.linalg.norm(gt[frames[:, 0], :3, 3] - gt[frames[:, 1], :3, 3], axis=1) <= revisit
         scored = np.isfinite(table.descriptor_distance)
-        has_both = correct[scored].any()
         candidates = (
-            binary_pr_curve(-table.descriptor_distance[scored], correct[scored]).as_dict() if has_both else None
+            distance_pr_curve(table.descriptor_distance[scored], same_place[scored]).as_dict()
+            if same_place[scored].any()
+            else None
         )
     except LoopClosureError as err:
         fail(err)
     figures = {"closures": scores, "candidates_by_descriptor_distance": candidates, "tried": len(table)}
+    truth = scores["truth"]
     rows = [
         ["tried candidates", len(table)],
         ["accepted", scores["accepted"]],
-        ["correct / wrong", f"{scores['true_positives']} / {scores['false_positives']}"],
+        ["true / false", f"{scores['true']} / {scores['false']}"],
+        ["false: relative pose off by", f"> {truth['translation_m']:g} m or > {truth['rotation_deg']:g} deg"],
         ["precision", scores["precision"]],
-        ["recall (revisit frames closed)", scores["recall"]],
-        ["revisit frames in ground truth", scores["revisits"]],
+        [f"revisits ({window_m:g} m windows within {revisit:g} m)", scores["revisits"]],
+        ["missed revisits (no true loop)", scores["missed_revisits"]],
+        ["worst loop error", f"{scores['max_translation_error_m']:.3f} m, {scores['max_rotation_error_deg']:.2f} deg"],
     ]
     if candidates:
-        rows += [["candidates F1max (distance)", candidates["f1max"]], ["candidates AP", candidates["ap"]]]
-    show(f"loop closures of {csv_path}", ["figure", "value"], rows)
+        rows += [
+            ["candidates F1max", candidates["f1max"]],
+            ["  at descriptor distance", candidates["f1max_threshold"]],
+            ["candidates AP", candidates["ap"]],
+        ]
+    show(f"loops of {csv_path}", ["figure", "value"], rows)
     save_figures(json_path, figures)
 
 
@@ -423,18 +424,20 @@ def compare(
     reference = reference_row(rows, figures)
     add_ratios(figures, reference)
     show(
-        f"comparison on {uri}" + (f" (ratios: {reference} / row)" if reference else ""),
-        ["method", "ATE SE(3) m", "KITTI t %", "closures", "time s", "fps", "ATE ours/this", "fps ours/this", "note"],
+        f"comparison on {uri}" + (f" (x: {reference} / row)" if reference else ""),
+        ["method", "ATE m", "KITTI t%", "loops", "time s", "fps", "ATE x", "fps x"],
         [
             [
                 n,
                 f.get("ate_rmse_m", float("nan")),
                 f.get("kitti_t_pct", float("nan")),
                 *("" if f[key] is None else f[key] for key in ("closures", "seconds", "fps", "ate_ratio", "fps_ratio")),
-                f["note"][:60],
             ]
             for n, f in figures.items()
         ],
     )
+    for name, f in figures.items():
+        if f["note"]:
+            console.print(f"{name}: {f['note']}")
     save_figures(json_path, figures)
     console.print(f"wrote {path}")

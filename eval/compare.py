@@ -23,6 +23,7 @@ from loopclosure.descriptor import DESCRIPTORS
 from loopclosure.slam.timing import FRAME_STAGES
 from odometry.base.errors import LoopClosureError
 from odometry.base.trajectory_metrics import trajectory_figures
+from odometry.base.trajectory_plot import ROLE_STYLES, Track, save_trajectory_figure, trajectory_figure
 
 #: The report's columns; ``time s`` is the whole run's wall time.
 TABLE_HEADER = (
@@ -49,6 +50,9 @@ class MethodRow:
     seconds: float | None = None
     note: str = ""
     fps: float | None = None
+    role: str = "reference"
+    #: The poses in the LiDAR frame of our runs (the baselines write camera-frame poses), for the figure.
+    lidar_poses: np.ndarray | None = None
 
     def figures(self) -> dict:
         out = {"closures": self.closures, "seconds": self.seconds, "fps": self.fps, "note": self.note}
@@ -78,10 +82,15 @@ def _ours(uri: str, out: Path, descriptors, max_frames: int | None) -> list[Meth
         timings = result.summary.get("timings", {})
         if not rows or all(r.name != "KISS-ICP odometry" for r in rows):
             odometry_fps = _fps(len(result.odometry_poses), timings, ("odometry",))
-            rows.insert(0, MethodRow("KISS-ICP odometry", result.odometry_poses, gt, 0, fps=odometry_fps))
+            odometry = result.odometry_poses
+            rows.insert(0, MethodRow("KISS-ICP odometry", odometry, gt, 0, fps=odometry_fps, role="odometry"))
         seconds = result.summary.get("wall_s")
         fps = _fps(len(result.poses), timings, FRAME_STAGES)
-        rows.append(MethodRow(f"ours + {name}", result.poses, gt, len(result.accepted_loops), seconds, fps=fps))
+        role = "ours" if not any(r.role == "ours" for r in rows) else "ours, second descriptor"
+        loops = len(result.accepted_loops)
+        rows.append(MethodRow(f"ours + {name}", result.poses, gt, loops, seconds, fps=fps, role=role))
+    for row in rows:
+        row.lidar_poses = row.poses
     return rows
 
 
@@ -95,6 +104,8 @@ def _baselines(uri: str, out: Path, names, create_venv: bool) -> list[MethodRow]
     from eval.baselines.common import BaselineUnavailable
     from eval.baselines.export import kitti_ground_truth, kitti_layout
     from eval.baselines.runners import TOOLS, run_baseline
+    from odometry.base.geometry import invert
+    from odometry.datasets.kitti import read_calib_tr
 
     rows, ready = [], []
     for name in names:
@@ -107,17 +118,17 @@ def _baselines(uri: str, out: Path, names, create_venv: bool) -> list[MethodRow]
         return rows
     root, seq = kitti_layout(uri, out)
     gt = kitti_ground_truth(root, seq)
+    tr = read_calib_tr(root / "sequences" / seq / "calib.txt")
     for name in ready:
         result = run_baseline(name, root, seq, out / name, create_venv)
         if not result.ok:
             rows.append(MethodRow(name, None, None, note=f"skipped: {result.skipped}"))
             continue
         unit = f" ({result.closure_unit}s)" if result.closure_unit != "frame" else ""
-        rows.append(
-            MethodRow(
-                result.name, result.poses, gt, len(result.closures), result.seconds, f"closures{unit}", result.fps
-            )
-        )
+        closures = len(result.closures)
+        row = MethodRow(result.name, result.poses, gt, closures, result.seconds, f"closures{unit}", result.fps, name)
+        row.lidar_poses = invert(tr) @ result.poses @ tr
+        rows.append(row)
     return rows
 
 
@@ -178,23 +189,24 @@ def compare(
     if reference:
         report.text(f"Ratios are {reference} divided by each row (ATE < 1 and fps > 1 favour ours).")
     if ates:
-        report.image(plots.plot_bars(ates, out / "ate.png", "ATE RMSE (m)", "Trajectory error by method"), "ATE")
-    ours = {
-        r.name: r.poses
-        for r in rows
-        if r.poses is not None and r.gt is not None and r.name.startswith(("ours", "KISS"))
-    }
-    if ours:
-        gt = next(r.gt for r in rows if r.name in ours)
-        from odometry.base.trajectory_metrics import align_trajectory
-
-        drawn = {"ground truth": gt, **{k: align_trajectory(gt, v, "se3")[0] for k, v in ours.items()}}
-        report.image(
-            plots.plot_trajectories(drawn, out / "trajectories.png", title="Trajectories (SE(3)-aligned)"),
-            "trajectories",
-        )
+        colours = {r.name: ROLE_STYLES[r.role]["color"] for r in rows}
+        bars = plots.plot_bars(ates, out / "ate.png", "ATE RMSE (m)", "Trajectory error by method", colours)
+        report.image(bars, "ATE")
+    figure = _trajectory_plot(uri, rows, out / "trajectories.png")
+    if figure is not None:
+        report.image(figure, "trajectories")
     report.write()
     return out / "report.md", rows
+
+
+def _trajectory_plot(uri: str, rows: list[MethodRow], path: Path) -> Path | None:
+    """Every method that ran over the whole sequence, in the LiDAR frame, against our runs' ground truth."""
+    gt = next((r.gt for r in rows if r.role == "odometry" and r.gt is not None), None)
+    if gt is None:
+        return None
+    drawn = [r for r in rows if r.lidar_poses is not None and len(r.lidar_poses) == len(gt)]
+    tracks = [Track(r.name, r.lidar_poses, r.role) for r in drawn]
+    return save_trajectory_figure(trajectory_figure(tracks, gt, f"comparison on {uri}"), path)
 
 
 def _opt(value):

@@ -15,6 +15,7 @@ from matplotlib.figure import Figure
 
 from eval.metrics.loops import PRCurve
 from odometry.base.errors import DataError
+from odometry.base.trajectory_plot import END_STYLE, LOOP_COLOUR, ROLE_STYLES, START_STYLE, ground_plane_axes
 
 DPI = 120
 
@@ -66,7 +67,9 @@ def plot_trajectories(
     loop_positions_from: str | None = None,
     title: str = "Trajectories",
 ) -> Path:
-    """Top view of each (M, 4, 4) or (M, 3) trajectory; ``loops`` (K, 2) frame pairs drawn as segments.
+    """Top view of each (M, 4, 4) or (M, 3) trajectory (sessions, or a ground truth with its revisits);
+    ``loops`` (K, 2) frame pairs drawn as segments. A SLAM run's estimates against a ground truth are drawn by
+    `odometry.base.trajectory_plot` instead.
 
     The view is the plane of the two axes of largest spread (x-z for KITTI camera-frame poses).
 
@@ -78,43 +81,21 @@ def plot_trajectories(
     first = next(iter(xyz.values()))
     u, v = ground_plane_axes(first)
     for name, points in xyz.items():
-        ax.plot(points[:, u], points[:, v], lw=1.6, label=name)
+        style = ROLE_STYLES["ground truth"] if name == "ground truth" else {"lw": 1.6}
+        ax.plot(points[:, u], points[:, v], label=name, **style)
     if loops is not None and len(loops):
         points = xyz[loop_positions_from or list(xyz)[-1]]
         loops = np.asarray(loops, dtype=int)
         for k, (a, b) in enumerate(loops):
-            ax.plot(
-                *points[[a, b]][:, [u, v]].T, color="red", lw=0.8, alpha=0.7, label="loop closures" if k == 0 else None
-            )
-        ax.scatter(points[loops[:, 0], u], points[loops[:, 0], v], s=10, color="red", zorder=3)
-    ax.plot(first[0, u], first[0, v], "k^", ms=9, label="start")
+            label = "revisit" if k == 0 else None
+            ax.plot(*points[[a, b]][:, [u, v]].T, color=LOOP_COLOUR, lw=1.0, alpha=0.8, label=label, zorder=4)
+        ax.scatter(points[loops[:, 0], u], points[loops[:, 0], v], s=12, color=LOOP_COLOUR, zorder=4)
+    ax.plot(first[0, u], first[0, v], label="start", **START_STYLE)
+    ax.plot(first[-1, u], first[-1, v], label="end", **END_STYLE)
     ax.set(xlabel=f"{'xyz'[u]} (m)", ylabel=f"{'xyz'[v]} (m)", title=title)
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
-    return _save(fig, path)
-
-
-def ground_plane_axes(points: np.ndarray) -> tuple[int, int]:
-    """The two axes of largest spread: x-y for LiDAR/world frames, x-z for KITTI camera-frame poses."""
-    if points.shape[1] < 3:
-        return 0, 1
-    u, v = sorted(np.argsort(np.ptp(points, axis=0))[1:])
-    return int(u), int(v)
-
-
-def plot_trajectory_error(
-    times: np.ndarray, errors: np.ndarray, path: str | PathLike[str], title: str = "ATE", xlabel: str = "time (s)"
-) -> Path:
-    """Position error (m) along the run after alignment, with its RMSE."""
-    fig = Figure(figsize=(7, 3.5))
-    ax = fig.add_subplot()
-    rmse = float(np.sqrt(np.mean(errors**2)))
-    ax.plot(times, errors, lw=1.2, label="position error")
-    ax.axhline(rmse, color="red", ls="--", label=f"RMSE {rmse:.3f} m")
-    ax.set(xlabel=xlabel, ylabel="error (m)", title=title)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper left")
     return _save(fig, path)
 
 
@@ -168,12 +149,20 @@ def _colour(cmap: str, index: int):
     return colormaps[cmap](index % colormaps[cmap].N)
 
 
-def plot_bars(values: Mapping[str, float], path: str | PathLike[str], ylabel: str, title: str) -> Path:
-    """One bar per method (the comparison report's ATE and timing figures)."""
-    fig = Figure(figsize=(6, 4))
+def plot_bars(
+    values: Mapping[str, float],
+    path: str | PathLike[str],
+    ylabel: str,
+    title: str,
+    colours: Mapping[str, str] | None = None,
+) -> Path:
+    """One bar per method (the comparison report's ATE and timing figures), coloured by ``colours[name]``."""
+    fig = Figure(figsize=(7, 4))
     ax = fig.add_subplot()
     names = list(values)
-    bars = ax.bar(names, [values[n] for n in names], color=[_colour("tab10", i) for i in range(len(names))])
+    fill = [(colours or {}).get(n, _colour("tab10", i)) for i, n in enumerate(names)]
+    bars = ax.bar(names, [values[n] for n in names], color=fill)
+    ax.tick_params(axis="x", labelrotation=15)
     ax.bar_label(bars, fmt="%.3g")
     ax.set(ylabel=ylabel, title=title)
     ax.grid(axis="y", alpha=0.3)
@@ -188,5 +177,4 @@ __all__ = [
     "plot_pr_curves",
     "plot_recall_at_n",
     "plot_trajectories",
-    "plot_trajectory_error",
 ]

@@ -21,10 +21,12 @@ import numpy as np
 
 from eval import plots
 from eval.groundtruth import LoopParams, loop_ground_truth
-from eval.metrics.loops import loop_precision_recall
+from eval.metrics.loops import RevisitParams, score_closures
 from eval.runfiles import read_run
 from odometry.base.files import atomic_write, write_json
-from odometry.base.trajectory_metrics import align_trajectory, ate, trajectory_figures
+from odometry.base.loop_truth import loop_truth
+from odometry.base.trajectory_metrics import ate, trajectory_figures
+from odometry.base.trajectory_plot import Loops, Track, save_trajectory_figure, trajectory_figure
 
 
 @dataclass
@@ -72,41 +74,42 @@ def run_report(
     run_dir: str | PathLike[str],
     gt_poses: str | PathLike[str] | None = None,
     out_dir: str | PathLike[str] | None = None,
-    loop_params: LoopParams | None = None,
+    revisit: RevisitParams | None = None,
 ) -> Path:
     """Report on a ``loopclosure slam`` output folder (see `eval.runfiles`); returns the report path."""
     run = read_run(run_dir, gt_poses)
     folder = Path(out_dir) if out_dir else run.path / "report"
     folder.mkdir(parents=True, exist_ok=True)
     report = Report(f"SLAM run {run.path.name}", folder)
-    trajectories = {"with loop closure": run.poses}
+    estimates = {"with loop closure": run.poses}
     if run.odometry_poses is not None:
-        trajectories = {"odometry only": run.odometry_poses, **trajectories}
+        estimates = {"odometry only": run.odometry_poses, **estimates}
     if run.gt_poses is not None:
-        trajectories = {"ground truth": run.gt_poses, **trajectories}
-        _trajectory_section(report, run.gt_poses, {k: v for k, v in trajectories.items() if k != "ground truth"})
+        _trajectory_section(report, run.gt_poses, estimates)
     else:
         report.text("No ground truth (`gt_poses_kitti.txt` or `--gt-poses`): trajectory error is not computed.")
-    accepted = run.loops.accepted_frames if run.loops is not None else np.zeros((0, 2), int)
-    figure = plots.plot_trajectories(
-        {k: _align_for_plot(run.gt_poses, v) for k, v in trajectories.items()},
-        folder / "trajectories.png",
-        loops=accepted,
-        title="Trajectories (top view) with accepted loop closures",
-    )
-    report.image(figure, "trajectories with loop closures")
+    report.image(_trajectory_plot(run, estimates, folder / "trajectories.png"), "trajectories with loop closures")
     if run.loops is not None:
-        _loops_section(report, run, loop_params or LoopParams())
+        _loops_section(report, run, revisit or RevisitParams())
     report.figures["summary"] = run.summary
     return report.write()
 
 
-def _align_for_plot(gt: np.ndarray | None, poses: np.ndarray) -> np.ndarray:
-    # Drawn in the ground truth's frame: an SE(3)-aligned estimate overlays the reference.
-    if gt is None or poses is gt or len(gt) != len(poses):
-        return poses
-
-    return align_trajectory(gt, poses, "se3")[0]
+def _trajectory_plot(run, estimates: dict[str, np.ndarray], path: Path) -> Path:
+    """`odometry.base.trajectory_plot`'s figure, the same as the run's own trajectory.png."""
+    roles = {"odometry only": "odometry", "with loop closure": "ours"}
+    tracks = [Track(name, poses, roles[name]) for name, poses in estimates.items()]
+    loops, count = None, ""
+    if run.loops is not None and run.loops.accepted.any():
+        query, match, relative = run.loops.accepted_loops()
+        true = None
+        if run.gt_poses is not None and len(run.gt_poses) == len(run.poses):
+            judged = loop_truth(run.gt_poses, query, match, relative)
+            true, count = judged.true, f", {judged.false_count} false"
+        loops = Loops(np.column_stack([query, match]), on="with loop closure", true=true)
+    accepted = 0 if loops is None else len(loops.frames)
+    title = f"SLAM run {run.path.name}: {len(run.poses)} frames, {accepted} loops{count}"
+    return save_trajectory_figure(trajectory_figure(tracks, run.gt_poses, title, loops), path)
 
 
 def _trajectory_section(report: Report, gt: np.ndarray, estimates: dict[str, np.ndarray]) -> None:
@@ -130,7 +133,7 @@ def _trajectory_section(report: Report, gt: np.ndarray, estimates: dict[str, np.
     report.table(["trajectory", "ATE SE(3) m", "ATE Sim(3) m", "rot RMSE deg", "KITTI t %", "KITTI deg/100 m"], rows)
 
 
-def _loops_section(report: Report, run, params: LoopParams) -> None:
+def _loops_section(report: Report, run, params: RevisitParams) -> None:
     loops = run.loops
     report.heading("Loop closures")
     reasons = Counter(r for r, a in zip(loops.reason, loops.accepted, strict=True) if not a)
@@ -141,27 +144,26 @@ def _loops_section(report: Report, run, params: LoopParams) -> None:
     report.figures["loops"] = {"tried": len(loops), "accepted": int(loops.accepted.sum()), "rejected": dict(reasons)}
     if run.gt_poses is None:
         return
-    stamps = run.stamps if run.stamps is not None and len(run.stamps) == len(run.gt_poses) else None
-    stamps = stamps if stamps is not None else np.arange(len(run.gt_poses)) / 10.0
-    gt = loop_ground_truth(run.gt_poses[:, :3, 3], stamps, params)
-    scores = loop_precision_recall(
-        loops.accepted_frames, gt.positions, np.flatnonzero(gt.is_revisit), params.revisit_radius
-    )
+    scores = score_closures(run.gt_poses, *loops.accepted_loops(), params)
     report.figures["loops"]["against_ground_truth"] = scores
+    truth = scores["truth"]
     report.text(
-        f"Against the ground truth (revisit <= {params.revisit_radius} m, {params.exclusion_s} s exclusion): "
-        f"{gt.is_revisit.sum()} frames revisit a place."
+        f"A loop is false when its relative pose is off the ground truth's by more than {truth['translation_m']:g} m "
+        f"or {truth['rotation_deg']:g} deg. A revisit is a stretch of at most {params.window_m:g} m of travel within "
+        f"{params.radius_m:g} m of a place passed more than {params.exclude_recent_m:g} m earlier; it is missed "
+        "when no true loop has its query frame in it."
     )
     report.table(
-        ["accepted", "correct", "wrong", "precision", "recall (revisit frames closed)", "worst gap m"],
+        ["accepted", "true", "false", "precision", "revisits", "missed", "worst error"],
         [
             [
                 scores["accepted"],
-                scores["true_positives"],
-                scores["false_positives"],
+                scores["true"],
+                scores["false"],
                 scores["precision"],
-                scores["recall"],
-                scores["max_error_m"],
+                scores["revisits"],
+                scores["missed_revisits"],
+                f"{scores['max_translation_error_m']:.3f} m, {scores['max_rotation_error_deg']:.2f} deg",
             ]
         ],
     )

@@ -54,6 +54,10 @@ class LoopTable:
         """(K, 2) ``(query_frame, match_frame)`` of the accepted closures."""
         return np.column_stack([self.query_frame, self.match_frame])[self.accepted].reshape(-1, 2)
 
+    def accepted_loops(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Query frames, match frames and ``T_match_query`` of the accepted closures (`eval.metrics.loops`)."""
+        return self.query_frame[self.accepted], self.match_frame[self.accepted], self.T_match_query[self.accepted]
+
 
 def read_loops_csv(path: str | PathLike[str]) -> LoopTable:
     """Parse loops.csv, checking the header and every value; `FileFormatError` names the line at fault."""

@@ -101,13 +101,20 @@ def dense_gemm_rate(threads: int, size: int = 2048, repeats: int = 3) -> GemmRat
     return GemmRate(flops / best.wall_s, flops / best.cpu_s)
 
 
-def print_table(title: str, headers: Sequence[str], rows: Sequence[Sequence[object]]) -> None:
-    table = Table(title=title)
+def print_table(title: str, headers: Sequence[str], rows: Sequence[Sequence[object]], compact: bool = False) -> None:
+    """A rich table, floats to 4 significant digits; ``compact`` draws no column rules, so that a wide table
+    still reads at 80 columns."""
+    from rich import box
+
+    if compact:
+        table = Table(title=title, box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False, collapse_padding=True)
+    else:
+        table = Table(title=title)
     for header in headers:
-        table.add_column(header)
+        table.add_column(header, justify="left" if header == headers[0] else "right", no_wrap=compact)
     for row in rows:
         table.add_row(*(f"{v:.4g}" if isinstance(v, float) else str(v) for v in row))
-    Console(width=max(Console().width, 120)).print(table)  # no wrapped rows when piped to a file
+    Console(width=max(Console().width, 80 if compact else 120)).print(table)  # no wrapped rows when piped
 
 
 def save_benchmark(path: str | Path | None, figures: dict, machine: dict, **extra) -> None:

@@ -1,207 +1,203 @@
-"""SLAM benchmark on ``sim:town`` (HDL-64E): odometry only, our SLAM with Scan Context and with MinkUNeXt-SI,
-and kiss-slam 0.0.2, all on the same exported KITTI-layout sequence, side by side.
+"""SLAM benchmark: every system side by side on one exported KITTI-layout sequence (HDL-64E).
 
-    python -m eval.bench.slam [--quick] [--json PATH] [--uri URI] [--no-baseline]
+    python -m eval.bench.slam [--route FILE|kitti00] [--quick] [--json PATH] [--work DIR] [--no-baseline]
 
-Every system reads the same ``.bin`` scans (the simulator renders once, into the export), so frames per
-second are those of SLAM alone, reading files included. The KITTI layout has no per-point times, so the
-sequence is rendered already deskewed (``deskewed=1``): neither system could undo the distortion.
+Sequence: ``sim:town`` by default; with ``--route`` a simulated town built along a recorded trajectory,
+``sim:trajectory?poses=FILE`` (any KITTI ground-truth file; ``kitti00`` names KITTI 00, 4,541 poses over
+3.7 km with revisits along the drive, some in the opposite direction, looked up under
+``$LOOPCLOSURE_TEST_DATA/kitti_gt_poses/00.txt`` or the checkout's ``../shared/data``). It is rendered once
+into the KITTI layout, already deskewed (the layout has no per-point times), and every system reads the same
+``.bin`` scans: the KISS-ICP odometry alone, ours with Scan Context and with MinkUNeXt-SI, the perfect-loop
+reference of `eval.metrics.loop_bound`, kiss-slam 0.0.2 and map_closures 2.2.0 (where their environment
+exists: ``loopclosure-eval compare ... --create-venv`` builds it).
 
-Figures: ``ate_odometry_m`` (KISS-ICP front end alone), ``ate_scancontext_m``, ``ate_minkunext_m``,
-``ate_kiss_slam_m`` (SE(3)-aligned ATE RMSE), KITTI segment errors, accepted and ``false_loops_*`` (accepted
-loops whose relative pose is off the ground truth by more than 2 m), ``fps_ours`` (Scan Context run, end to
-end), ``fps_kiss_slam`` (its frame loop), ``peak_rss_mb`` (this process: our loop closers),
-``peak_rss_odometry_process_mb`` (the largest of our child processes: KISS-ICP's; kiss-slam is in neither).
-``ate_perfect_loops_m`` is what the route lets loops correct (`eval.metrics.loop_bound`): the Scan Context
-run's own keyframes and pose graph given the ground-truth loop at every true revisit; ``ate_ratio_*`` divide
-by the odometry ATE.
-Targets (issue 6): ATE after loop closure <= 0.3x odometry ATE, zero false loops, >= 10 frames/s on 2 cores,
-ATE and speed at least as good as kiss-slam. ``--quick`` runs the first 300 frames (no revisit yet: a smoke
-test of the wiring). A figure that could not be measured (no default MinkUNeXt-SI weights, no kiss-slam
-environment) is null, with the reason under ``skipped``.
+Figures, per system ``<s>`` in odometry, scancontext, minkunext, perfect_loops, kiss_slam, map_closures:
+``ate_<s>_m`` (SE(3)-aligned ATE RMSE), ``ate_ratio_<s>`` (over the odometry's), ``kitti_t_pct_<s>``,
+``loops_<s>``, ``false_loops_<s>`` (`odometry.base.loop_truth`: relative pose off the ground truth's by more
+than 1 m or 5 deg; null for the baselines, whose loops join 100 m local maps), ``missed_revisits_<s>``
+(`eval.metrics.loops.RevisitParams`: 20 m stretches within 5 m of a place passed more than 30 m before, with
+no true loop in them, out of ``revisits``) and ``fps_<s>`` (ours end to end, reading files included; the
+baselines' frame loop). ``fps_ours`` is the Scan Context run's. ``peak_rss_mb``: the largest of our runs'
+peak memory, its loop-closing process plus its odometry process (each run has a fresh process);
+``peak_rss_odometry_process_mb`` the odometry process alone. ``trajectories.png`` in the work folder draws
+every system against the ground truth.
+
+Targets (issues 6 and 15): ours ATE <= 0.3x the odometry's and at most kiss-slam's, KITTI t% below the
+odometry's, no false loop, >= 10 frames/s end to end on 2 cores, peak RSS under 4 GB. ``--quick``: the
+first 300 frames of ``sim:town`` (no revisit yet: a test of the wiring), or with ``--route`` its first
+1,600 frames (KITTI 00's first revisits). A figure that could not be measured is null, with the reason
+under ``skipped``.
 """
 
 from __future__ import annotations
 
 import argparse
-import resource
+import os
 import tempfile
 import time
 from pathlib import Path
 
 from eval.bench.common import machine_info, print_table, save_benchmark
-from eval.metrics.loop_bound import perfect_loop_poses
+from eval.bench.slam_systems import (
+    SystemRun,
+    baseline_run,
+    odometry_run,
+    perfect_loops_run,
+    run_ours,
+    system_figures,
+)
+from eval.metrics.loops import RevisitParams
 from loopclosure.descriptor import DEFAULT_WEIGHTS
-from loopclosure.slam import SlamConfig, SlamResult, run_slam
+from loopclosure.slam import SlamConfig
+from odometry.base.errors import DataError
 from odometry.base.pose_files import read_kitti_poses
-from odometry.base.trajectory_metrics import trajectory_figures
 
 URI = "sim:town?seed=1&sensor=hdl64&deskewed=1"
+ROUTE_URI = "sim:trajectory?poses={path}&sensor=hdl64&deskewed=1"
+#: Routes known by name: a path under the shared data folder.
+ROUTES = {"kitti00": "kitti_gt_poses/00.txt"}
 QUICK_FRAMES = 300
+QUICK_ROUTE_FRAMES = 1600
+BASELINES = ("kiss-slam", "map_closures")
 
 
-def _ours(kitti_uri: str, descriptor: str, out: Path) -> tuple[SlamResult, float]:
-    start = time.perf_counter()
-    result = run_slam(kitti_uri, SlamConfig(), out, descriptor=descriptor)
-    return result, time.perf_counter() - start
-
-
-def _metrics(result: SlamResult, which: str) -> dict:
-    return result.summary.get("metrics", {}).get(which, {})
-
-
-def _trajectory(system: str, figures: dict) -> dict:
-    """A system's ATE and KITTI error (`trajectory_figures` names) under the benchmark's figure names."""
-    return {f"ate_{system}_m": figures.get("ate_rmse_m"), f"kitti_t_{system}_pct": figures.get("kitti_t_pct")}
-
-
-def _perfect_loops(result: SlamResult, config: SlamConfig) -> dict:
-    gt = read_kitti_poses(result.out_dir / "gt_poses_kitti.txt")
-    bound = perfect_loop_poses(
-        gt,
-        result.odometry_poses,
-        result.stamps,
-        result.keyframe_frames,
-        config.loop_closer.posegraph,
-        exclude_recent_m=config.loop_closer.detector.exclude_recent_m,
-        final_iterations=config.final_iterations,
+def route_file(route: str) -> Path:
+    """``route`` as a file: a path, or a name of `ROUTES` looked up in the shared data folder."""
+    if route not in ROUTES:
+        path = Path(route).expanduser()
+        if not path.is_file():
+            raise DataError(f"route {route!r} is neither a file nor one of {', '.join(ROUTES)}", path=path)
+        return path.resolve()
+    roots = [Path(os.environ["LOOPCLOSURE_TEST_DATA"])] if os.environ.get("LOOPCLOSURE_TEST_DATA") else []
+    roots.append(Path(__file__).resolve().parents[2].parent / "shared" / "data")
+    for root in roots:
+        if (root / ROUTES[route]).is_file():
+            return (root / ROUTES[route]).resolve()
+    raise DataError(
+        f"route {route}: {ROUTES[route]} not found under {', '.join(map(str, roots))} (set LOOPCLOSURE_TEST_DATA)"
     )
-    return {**trajectory_figures(gt, bound.poses), "loops": len(bound.loops), "rejected": len(bound.rejected)}
 
 
-def _kiss_slam(root: Path, seq: str, work: Path):
-    from eval.baselines.export import kitti_ground_truth
-    from eval.baselines.runners import run_baseline
-
-    result = run_baseline("kiss-slam", root, seq, work / "kiss-slam")
-    if not result.ok:
-        return None, result.skipped
-    gt = kitti_ground_truth(root, seq)
-    n = min(len(gt), len(result.poses))
-    return {
-        **trajectory_figures(gt[:n], result.poses[:n]),
-        "closures": len(result.closures),
-        "fps": result.fps,
-        "seconds": result.seconds,
-    }, None
+def benchmark_uri(route: str | None, quick: bool) -> str:
+    if route is None:
+        return f"{URI}&frames={QUICK_FRAMES}" if quick else URI
+    uri = ROUTE_URI.format(path=route_file(route))
+    return f"{uri}&frames={QUICK_ROUTE_FRAMES}" if quick else uri
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help=f"first {QUICK_FRAMES} frames only")
+    parser.add_argument("--route", default=None, help="KITTI ground-truth file (or kitti00) to build the town along")
+    quick = f"first {QUICK_FRAMES} frames ({QUICK_ROUTE_FRAMES} of a route)"
+    parser.add_argument("--quick", action="store_true", help=quick)
     parser.add_argument("--json", default=None, help="write the figures here")
-    parser.add_argument("--uri", default=URI, help="sequence to benchmark (exported to the KITTI layout)")
-    parser.add_argument("--no-baseline", action="store_true", help="skip kiss-slam")
+    parser.add_argument("--uri", default=None, help="benchmark this sequence instead (exported to the KITTI layout)")
+    parser.add_argument("--no-baseline", action="store_true", help="skip kiss-slam and map_closures")
     parser.add_argument("--work", default=None, help="folder for the export and the outputs (default: temporary)")
     args = parser.parse_args()
 
     from eval.baselines.export import kitti_layout
 
-    uri = f"{args.uri}&frames={QUICK_FRAMES}" if args.quick else args.uri
+    uri = args.uri or benchmark_uri(args.route, args.quick)
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="bench-slam-"))
-    export_start = time.perf_counter()
+    start = time.perf_counter()
     root, seq = kitti_layout(uri, work)
-    export_s = time.perf_counter() - export_start
+    figures: dict = {"export_s": time.perf_counter() - start}
     kitti_uri = f"kitti:{root}?seq={seq}"
-
-    figures: dict = {"export_s": export_s}
     skipped: dict[str, str] = {}
-    rows = []
+    revisit = RevisitParams()
 
-    sc, sc_wall = _ours(kitti_uri, "scancontext", work / "ours-scancontext")
-    odo, opt = _metrics(sc, "odometry"), _metrics(sc, "optimised")
-    figures.update(
-        **_trajectory("odometry", odo),
-        **_trajectory("scancontext", opt),
-        loops_scancontext=sc.summary["loops_accepted"],
-        false_loops_scancontext=sc.summary.get("loops_false"),
-        fps_ours=len(sc.poses) / sc_wall,
-        frames=len(sc.poses),
-    )
-    rows.append(["KISS-ICP odometry (our front end)", odo.get("ate_rmse_m"), odo.get("kitti_t_pct"), "-", "-", "-"])
-    rows.append(
-        [
-            "ours + Scan Context",
-            opt.get("ate_rmse_m"),
-            opt.get("kitti_t_pct"),
-            sc.summary["loops_accepted"],
-            sc.summary.get("loops_false"),
-            figures["fps_ours"],
-        ]
-    )
-    bound = _perfect_loops(sc, SlamConfig())
-    figures.update(
-        **_trajectory("perfect_loops", bound),
-        perfect_loops=bound["loops"],
-        perfect_loops_rejected=bound["rejected"],
-    )
-    rows.append(
-        ["ours, perfect loop at every revisit", bound["ate_rmse_m"], bound["kitti_t_pct"], bound["loops"], 0, "-"]
-    )
-
+    sc = run_ours(kitti_uri, "scancontext", work / "ours-scancontext")
+    gt = read_kitti_poses(work / "ours-scancontext" / "gt_poses_kitti.txt")
+    perfect, perfect_counts = perfect_loops_run(sc, gt, revisit)
+    runs: list[SystemRun] = [odometry_run(sc), sc.system, perfect]
+    rss = [sc.system.peak_rss_mb]
+    odometry_rss = [sc.odometry_rss_mb]
     if DEFAULT_WEIGHTS.is_file():
-        mk, mk_wall = _ours(kitti_uri, "minkunext-si", work / "ours-minkunext")
-        m = _metrics(mk, "optimised")
-        figures.update(
-            **_trajectory("minkunext", m),
-            loops_minkunext=mk.summary["loops_accepted"],
-            false_loops_minkunext=mk.summary.get("loops_false"),
-            fps_minkunext=len(mk.poses) / mk_wall,
-        )
-        rows.append(
-            [
-                "ours + MinkUNeXt-SI",
-                m.get("ate_rmse_m"),
-                m.get("kitti_t_pct"),
-                mk.summary["loops_accepted"],
-                mk.summary.get("loops_false"),
-                figures["fps_minkunext"],
-            ]
-        )
+        mk = run_ours(kitti_uri, "minkunext-si", work / "ours-minkunext")
+        runs.insert(2, mk.system)
+        rss.append(mk.system.peak_rss_mb)
+        odometry_rss.append(mk.odometry_rss_mb)
     else:
-        figures.update(ate_minkunext_m=None, false_loops_minkunext=None)
-        skipped["minkunext-si"] = f"no default weights at {DEFAULT_WEIGHTS}"
-        rows.append(["ours + MinkUNeXt-SI", "missing weights", "", "", "", ""])
-    figures["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    # Before kiss-slam runs: the largest of our finished children, i.e. the odometry process (or a reader).
-    figures["peak_rss_odometry_process_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
-
-    if args.no_baseline:
-        figures.update(ate_kiss_slam_m=None, fps_kiss_slam=None)
-        skipped["kiss-slam"] = "--no-baseline"
-    else:
-        kiss, reason = _kiss_slam(root, seq, work)
-        if kiss is None:
-            figures.update(ate_kiss_slam_m=None, fps_kiss_slam=None)
-            skipped["kiss-slam"] = reason
-            rows.append(["kiss-slam 0.0.2", "skipped", reason[:60], "", "", ""])
+        skipped["minkunext"] = f"no default weights at {DEFAULT_WEIGHTS}"
+    for name in () if args.no_baseline else BASELINES:
+        run, reason = baseline_run(name, root, seq, work)
+        if run is None:
+            skipped[name.replace("-", "_")] = reason
         else:
-            figures.update(
-                **_trajectory("kiss_slam", kiss),
-                closures_kiss_slam=kiss["closures"],
-                fps_kiss_slam=kiss["fps"],
-            )
-            rows.append(
-                ["kiss-slam 0.0.2", kiss["ate_rmse_m"], kiss["kitti_t_pct"], kiss["closures"], "n/a", kiss["fps"]]
-            )
+            runs.append(run)
+    if args.no_baseline:
+        skipped.update({name.replace("-", "_"): "--no-baseline" for name in BASELINES})
 
+    for run in runs:
+        figures.update(system_figures(run, gt, revisit))
+    figures.update(
+        perfect_counts,
+        frames=len(gt),
+        revisits=_revisits(gt, revisit),
+        fps_ours=figures["fps_scancontext"],
+        peak_rss_mb=max(rss),
+        peak_rss_odometry_process_mb=max(odometry_rss),
+    )
+    for name in skipped:
+        figures.update({f"{k}_{name}{u}": None for k, u in (("ate", "_m"), ("fps", ""), ("loops", ""))})
     odometry_ate = figures["ate_odometry_m"]
-    for system in ("scancontext", "minkunext", "perfect_loops", "kiss_slam"):
-        if odometry_ate and figures.get(f"ate_{system}_m") is not None:
-            figures[f"ate_ratio_{system}"] = figures[f"ate_{system}_m"] / odometry_ate
+    for run in runs[1:]:
+        if odometry_ate and figures.get(f"ate_{run.key}_m") is not None:
+            figures[f"ate_ratio_{run.key}"] = figures[f"ate_{run.key}_m"] / odometry_ate
     if figures.get("fps_kiss_slam"):
         figures["fps_ratio_ours_kiss_slam"] = figures["fps_ours"] / figures["fps_kiss_slam"]
+
+    _print_tables(uri, runs, figures, skipped)
+    _plot(runs, gt, work / "trajectories.png", uri)
+    machine = machine_info(threads=SlamConfig().frontend.max_threads)
+    save_benchmark(args.json, figures, machine, skipped=skipped, uri=uri, work=str(work))
+
+
+def _revisits(gt, revisit: RevisitParams) -> int:
+    from eval.metrics.loops import revisit_windows
+
+    return len(revisit_windows(gt, revisit))
+
+
+def _print_tables(uri: str, runs: list[SystemRun], figures: dict, skipped: dict[str, str]) -> None:
+    """One row per system, in 80 columns; then every figure."""
+    rows = []
+    for run in runs:
+        k = run.key
+        rows.append(
+            [
+                run.label,
+                figures[f"ate_{k}_m"],
+                figures.get(f"ate_ratio_{k}", "-"),
+                figures[f"kitti_t_pct_{k}"],
+                _or_dash(figures.get(f"loops_{k}")),
+                _or_dash(figures.get(f"false_loops_{k}")),
+                _or_dash(figures.get(f"missed_revisits_{k}")),
+                _or_dash(figures.get(f"fps_{k}")),
+            ]
+        )
     print_table(
-        f"SLAM on {uri} ({figures['frames']} frames)",
-        ["system", "ATE RMSE (m)", "KITTI t (%)", "loops", "false loops", "frames/s"],
+        f"SLAM on {uri} ({figures['frames']} frames, {figures['revisits']} revisits)",
+        ["system", "ATE m", "x odo", "KITTI t%", "loops", "false", "missed", "fps"],
         rows,
+        compact=True,
     )
     print_table("figures", ["figure", "value"], [[k, v] for k, v in sorted(figures.items())])
     for name, reason in skipped.items():
         print(f"skipped {name}: {reason}")
-    machine = machine_info(threads=SlamConfig().frontend.max_threads)
-    # why a figure is null, and what was measured, beside the figures
-    save_benchmark(args.json, figures, machine, skipped=skipped, uri=uri)
+
+
+def _or_dash(value):
+    return "-" if value is None else value
+
+
+def _plot(runs: list[SystemRun], gt, path: Path, uri: str) -> None:
+    from odometry.base.trajectory_plot import Track, save_trajectory_figure, trajectory_figure
+
+    tracks = [Track(r.label, r.poses, r.role) for r in runs if r.key != "perfect_loops" and len(r.poses) == len(gt)]
+    figure = trajectory_figure(tracks, gt, f"{uri.split('?')[0]}: {len(gt)} frames, every system")
+    print(f"wrote {save_trajectory_figure(figure, path)}")
 
 
 if __name__ == "__main__":

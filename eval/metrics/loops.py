@@ -10,7 +10,8 @@ Two framings:
   a false positive when it lies beyond the non-revisit radius (in between: neither). An undetected query
   is a false negative when a true revisit existed for it.
 
-`loop_precision_recall` scores the closures a SLAM run accepted after geometric verification.
+`score_closures` scores the loops a SLAM run accepted after geometric verification: true or false by their
+relative pose (`odometry.base.loop_truth`, the one definition), and the revisits they left unclosed.
 """
 
 from __future__ import annotations
@@ -19,7 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from eval.groundtruth import LoopParams, loop_ground_truth
 from odometry.base.errors import DataError
+from odometry.base.geometry import cumulative_distance
+from odometry.base.loop_truth import TRUE_LOOP_ROTATION_DEG, TRUE_LOOP_TRANSLATION_M, loop_truth
 
 
 @dataclass(frozen=True)
@@ -86,6 +90,13 @@ def binary_pr_curve(scores: np.ndarray, labels: np.ndarray) -> PRCurve:
     return PRCurve(curve.thresholds[::-1], curve.precision[::-1], curve.recall[::-1])
 
 
+def distance_pr_curve(distances: np.ndarray, labels: np.ndarray) -> PRCurve:
+    """PR curve of binary ``labels`` ranked by a distance (smaller = more likely a loop), e.g. the descriptor
+    distance of verified candidates; ``thresholds`` are distances, ascending, each accepting every distance <= it."""
+    curve = binary_pr_curve(-np.asarray(distances, dtype=np.float64), labels)
+    return PRCurve(-curve.thresholds[::-1], curve.precision[::-1], curve.recall[::-1])
+
+
 @dataclass(frozen=True)
 class LoopQueries:
     """Per query of a within-sequence evaluation: its best candidate and what the ground truth says.
@@ -133,37 +144,88 @@ def recall_at_1(queries: LoopQueries, revisit_radius: float = 3.0) -> float:
     return float(np.mean(queries.match_distance[revisit] <= revisit_radius) * 100.0)
 
 
-def loop_precision_recall(
-    accepted: np.ndarray,
-    positions: np.ndarray,
-    revisit_frames: np.ndarray,
-    radius: float = 3.0,
+@dataclass(frozen=True)
+class RevisitParams:
+    """Which revisits a SLAM run should have closed (the revisit radius decides only this, never whether a
+    loop is true: that is `odometry.base.loop_truth`).
+
+    A frame revisits a place when an earlier frame, more than ``exclude_recent_m`` of travel before it (the
+    loop detector's own window), lies within ``radius_m`` by the ground truth; 5 m takes in the opposite lane,
+    which ICP verification registers. Consecutive revisiting frames make one stretch, cut into windows of at
+    most ``window_m`` of travel: a revisit is one window, and it is missed when no true accepted loop has its
+    query frame in it. 20 m: with a loop that often, the odometry's drift between loops (0.1-1 % of the
+    distance) stays at centimetres to decimetres.
+    """
+
+    radius_m: float = 5.0
+    exclude_recent_m: float = 30.0
+    window_m: float = 20.0
+
+
+def revisit_windows(gt_poses: np.ndarray, params: RevisitParams | None = None) -> np.ndarray:
+    """(W, 2) first and last frame of each revisit window of a route (`RevisitParams`), in frame order."""
+    params = params or RevisitParams()
+    gt_poses = np.asarray(gt_poses, dtype=np.float64)
+    if len(gt_poses) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    loop_params = LoopParams(revisit_radius=params.radius_m, exclusion_m=params.exclude_recent_m)
+    revisit = loop_ground_truth(gt_poses[:, :3, 3], np.arange(len(gt_poses), dtype=float), loop_params).is_revisit
+    travelled = cumulative_distance(gt_poses)
+    windows, start = [], None
+    for frame in range(len(gt_poses) + 1):
+        inside = frame < len(gt_poses) and revisit[frame]
+        if start is not None and (not inside or travelled[frame] - travelled[start] > params.window_m):
+            windows.append((start, frame - 1))
+            start = None
+        if inside and start is None:
+            start = frame
+    return np.asarray(windows, dtype=np.int64).reshape(-1, 2)
+
+
+def closed_windows(windows: np.ndarray, spans: np.ndarray) -> np.ndarray:
+    """(W,) whether each revisit window ``[first, last]`` meets one of the (K, 2) frame ``spans`` of true loops
+    (a loop's query keyframe: one frame; a baseline's query local map: its frames)."""
+    windows = np.asarray(windows, dtype=np.int64).reshape(-1, 2)
+    spans = np.asarray(spans, dtype=np.int64).reshape(-1, 2)
+    if len(spans) == 0:
+        return np.zeros(len(windows), dtype=bool)
+    return np.any((spans[None, :, 0] <= windows[:, None, 1]) & (spans[None, :, 1] >= windows[:, None, 0]), axis=1)
+
+
+def score_closures(
+    gt_poses: np.ndarray,
+    query_frames: np.ndarray,
+    match_frames: np.ndarray,
+    relative_poses: np.ndarray,
+    params: RevisitParams | None = None,
+    translation_m: float = TRUE_LOOP_TRANSLATION_M,
+    rotation_deg: float = TRUE_LOOP_ROTATION_DEG,
 ) -> dict:
-    """Precision and recall of the loop closures a SLAM run accepted.
+    """The accepted loops of a SLAM run against the ground truth: true and false (`odometry.base.loop_truth`),
+    precision, and the revisits (`revisit_windows`) that got no true loop.
 
     Args:
-        accepted: (K, 2) frame indices ``(query_frame, match_frame)`` of the accepted closures.
-        positions: (M, 3) ground-truth positions by frame.
-        revisit_frames: frame indices that truly revisit a place (ground truth `is_revisit`); recall is the
-            share of them that got a correct accepted closure.
-        radius: a closure is correct when its two frames are at most this far apart.
+        gt_poses: (M, 4, 4) ground truth of every frame, in the run's sensor frame (``gt_poses_kitti.txt``).
+        query_frames, match_frames: (K,) frames of each accepted loop.
+        relative_poses: (K, 4, 4) ``T_match_query`` of each.
     """
-    accepted = np.asarray(accepted, dtype=np.int64).reshape(-1, 2)
-    positions = np.asarray(positions, dtype=np.float64)
-    if len(accepted) and (accepted.min() < 0 or accepted.max() >= len(positions)):
-        raise DataError(f"closure frame indices outside the {len(positions)} ground-truth poses")
-    gaps = np.linalg.norm(positions[accepted[:, 0]] - positions[accepted[:, 1]], axis=1)
-    correct = gaps <= radius
-    revisit_frames = np.unique(np.asarray(revisit_frames, dtype=np.int64))
-    found = np.isin(revisit_frames, accepted[correct, 0])
+    params = params or RevisitParams()
+    truth = loop_truth(gt_poses, query_frames, match_frames, relative_poses, translation_m, rotation_deg)
+    windows = revisit_windows(gt_poses, params)
+    closed_queries = np.asarray(query_frames, dtype=np.int64).reshape(-1)[truth.true]
+    closed = closed_windows(windows, np.column_stack([closed_queries, closed_queries]))
     return {
-        "accepted": len(accepted),
-        "true_positives": int(correct.sum()),
-        "false_positives": int((~correct).sum()),
-        "precision": float(correct.mean()) if len(accepted) else float("nan"),
-        "recall": float(found.mean()) if len(revisit_frames) else float("nan"),
-        "revisits": len(revisit_frames),
-        "max_error_m": float(gaps.max()) if len(gaps) else 0.0,
+        "accepted": len(truth),
+        "true": int(truth.true.sum()),
+        "false": truth.false_count,
+        "precision": float(truth.true.mean()) if len(truth) else float("nan"),
+        "revisits": len(windows),
+        "missed_revisits": int(np.count_nonzero(~closed)),
+        "revisits_closed_pct": float(100.0 * closed.mean()) if len(windows) else float("nan"),
+        "max_translation_error_m": float(truth.translation_error_m.max()) if len(truth) else 0.0,
+        "max_rotation_error_deg": float(truth.rotation_error_deg.max()) if len(truth) else 0.0,
+        "truth": truth.thresholds(),
+        "revisit": {"radius_m": params.radius_m, "window_m": params.window_m},
     }
 
 
@@ -171,7 +233,11 @@ __all__ = [
     "LoopQueries",
     "PRCurve",
     "binary_pr_curve",
+    "closed_windows",
+    "distance_pr_curve",
     "loop_detection_curve",
-    "loop_precision_recall",
+    "RevisitParams",
+    "revisit_windows",
+    "score_closures",
     "recall_at_1",
 ]

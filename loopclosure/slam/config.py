@@ -6,6 +6,7 @@ from pydantic import Field
 
 from loopclosure.closer import LoopCloserConfig
 from odometry.base.config import YamlConfig
+from odometry.base.loop_truth import TRUE_LOOP_ROTATION_DEG, TRUE_LOOP_TRANSLATION_M
 from odometry.frontend import FrontendConfig
 
 
@@ -18,7 +19,14 @@ class OutputConfig(YamlConfig):
     plot: bool = Field(True, description="write trajectory.png")
     save_map: bool = Field(True, description="write map.lcmap (keyframes, descriptors, clouds) for localize/merge")
     false_loop_m: float = Field(
-        2.0, gt=0, description="with ground truth: an accepted loop whose relative pose is off by more is false"
+        TRUE_LOOP_TRANSLATION_M,
+        gt=0,
+        description="with ground truth: an accepted loop whose relative pose is off by more (m) is false",
+    )
+    false_loop_deg: float = Field(
+        TRUE_LOOP_ROTATION_DEG,
+        gt=0,
+        description="with ground truth: ... or whose relative pose is turned by more (deg) (odometry.base.loop_truth)",
     )
 
 

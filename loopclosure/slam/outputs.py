@@ -11,7 +11,7 @@
 | ``map.lcmap`` | the loop closer's map file (``loopclosure localize`` / ``map merge``) |
 | ``summary.json`` | counts, per-stage timings and Hz, ATE / KITTI segment error before and after (with GT) |
 | ``config.yaml`` | the configuration of the run |
-| ``trajectory.png`` | odometry vs optimised vs ground truth, accepted loops as segments, position error over time |
+| ``trajectory.png`` | odometry and optimised vs ground truth (SE(3)-aligned), loops, error and height along the route |
 
 Poses are ``T_world_sensor`` at the end of each sweep in the frame of the first registered scan. Without an
 explicit folder a run writes to a new ``results/<date>_<time>`` folder and points ``results/latest`` at it
@@ -33,6 +33,7 @@ from loopclosure.types import LoopConstraint
 from odometry.base.files import atomic_write, write_json
 from odometry.base.geometry import transform_points
 from odometry.base.pose_files import write_kitti_poses, write_tum_poses
+from odometry.base.trajectory_plot import Loops, Track, save_trajectory_figure, trajectory_figure
 
 LOOP_COLUMNS = [
     "query_keyframe",
@@ -69,7 +70,7 @@ def write_outputs(result: SlamResult) -> None:
     with atomic_write(out / "config.yaml") as handle:
         handle.write(result.config.to_yaml())
     if result.config.output.plot and len(result.poses):
-        plot_trajectory(out / "trajectory.png", result, optimised)
+        plot_trajectory(out / "trajectory.png", result)
     write_json(out / "summary.json", result.summary)
 
 
@@ -161,49 +162,15 @@ def voxel_first_indices(points: np.ndarray, voxel_size: float) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- plot
-def plot_trajectory(path: Path, result: SlamResult, optimised: dict[int, np.ndarray]) -> None:
-    """Top view of odometry, optimised and ground-truth paths with accepted loops; position error over time."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    gt = result.gt_poses
-    panels = 2 if gt is not None else 1
-    fig, axes = plt.subplots(1, panels, figsize=(7 * panels, 6.5), squeeze=False)
-    ax = axes[0, 0]
-    if gt is not None:
-        ax.plot(gt[:, 0, 3], gt[:, 1, 3], color="black", lw=1.2, label="ground truth")
-    ax.plot(result.odometry_poses[:, 0, 3], result.odometry_poses[:, 1, 3], color="tab:orange", lw=1, ls="--")
-    ax.lines[-1].set_label("odometry (KISS-ICP)")
-    ax.plot(result.poses[:, 0, 3], result.poses[:, 1, 3], color="tab:blue", lw=1.2, label="optimised")
-    for k, con in enumerate(result.accepted_loops):
-        a, b = optimised[con.query_id][:3, 3], optimised[con.match_id][:3, 3]
-        ax.plot([a[0], b[0]], [a[1], b[1]], color="tab:red", lw=1.5, label="accepted loop" if k == 0 else None)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    loops = len(result.accepted_loops)
-    ax.set_title(f"{result.summary.get('sequence', '')}: {len(result.poses)} frames, {loops} loops")
-    ax.legend(loc="best", fontsize=8)
-    if gt is not None:
-        err = axes[0, 1]
-        frames = np.arange(len(result.poses))
-        for poses, label, colour in (
-            (result.odometry_poses, "odometry", "tab:orange"),
-            (result.poses, "optimised", "tab:blue"),
-        ):
-            err.plot(frames, np.linalg.norm(poses[:, :3, 3] - gt[:, :3, 3], axis=1), color=colour, label=label)
-        metrics = result.summary.get("metrics", {})
-        before = metrics.get("odometry", {}).get("ate_rmse_m")
-        after = metrics.get("optimised", {}).get("ate_rmse_m")
-        if before is not None and after is not None:
-            err.set_title(f"position error (first-frame anchored); ATE {before:.2f} -> {after:.2f} m")
-        err.set_xlabel("frame")
-        err.set_ylabel("error (m)")
-        err.legend(loc="best", fontsize=8)
-        err.grid(alpha=0.3)
-    fig.tight_layout()
-    with atomic_write(path, "wb") as handle:
-        fig.savefig(handle, format="png", dpi=110)
-    plt.close(fig)
+def plot_trajectory(path: Path, result: SlamResult) -> None:
+    """`odometry.base.trajectory_plot`'s figure of the odometry and the optimised poses against the ground
+    truth, with the accepted loops (false ones crossed when the summary judged them)."""
+    accepted = result.accepted_loops
+    frames = np.array([[result.keyframe_frames[c.query_id], result.keyframe_frames[c.match_id]] for c in accepted])
+    errors = result.summary.get("loop_errors")
+    true = np.array([e["true"] for e in errors], bool) if errors and len(errors) == len(accepted) else None
+    tracks = [Track("odometry (KISS-ICP)", result.odometry_poses, "odometry"), Track("optimised", result.poses, "ours")]
+    loops = Loops(frames.reshape(-1, 2), on="optimised", true=true)
+    false = f", {result.summary['loops_false']} false" if "loops_false" in result.summary else ""
+    title = f"{result.sequence}: {len(result.poses)} frames, {len(accepted)} loops{false} ({result.descriptor})"
+    save_trajectory_figure(trajectory_figure(tracks, result.gt_poses, title, loops), path)

@@ -3,14 +3,12 @@ truth) and the table the CLI prints from it."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from loopclosure.slam.result import SlamResult
 from loopclosure.slam.timing import STAGES
 from loopclosure.types import LoopConstraint
-from odometry.base.geometry import invert, rotation_angle
+from odometry.base.loop_truth import TRUE_LOOP_ROTATION_DEG, TRUE_LOOP_TRANSLATION_M, LoopTruth, loop_truth
 from odometry.base.trajectory_metrics import trajectory_figures
 
 
@@ -22,7 +20,9 @@ def run_summary(
     wall_s: float,
     timings: dict,
 ) -> dict:
-    """The content of summary.json; ``metrics``, ``loops_false`` and ``loop_errors`` only with ground truth."""
+    """The content of summary.json; ``metrics``, ``loops_false``, ``loop_truth`` (its thresholds) and
+    ``loop_errors`` only with ground truth: a loop is false when its relative pose is off the ground truth's
+    (`odometry.base.loop_truth`), however near or far apart its two poses are."""
     frames = len(result.poses)
     accepted = result.accepted_loops
     summary = {
@@ -48,10 +48,21 @@ def run_summary(
             name: _figures_or_error(gt, poses)
             for name, poses in (("odometry", result.odometry_poses), ("optimised", result.poses))
         }
-        errors = loop_ground_truth_errors(gt, accepted, result.keyframe_frames)
-        false_loop_m = result.config.output.false_loop_m
-        summary["loops_false"] = int(sum(e["translation_m"] > false_loop_m for e in errors))
-        summary["loop_errors"] = errors
+        output = result.config.output
+        truth = accepted_loop_truth(gt, accepted, result.keyframe_frames, output.false_loop_m, output.false_loop_deg)
+        summary["loops_false"] = truth.false_count
+        summary["loop_truth"] = truth.thresholds()
+        summary["loop_errors"] = [
+            {
+                "query_keyframe": con.query_id,
+                "match_keyframe": con.match_id,
+                "translation_m": float(truth.translation_error_m[i]),
+                "rotation_deg": float(truth.rotation_error_deg[i]),
+                "gt_distance_m": float(truth.gt_distance_m[i]),
+                "true": bool(truth.true[i]),
+            }
+            for i, con in enumerate(accepted)
+        ]
     return summary
 
 
@@ -62,25 +73,22 @@ def _figures_or_error(gt: np.ndarray, poses: np.ndarray) -> dict:
         return {"error": str(err)}
 
 
-def loop_ground_truth_errors(
-    gt: np.ndarray, accepted: list[LoopConstraint], keyframe_frames: list[int]
-) -> list[dict[str, float]]:
-    """For each accepted loop: how far its ``T_match_query`` is from the ground-truth relative pose."""
-    errors = []
-    for con in accepted:
-        q, m = keyframe_frames[con.query_id], keyframe_frames[con.match_id]
-        truth = invert(gt[m]) @ gt[q]
-        error = invert(truth) @ con.relative_pose
-        errors.append(
-            {
-                "query_keyframe": con.query_id,
-                "match_keyframe": con.match_id,
-                "translation_m": float(np.linalg.norm(error[:3, 3])),
-                "rotation_deg": math.degrees(float(rotation_angle(error))),
-                "gt_distance_m": float(np.linalg.norm(truth[:3, 3])),
-            }
-        )
-    return errors
+def accepted_loop_truth(
+    gt: np.ndarray,
+    accepted: list[LoopConstraint],
+    keyframe_frames: list[int],
+    translation_m: float = TRUE_LOOP_TRANSLATION_M,
+    rotation_deg: float = TRUE_LOOP_ROTATION_DEG,
+) -> LoopTruth:
+    """`odometry.base.loop_truth.loop_truth` of a run's accepted loops (keyframe ids -> frames)."""
+    return loop_truth(
+        gt,
+        [keyframe_frames[c.query_id] for c in accepted],
+        [keyframe_frames[c.match_id] for c in accepted],
+        np.array([c.relative_pose for c in accepted]).reshape(-1, 4, 4),
+        translation_m,
+        rotation_deg,
+    )
 
 
 def summary_rows(summary: dict) -> list[tuple[str, str]]:
@@ -92,7 +100,9 @@ def summary_rows(summary: dict) -> list[tuple[str, str]]:
         ("loops accepted", str(summary["loops_accepted"])),
     ]
     if "loops_false" in summary:
-        rows.append(("false loops (vs ground truth)", str(summary["loops_false"])))
+        truth = summary.get("loop_truth", {})
+        limits = f" (off > {truth['translation_m']:g} m or {truth['rotation_deg']:g} deg)" if truth else ""
+        rows.append((f"false loops{limits}", str(summary["loops_false"])))
     metrics = summary.get("metrics", {})
     before, after = metrics.get("odometry", {}), metrics.get("optimised", {})
     if "ate_rmse_m" in before and "ate_rmse_m" in after:

@@ -16,12 +16,16 @@ from eval.groundtruth import (
 )
 from eval.metrics.loops import (
     LoopQueries,
+    RevisitParams,
     binary_pr_curve,
+    distance_pr_curve,
     loop_detection_curve,
-    loop_precision_recall,
     recall_at_1,
+    revisit_windows,
+    score_closures,
 )
 from odometry.base.errors import DataError, FileFormatError
+from odometry.base.geometry import invert, yaw_pose
 
 
 def test_binary_pr_curve_equals_sklearn():
@@ -77,16 +81,67 @@ def test_loop_detection_curve_rejects_empty_input():
         loop_detection_curve(no_revisit)
 
 
-def test_loop_precision_recall_of_accepted_closures():
-    positions = np.column_stack([np.arange(100.0), np.zeros(100), np.zeros(100)])
-    positions[80:] = positions[:20] + [0.5, 0, 0]  # frames 80..99 revisit 0..19
-    accepted = np.array([[85, 5], [90, 10], [95, 40]])
-    result = loop_precision_recall(accepted, positions, revisit_frames=np.arange(80, 100))
-    assert result["true_positives"] == 2 and result["false_positives"] == 1
-    assert result["precision"] == pytest.approx(2 / 3)
-    assert result["recall"] == pytest.approx(2 / 20)
-    with pytest.raises(DataError, match="outside"):
-        loop_precision_recall(np.array([[150, 2]]), positions, np.arange(80, 100))
+def _out_and_back(step=1.0, length=200.0, lane=4.0):
+    """Drive ``length`` m east, turn, and drive back west in the other lane ``lane`` m to the north."""
+    out = [yaw_pose(0.0, [x, 0.0, 0.0]) for x in np.arange(0.0, length, step)]
+    back = [yaw_pose(np.pi, [x, lane, 0.0]) for x in np.arange(length, -step / 2, -step)]
+    return np.stack(out + back)
+
+
+def test_revisit_windows_against_brute_force():
+    gt = _out_and_back()
+    params = RevisitParams(radius_m=5.0, exclude_recent_m=30.0, window_m=20.0)
+    windows = revisit_windows(gt, params)
+    positions = gt[:, :3, 3]
+    travelled = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
+    revisit = np.array(
+        [
+            any(
+                travelled[m] <= travelled[q] - 30.0 and np.linalg.norm(positions[q] - positions[m]) <= 5.0
+                for m in range(q)
+            )
+            for q in range(len(gt))
+        ]
+    )
+    covered = np.zeros(len(gt), bool)
+    for first, last in windows:
+        covered[first : last + 1] = True
+        assert travelled[last] - travelled[first] <= 20.0
+    assert covered.tolist() == revisit.tolist() and revisit.sum() > 150
+    # Windows of one stretch follow each other and are as long as the limit allows.
+    assert np.all(windows[1:, 0] == windows[:-1, 1] + 1)
+    assert np.all(np.diff(windows[:-1], axis=1).ravel() == 20)  # 1 m steps: 21 frames span 20 m
+    assert len(revisit_windows(gt, RevisitParams(radius_m=3.0))) == 0  # the other lane is 4 m away
+
+
+def test_score_closures_judges_by_relative_pose_and_counts_missed_revisits():
+    gt = _out_and_back()
+    windows = revisit_windows(gt)
+    # The return leg (frames 200..400) passes frame 600 - q of the first: a loop across the road each time.
+    query, match = np.array([250, 330, 390, 360]), np.array([150, 70, 10, 40])
+    claimed = np.stack([invert(gt[m]) @ gt[q] for q, m in zip(query, match, strict=True)])
+    claimed[1] = claimed[1] @ yaw_pose(0.0, [0.05, -0.1, 0.0])  # a right loop, a few cm off
+    claimed[3] = claimed[3] @ yaw_pose(np.radians(15.0))  # a wrong one: off by 15 deg
+    scores = score_closures(gt, query, match, claimed)
+    assert (scores["accepted"], scores["true"], scores["false"]) == (4, 3, 1)
+    assert scores["precision"] == pytest.approx(0.75)
+    closed = {k for k, (a, b) in enumerate(windows) for q in query[:3] if a <= q <= b}
+    assert len(closed) == 3 and scores["revisits"] == len(windows)
+    assert scores["missed_revisits"] == len(windows) - 3
+    assert scores["max_rotation_error_deg"] == pytest.approx(15.0)
+    assert np.linalg.norm(gt[250, :3, 3] - gt[150, :3, 3]) > 3.0  # "true" says nothing about how near
+    none = score_closures(gt, [], [], np.zeros((0, 4, 4)))
+    assert none["accepted"] == 0 and none["missed_revisits"] == len(windows) and np.isnan(none["precision"])
+
+
+def test_distance_pr_curve_thresholds_are_distances():
+    distances = np.array([0.1, 0.2, 0.3, 0.5, 0.9])
+    labels = np.array([True, True, False, True, False])
+    curve = distance_pr_curve(distances, labels)
+    np.testing.assert_allclose(curve.thresholds, distances)
+    assert curve.f1max_threshold == pytest.approx(0.5) and curve.f1max == pytest.approx(6 / 7)
+    scored = binary_pr_curve(-distances, labels)
+    assert curve.average_precision == pytest.approx(scored.average_precision)
 
 
 def test_retrieval_ground_truth_matches_brute_force(tmp_path):

@@ -10,10 +10,11 @@ from typer.testing import CliRunner
 
 from eval.cli import app
 from eval.groundtruth import LoopParams, loop_ground_truth
+from eval.metrics.loops import revisit_windows
 from eval.report import run_report, sequence_report, sessions_report
 from eval.runfiles import LOOP_COLUMNS, read_loops_csv
 from odometry.base.errors import FileFormatError
-from odometry.base.geometry import yaw_pose
+from odometry.base.geometry import invert, yaw_pose
 from odometry.base.pose_files import write_kitti_poses, write_tum_poses
 from odometry.base.trajectory_metrics import ate
 
@@ -73,10 +74,13 @@ def _write_run(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         (2, 2, 220, 140, 0.30, 0.2, 0.1, "false", "low fitness"),
         (3, 3, 260, 20, 0.15, 0.8, 0.6, "true", "accepted"),
     ]
+    # The first two accepted loops carry the ground truth's relative pose, the last one is 2 m off.
+    wrong = {260: yaw_pose(0.0, [2.0, 0.0, 0.0])}
     with open(folder / "loops.csv", "w") as handle:
         handle.write(",".join(LOOP_COLUMNS) + "\n")
         for row in rows:
-            handle.write(",".join(map(str, row)) + "," + ",".join(map(str, np.eye(4)[:3].ravel())) + "\n")
+            relative = invert(gt[row[3]]) @ gt[row[2]] @ wrong.get(row[2], np.eye(4))
+            handle.write(",".join(map(str, row)) + "," + ",".join(repr(float(v)) for v in relative[:3].ravel()) + "\n")
     return gt, odometry, optimised
 
 
@@ -87,11 +91,10 @@ def test_run_report_writes_tables_and_plots(tmp_path):
     assert figures["trajectory/odometry only"]["ate_rmse_m"] == pytest.approx(ate(gt, odometry)["rmse"])
     assert figures["trajectory/odometry only"]["ate_sim3_rmse_m"] == pytest.approx(ate(gt, odometry, "sim3")["rmse"])
     assert figures["trajectory/with loop closure"]["ate_rmse_m"] < figures["trajectory/odometry only"]["ate_rmse_m"]
-    truth = loop_ground_truth(gt[:, :3, 3], np.arange(len(gt)) * 0.5, LoopParams())
     closures = figures["loops"]["against_ground_truth"]
-    gaps = [np.linalg.norm(gt[q, :3, 3] - gt[m, :3, 3]) for q, m in ((160, 10), (200, 50), (260, 20))]
-    assert closures["true_positives"] == sum(g <= 3.0 for g in gaps)
-    assert closures["revisits"] == int(truth.is_revisit.sum()) > 0
+    assert (closures["accepted"], closures["true"], closures["false"]) == (3, 2, 1)
+    assert closures["revisits"] == len(revisit_windows(gt)) > 0
+    assert closures["missed_revisits"] == closures["revisits"] - 2  # frames 160 and 200 lie in two windows
     assert figures["loops"]["rejected"] == {"low fitness": 1}
     _assert_pngs(path.parent, ["trajectories.png"])
 
@@ -121,16 +124,24 @@ def test_cli_trajectory_loops_and_report(tmp_path):
     assert figures["align"] == "sim3" and figures["poses"] == len(gt)
     assert "KITTI t %" in out.output and (tmp_path / "t.png").stat().st_size > 10_000
 
-    out = runner.invoke(
-        app, ["loops", str(run), "--gt-poses", str(run / "gt_poses_kitti.txt"), "--json", str(tmp_path / "l.json")]
-    )
+    out = runner.invoke(app, ["loops", str(run), "--json", str(tmp_path / "l.json")])  # the run's own ground truth
     assert out.exit_code == 0, out.output
     loops = json.loads((tmp_path / "l.json").read_text())
-    assert loops["tried"] == 4 and loops["closures"]["accepted"] == 3
+    assert loops["tried"] == 4 and loops["closures"]["accepted"] == 3 and loops["closures"]["false"] == 1
+    # Candidates are ranked by descriptor distance: the threshold is a distance, never negative.
+    assert loops["candidates_by_descriptor_distance"]["f1max_threshold"] > 0
+    (run / "gt_poses_kitti.txt").rename(tmp_path / "gt.txt")
+    out = runner.invoke(app, ["loops", str(run)])
+    assert out.exit_code == 2 and "--gt-poses" in out.output
+    out = runner.invoke(app, ["loops", str(run), "--gt-poses", str(tmp_path / "gt.txt")])
+    assert out.exit_code == 0, out.output
+    (tmp_path / "gt.txt").rename(run / "gt_poses_kitti.txt")
 
     out = runner.invoke(app, ["report", str(run), "--out", str(tmp_path / "rep")])
     assert out.exit_code == 0, out.output
     assert (tmp_path / "rep" / "report.md").is_file()
+    reported = json.loads((tmp_path / "rep" / "figures.json").read_text())["loops"]["against_ground_truth"]
+    assert reported == loops["closures"]
 
 
 def test_cli_reports_bad_input_clearly(tmp_path):
