@@ -3,6 +3,9 @@
 Feed it keyframes (scan, intensity, odometry pose ``T_world_sensor``); for each it describes the scan, asks the
 detector for candidates among earlier keyframes, verifies them with GICP, adds the verified loops to the
 GTSAM pose graph and returns the loops it accepted. ``optimized_poses()`` gives the corrected keyframe poses.
+With gravity factors (`loopclosure.gravity`, on by default) each keyframe's roll and pitch are held to the up
+its scan measures, and the map frame is the odometry's turned so that its z axis is that up: its origin and
+heading are the first keyframe's.
 
 A saved map (``save``/``load``, file layout in `loopclosure.mapstore`) relocalises new scans (``localize``) and
 can take in a second session (`loopclosure.merge.merge_maps`). Importing this module imports neither the
@@ -18,6 +21,7 @@ import numpy as np
 from pydantic import BaseModel, Field, ValidationError
 
 from loopclosure.detector import DetectorConfig, LoopDetector
+from loopclosure.gravity import GravityConfig, estimate_up
 from loopclosure.mapstore import MapContent, read_map, write_map
 from loopclosure.posegraph import PoseGraph, PoseGraphConfig, checked_pose
 from loopclosure.types import Keyframe, LoopConstraint
@@ -25,6 +29,11 @@ from loopclosure.verifier import Verifier, VerifierConfig
 from odometry.base.config import YamlConfig
 from odometry.base.errors import ConfigError, DataError, EmptyScanError, MapFileError, NonFiniteError
 from odometry.base.geometry import invert
+
+#: Up in the map frame: gravity factors map each keyframe's measured up onto it.
+WORLD_UP = np.array([0.0, 0.0, 1.0])
+#: Roll and pitch sigma (rad) of the first keyframe's prior while gravity factors fix them.
+GRAVITY_PRIOR_TILT_SIGMA = 1.0
 
 
 class LoopCloserConfig(YamlConfig):
@@ -35,6 +44,10 @@ class LoopCloserConfig(YamlConfig):
     detector: DetectorConfig = Field(default_factory=DetectorConfig, description="loop candidate selection")
     verifier: VerifierConfig = Field(default_factory=VerifierConfig, description="ICP verification")
     posegraph: PoseGraphConfig = Field(default_factory=PoseGraphConfig, description="pose graph optimisation")
+    gravity: GravityConfig = Field(
+        default_factory=GravityConfig,
+        description="roll and pitch held to the up each scan measures on vertical structure",
+    )
     max_loops_per_keyframe: int = Field(1, ge=1, description="stop verifying a keyframe's candidates after this many")
     use_odometry_guess: bool = Field(
         True, description="also start ICP from the relative pose of the current estimates (useful at low drift)"
@@ -85,7 +98,7 @@ class LoopCloser:
         self.sensor = sensor
         self.detector = LoopDetector(descriptor, self.config.detector)
         self.verifier = Verifier(self.config.verifier)
-        self.graph = PoseGraph(self.config.posegraph)
+        self.graph = PoseGraph(_graph_config(self.config))
         self.keyframes: dict[int, Keyframe] = {}
         self.constraints: list[LoopConstraint] = []
         self._session = 0
@@ -127,6 +140,8 @@ class LoopCloser:
             cloud_intensity=cloud_intensity,
         )
         self.graph.add_keyframe(id, pose, stamp)
+        if self.config.gravity.enabled:
+            self._measure_gravity(keyframe, points)
         self.verifier.add(id, cloud)
         self.keyframes[id] = keyframe
         self._last = keyframe
@@ -209,12 +224,24 @@ class LoopCloser:
             self.graph.add_prior(keyframe.id, estimate)
         elif previous.session == keyframe.session:
             self.graph.add_odometry(previous.id, keyframe.id, invert(previous.pose) @ keyframe.pose)
+        if keyframe.up is not None and self.config.gravity.enabled:
+            self.graph.add_gravity(keyframe.id, keyframe.up, keyframe.up_covariance, WORLD_UP)
         self.keyframes[keyframe.id] = keyframe
         self.verifier.add(keyframe.id, keyframe.cloud)
         self.detector.add(keyframe)
         self._session, self._last = keyframe.session, keyframe
 
     # ----------------------------------------------------------------- internals
+    def _measure_gravity(self, keyframe: Keyframe, points: np.ndarray) -> None:
+        """The keyframe's up (`loopclosure.gravity`), searched about the up its current pose predicts, and its
+        attitude factor: the map's z axis is where the keyframes' measured up points."""
+        rotation = self.graph.poses()[keyframe.id][:3, :3]
+        estimate = estimate_up(points, rotation.T @ WORLD_UP, self.config.gravity)
+        if estimate is None:
+            return
+        keyframe.up, keyframe.up_covariance = estimate.up, estimate.covariance
+        self.graph.add_gravity(keyframe.id, estimate.up, estimate.covariance, WORLD_UP)
+
     def _describe_or_none(self, points: np.ndarray, intensity: np.ndarray | None, id: int | None) -> np.ndarray | None:
         # An empty or all-out-of-range scan keeps its place in the pose graph but cannot be a loop candidate.
         try:
@@ -249,6 +276,19 @@ class LoopCloser:
             self.constraints.append(con)
         # No solve here: the saved optimum stays the estimate (bit for bit) until the next keyframe or merge
         # brings the restored factors into iSAM2.
+
+
+def _graph_config(config: LoopCloserConfig) -> PoseGraphConfig:
+    """The pose graph's config; with gravity factors on, the first keyframe's prior leaves roll and pitch to
+    them (the map's z axis becomes the measured up of all keyframes together, not of the first scan alone),
+    and the odometry's roll and pitch get `GravityConfig`'s tighter sigma unless the pose-graph config sets one."""
+    graph = config.posegraph
+    if not config.gravity.enabled:
+        return graph
+    update = {"prior_sigmas": [GRAVITY_PRIOR_TILT_SIGMA] * 2 + list(graph.prior_sigmas[2:])}
+    if graph.odometry_tilt_sigma_per_m is None:
+        update["odometry_tilt_sigma_per_m"] = config.gravity.odometry_tilt_sigma_per_m
+    return graph.model_copy(update=update)
 
 
 def _checked_scan(

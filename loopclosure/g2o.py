@@ -1,5 +1,6 @@
 """The g2o file of a pose graph: ``VERTEX_SE3:QUAT`` per keyframe, ``EDGE_SE3:QUAT`` per odometry or loop
-factor and ``EDGE_SE3_PRIOR`` per prior (a line ``gtsam.readG2o`` skips), information in g2o's
+factor and ``EDGE_SE3_PRIOR`` per prior (a line ``gtsam.readG2o`` skips; gravity factors have no g2o edge and are left
+out), information in g2o's
 translation-first order, full precision, written atomically."""
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ def write_g2o(path: str | os.PathLike[str], graph: PoseGraph) -> None:
         for id in sorted(poses):
             handle.write(f"VERTEX_SE3:QUAT {id} {_pose(poses[id])}\n")
         for f in graph.active_factors:
+            if f.kind == "gravity":  # g2o has no attitude edge
+                continue
             info = _information(f.information)
             if f.kind == "prior":
                 handle.write(f"EDGE_SE3_PRIOR {f.i} 0 {_pose(f.T)} {info}\n")

@@ -7,7 +7,9 @@ File: the magic bytes ``LCMAP\\0\\0\\1``, a little-endian uint32 header length, 
 Arrays (`write_map` / `read_map` turn a `MapContent` into them and back): keyframe ids, frame indices, stamps,
 travelled distances, sessions, odometry and optimised poses, descriptors (with a flag for undescribed
 keyframes), the downsampled clouds (concatenated, with offsets), every verified loop constraint (accepted or
-not, with its reason), and JSON strings for the loop-closer config and the descriptor's name and options.
+not, with its reason), each keyframe's measured up and its covariance (NaN where none; files written before
+gravity factors read back without them), and JSON strings for the
+loop-closer config and the descriptor's name and options.
 A file that is truncated, altered, not a map, or of another format version raises ``MapFileError`` naming it.
 """
 
@@ -138,6 +140,10 @@ def write_map(path: str | os.PathLike[str], content: MapContent) -> None:
         "loop_reasons": np.array(json.dumps([c.reason for c in cons])),
         "config": np.array(content.config),
         "descriptor": np.array(json.dumps(content.descriptor)),
+        "up": np.array([np.full(3, np.nan) if k.up is None else k.up for k in kfs], dtype=np.float64).reshape(-1, 3),
+        "up_covariance": np.array(
+            [np.full((3, 3), np.nan) if k.up is None else k.up_covariance for k in kfs], dtype=np.float64
+        ).reshape(-1, 3, 3),
     }
     save_map(path, arrays)
 
@@ -161,6 +167,8 @@ def read_map(path: str | os.PathLike[str]) -> MapContent:
                 descriptor=a["descriptors"][row].copy() if a["described"][row] else None,
                 travelled=float(a["travelled"][row]),
                 session=int(a["sessions"][row]),
+                up=_measured(a["up"][row]) if "up" in a else None,
+                up_covariance=_measured(a["up_covariance"][row]) if "up_covariance" in a else None,
             )
             for row, id in enumerate(a["ids"].tolist())
         ]
@@ -187,3 +195,8 @@ def read_map(path: str | os.PathLike[str]) -> MapContent:
         return MapContent(keyframes, optimized, constraints, str(a["config"]), descriptor, a["descriptors"].shape[1])
     except (KeyError, IndexError, ValueError) as err:
         raise MapFileError(f"map content is not valid: {err}", path=path) from None
+
+
+def _measured(values: np.ndarray) -> np.ndarray | None:
+    """A stored measurement, or None where it was written as NaN (none measured)."""
+    return None if np.isnan(values).any() else values.copy()

@@ -2,7 +2,10 @@
 
 - A prior on the first keyframe fixes the gauge (``prior_sigmas``).
 - Odometry factors ``T_ij = inv(T_odo_i) @ T_odo_j`` get diagonal noise growing with the distance travelled
-  between the keyframes: ``sigma = max(min_sigma, sigma_per_m * distance)``, rotation first (GTSAM order).
+  between the keyframes: ``sigma = max(min_sigma, sigma_per_m * distance)``, rotation first (GTSAM order);
+  roll and pitch may get their own, tighter sigma (``odometry_tilt_sigma_per_m``), as they do when gravity
+  factors hold them: the odometry then carries the tilt from keyframe to keyframe and gravity only removes
+  its slow drift, rather than each keyframe taking its own gravity measurement's noise.
 - Loop factors carry the verifier's information matrix under a robust kernel (Cauchy or Huber, width in
   whitened units). A new loop first enters as a plain Gaussian and iSAM2 iterates ``loop_iterations`` times:
   the rise of the total graph error (times two) is the loop's innovation chi2, i.e. how badly the loop and
@@ -11,6 +14,8 @@
   version, which keeps later contradicting loops from dragging the graph. (Adding a loop straight under a
   robust kernel fails the other way: odometry drift makes a true loop's whitened residual huge, and the kernel
   then ignores it.)
+- Gravity factors (``add_gravity``, GTSAM's ``AttitudeFactorPose3``) hold a keyframe's roll and pitch to the
+  up its scan measured (`loopclosure.gravity`), under a Huber kernel.
 - ``optimizer="gnc"`` replaces iSAM2 by batch Levenberg-Marquardt under graduated non-convexity (truncated
   least squares; the prior and odometry are known inliers): a loop whose GNC weight ends below 0.5 is removed.
 
@@ -35,6 +40,9 @@ from odometry.base.config import YamlConfig
 from odometry.base.errors import DataError, PoseMismatchError
 from odometry.base.geometry import interpolate_poses, invert, relative
 
+#: Least odometry roll/pitch sigma (rad) between two keyframes when a tilt sigma per metre is set.
+TILT_SIGMA_FLOOR = 1e-4
+
 
 class PoseGraphConfig(YamlConfig):
     """Noise models and optimiser of the pose graph (sigmas rotation first: radians, then metres)."""
@@ -48,6 +56,12 @@ class PoseGraphConfig(YamlConfig):
     odometry_trans_sigma_per_m: float = Field(0.02, gt=0, description="odometry translation sigma (m) per metre")
     odometry_min_rot_sigma: float = Field(2e-3, gt=0, description="odometry rotation sigma floor (rad)")
     odometry_min_trans_sigma: float = Field(0.02, gt=0, description="odometry translation sigma floor (m)")
+    odometry_tilt_sigma_per_m: float | None = Field(
+        None,
+        gt=0,
+        description="odometry roll and pitch sigma (rad) per metre, floored like rotation, for a sensor mounted z up; "
+        "None: the rotation sigma. The loop closer tightens it when gravity factors hold the tilt (GravityConfig)",
+    )
     robust_kernel: Literal["cauchy", "huber", "none"] = Field("cauchy", description="M-estimator on loop factors")
     robust_width: float = Field(
         5.0, gt=0, description="kernel width in whitened (sigma) units; wide enough for accepted loops to keep weight"
@@ -69,11 +83,14 @@ class PoseGraphConfig(YamlConfig):
 class Factor:
     """A factor as recorded beside GTSAM (GTSAM's graph is not easy to inspect or rebuild)."""
 
-    kind: str  # "prior", "odometry" or "loop"
+    kind: str  # "prior", "odometry", "loop" or "gravity"
     i: int
     j: int
     T: np.ndarray
     information: np.ndarray
+    #: A gravity factor's measured up (sensor frame) and the up of the world it must map onto.
+    up_sensor: np.ndarray | None = None
+    up_world: np.ndarray | None = None
     slot: int = -1
     active: bool = True
     robust: bool = True
@@ -152,8 +169,23 @@ class PoseGraph:
     def odometry_information(self, distance: float) -> np.ndarray:
         cfg = self.config
         rot = max(cfg.odometry_min_rot_sigma, cfg.odometry_rot_sigma_per_m * distance)
+        tilt = rot if cfg.odometry_tilt_sigma_per_m is None else cfg.odometry_tilt_sigma_per_m * distance
+        tilt = min(rot, max(tilt, TILT_SIGMA_FLOOR))
         trans = max(cfg.odometry_min_trans_sigma, cfg.odometry_trans_sigma_per_m * distance)
-        return np.diag(1.0 / np.array([rot] * 3 + [trans] * 3) ** 2)
+        return np.diag(1.0 / np.array([tilt, tilt, rot] + [trans] * 3) ** 2)
+
+    def add_gravity(self, id: int, up_sensor: np.ndarray, covariance: np.ndarray, up_world: np.ndarray) -> None:
+        """Attitude factor (GTSAM's ``AttitudeFactorPose3``): keyframe ``id``'s rotation should map the up
+        measured in its sensor frame onto ``up_world``; ``covariance`` (3, 3, rad^2) is the measurement's tilt
+        covariance in the sensor frame (`loopclosure.gravity.UpEstimate`). Only roll and pitch are constrained,
+        under a Huber kernel of the loops' width."""
+        up_sensor, up_world = _unit(up_sensor, id), _unit(up_world, id)
+        rotation = self._current(id)[:3, :3]
+        basis = np.asarray(gtsam.Unit3(up_world).basis())
+        world_covariance = basis.T @ rotation @ np.asarray(covariance, dtype=np.float64) @ rotation.T @ basis
+        information = np.linalg.inv(world_covariance + 1e-12 * np.eye(2))
+        record = Factor("gravity", id, id, np.eye(4), information, up_sensor=up_sensor, up_world=up_world)
+        self._queue(record)
 
     def add_loop(self, i: int, j: int, T_ij: np.ndarray, information: np.ndarray, check: bool = True) -> bool:
         """Loop factor ``T_ij = T_i^-1 T_j``; True when it is consistent with the graph (else it is removed).
@@ -255,6 +287,10 @@ class PoseGraph:
 
     def _noise(self, factor: Factor):
         base = gtsam.noiseModel.Gaussian.Information(factor.information)
+        if factor.kind == "gravity":  # convex: a tilted start is pulled back, not ignored as an outlier
+            return gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Huber.Create(self.config.robust_width), base
+            )
         if (
             factor.kind != "loop"
             or not factor.robust
@@ -270,6 +306,9 @@ class PoseGraph:
     def _gtsam_factor(self, factor: Factor):
         if factor.kind == "prior":
             return gtsam.PriorFactorPose3(X(factor.i), gtsam.Pose3(factor.T), self._noise(factor))
+        if factor.kind == "gravity":
+            up_world, up_sensor = gtsam.Unit3(factor.up_world), gtsam.Unit3(factor.up_sensor)
+            return gtsam.AttitudeFactorPose3(X(factor.i), up_world, self._noise(factor), up_sensor)
         return gtsam.BetweenFactorPose3(X(factor.i), X(factor.j), gtsam.Pose3(factor.T), self._noise(factor))
 
     def _queue(self, factor: Factor) -> None:
@@ -340,6 +379,14 @@ class PoseGraph:
         for f, weight in zip(active, weights, strict=True):
             if f.kind == "loop" and weight < 0.5:
                 f.active = False
+
+
+def _unit(vector: np.ndarray, id: int) -> np.ndarray:
+    vector = np.asarray(vector, dtype=np.float64).reshape(-1)
+    norm = np.linalg.norm(vector) if vector.shape == (3,) else 0.0
+    if not (np.isfinite(norm) and norm > 0):
+        raise DataError(f"a direction must be a finite non-zero 3-vector, got {vector}", frame=id)
+    return vector / norm
 
 
 def checked_pose(pose: np.ndarray, id: int | None) -> np.ndarray:

@@ -32,6 +32,8 @@ class Keyframe:
         session: which recording session the keyframe comes from (0, then 1, 2... for maps merged in).
         cloud_intensity: (M,) float32 mean intensity of the scan's points in each voxel of ``cloud``, or None
             (no intensity given, or a keyframe read back from a map file, which stores geometry only).
+        up: (3,) the up direction its scan measured in the sensor frame (`loopclosure.gravity`), or None;
+            up_covariance: (3, 3) the covariance (rad^2) of its tilt.
     """
 
     id: int
@@ -45,6 +47,8 @@ class Keyframe:
     travelled: float = 0.0
     session: int = 0
     cloud_intensity: np.ndarray | None = None
+    up: np.ndarray | None = None
+    up_covariance: np.ndarray | None = None
 
 
 @dataclass

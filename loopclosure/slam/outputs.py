@@ -63,10 +63,10 @@ def write_outputs(result: SlamResult) -> None:
         write_g2o(out / "graph.g2o", closer.graph)
         if result.config.output.save_map:
             closer.save(out / "map.lcmap")
-    optimised = closer.optimized_poses()
     keyframes = [closer.keyframes[k] for k in sorted(closer.keyframes)]
     clouds = [(k.cloud, k.cloud_intensity) for k in keyframes]
-    write_map_ply(out / "map.ply", clouds, [optimised[k.id] for k in keyframes], result.config.output.map_voxel_size)
+    placed = [result.poses[result.keyframe_frames[k.id]] for k in keyframes]  # in the frame of the poses files
+    write_map_ply(out / "map.ply", clouds, placed, result.config.output.map_voxel_size)
     with atomic_write(out / "config.yaml") as handle:
         handle.write(result.config.to_yaml())
     if result.config.output.plot and len(result.poses):

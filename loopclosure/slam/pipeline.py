@@ -122,7 +122,10 @@ class SlamPipeline:
         if not self.keyframe_frames:
             return odometry.copy()
         self.closer.graph.optimize(iterations=self.config.final_iterations)
-        return self.closer.graph.interpolate(np.asarray(self.stamps, dtype=np.float64), odometry)
+        poses = self.closer.graph.interpolate(np.asarray(self.stamps, dtype=np.float64), odometry)
+        # The loop closer's map is turned so that z is up (gravity factors); the outputs stay in the frame of the
+        # first scan, like the odometry and the ground truth beside them.
+        return odometry[0] @ invert(poses[0]) @ poses
 
     def _odometry(self) -> np.ndarray:
         return np.stack(self.odometry_poses) if self.odometry_poses else np.zeros((0, 4, 4))

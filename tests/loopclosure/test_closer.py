@@ -42,11 +42,18 @@ def test_keyframes_and_returned_constraints():
 
 def test_no_revisit_gives_no_loop_and_the_odometry():
     gt, odo, scans = drive()
-    closer = LoopCloser("scancontext")
+    plain = LoopCloser("scancontext", LoopCloserConfig(gravity={"enabled": False}))
+    held = LoopCloser("scancontext")  # with gravity factors
     for i in range(20):  # less than one lap
-        assert closer.add_keyframe(i, scans[i], None, odo[i], stamp=float(i)) == []
-    poses = closer.optimized_poses()
+        assert plain.add_keyframe(i, scans[i], None, odo[i], stamp=float(i)) == []
+        assert held.add_keyframe(i, scans[i], None, odo[i], stamp=float(i)) == []
+    poses = plain.optimized_poses()
     np.testing.assert_allclose(np.array([poses[i] for i in range(20)]), odo[:20], atol=1e-6)
+    # This odometry's roll and pitch are right: the gravity factors leave it within their noise.
+    held_poses = np.array([held.optimized_poses()[i] for i in range(20)])
+    assert np.abs(held_poses[:, :3, 3] - odo[:20, :3, 3]).max() < 0.15
+    assert np.degrees(np.arccos(np.clip(held_poses[:, 2, 2], -1, 1))).max() < 0.3
+    assert sum(f.kind == "gravity" for f in held.graph.active_factors) == 20
 
 
 def test_empty_and_far_scans_keep_the_graph_going():

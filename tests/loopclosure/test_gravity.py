@@ -1,0 +1,108 @@
+"""Gravity from vertical structure (loopclosure.gravity) and the attitude factors it becomes in the pose graph."""
+
+import numpy as np
+import pytest
+from _loop_world import box_surface, scan, world
+from scipy.spatial.transform import Rotation
+
+from loopclosure.gravity import GravityConfig, estimate_up
+from loopclosure.posegraph import PoseGraph
+from odometry.base.errors import DataError
+from odometry.base.geometry import invert, make_pose, yaw_pose
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def _angle_deg(a, b) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
+
+
+def _tilted(roll_deg, pitch_deg, yaw=0.3, position=(16.0, 0.0, 0.0)) -> np.ndarray:
+    rotation = Rotation.from_euler("zyx", [yaw, np.radians(pitch_deg), np.radians(roll_deg)]).as_matrix()
+    return make_pose(rotation, np.asarray(position))
+
+
+@pytest.mark.parametrize("roll, pitch", [(0.0, 0.0), (2.0, -3.0), (-6.0, 4.0)])
+def test_up_of_a_tilted_scan_among_buildings(roll, pitch):
+    points = world(seed=3)
+    pose = _tilted(roll, pitch)
+    local = scan(points, pose, np.random.default_rng(1))
+    truth = pose[:3, :3].T @ UP
+    predicted = Rotation.from_rotvec([0.1, -0.08, 0.0]).apply(truth)  # the estimate's tilt 7 deg off
+    found = estimate_up(local, predicted)
+    assert found is not None and found.normals >= 100
+    assert _angle_deg(found.up, truth) < 0.25
+    # The covariance lies in the plane perpendicular to up, and claims no less than the model-error floor.
+    assert np.linalg.norm(found.covariance @ found.up) < 1e-9
+    variances = np.linalg.eigvalsh(found.covariance)[1:]
+    assert np.all(variances >= np.radians(GravityConfig().sigma_floor_deg) ** 2 * 0.999)
+
+
+def test_parallel_walls_fix_roll_but_not_pitch():
+    # A street canyon along x: two long walls, normals +-y only; the ground alone says nothing of gravity.
+    walls = np.concatenate([box_surface((0.0, 9.0), (200.0, 2.0, 10.0)), box_surface((0.0, -9.0), (200.0, 2.0, 10.0))])
+    gx, gy = np.meshgrid(np.arange(-40, 40, 0.5), np.arange(-7, 7, 0.5))
+    ground = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
+    points = np.concatenate([walls, ground]) - [0.0, 0.0, 1.8]
+    rng = np.random.default_rng(2)
+    local = points[np.linalg.norm(points[:, :2], axis=1) < 30]
+    found = estimate_up(local + rng.normal(0, 0.02, local.shape), UP + [0.05, 0.05, 0.0])
+    assert found is not None
+    config = GravityConfig()
+    along_x = np.array([1.0, 0.0, 0.0]) @ found.covariance @ np.array([1.0, 0.0, 0.0])
+    along_y = np.array([0.0, 1.0, 0.0]) @ found.covariance @ np.array([0.0, 1.0, 0.0])
+    assert along_x == pytest.approx(np.radians(config.max_sigma_deg) ** 2, rel=0.01)  # pitch: no information
+    assert along_y < 4 * np.radians(config.sigma_floor_deg) ** 2  # roll: fixed by the walls
+    assert abs(np.degrees(np.arcsin(found.up[1]))) < 0.3  # ... and right
+
+
+def test_open_ground_and_empty_scans_give_no_estimate():
+    gx, gy = np.meshgrid(np.arange(-30, 30, 0.3), np.arange(-30, 30, 0.3))
+    ground = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -1.8)])
+    assert estimate_up(ground, UP) is None
+    assert estimate_up(np.zeros((0, 3)), UP) is None
+
+
+def test_gravity_factors_remove_the_tilt_drift_of_odometry():
+    # 60 keyframes 3 m apart on level ground; the odometry pitches down 0.15 deg per step and rolls a little.
+    steps = [yaw_pose(0.02, [3.0, 0.0, 0.0]) for _ in range(60)]
+    gt = [np.eye(4)]
+    for step in steps:
+        gt.append(gt[-1] @ step)
+    drift = make_pose(Rotation.from_euler("xy", np.radians([0.05, 0.15])).as_matrix())
+    odo = [np.eye(4)]
+    for a, b in zip(gt[:-1], gt[1:], strict=True):
+        odo.append(odo[-1] @ invert(a) @ b @ drift)
+    plain, held = PoseGraph(), PoseGraph()
+    rng = np.random.default_rng(0)
+    for k, pose in enumerate(odo):
+        plain.add_keyframe(k, pose, float(k))
+        held.add_keyframe(k, pose, float(k))
+        measured = Rotation.from_rotvec(rng.normal(0, np.radians(0.2), 3)).apply(gt[k][:3, :3].T @ UP)
+        held.add_gravity(k, measured, np.radians(0.3) ** 2 * (np.eye(3) - np.outer(measured, measured)), UP)
+    held.optimize(5)
+    plain.optimize(5)
+    tilt = {
+        name: [
+            _angle_deg(p[:3, :3] @ gt_pose[:3, :3].T @ UP, UP)
+            for p, gt_pose in zip([g.poses()[k] for k in range(len(gt))], gt, strict=True)
+        ]
+        for name, g in (("plain", plain), ("held", held))
+    }
+    assert max(tilt["plain"]) > 8.0  # 60 x 0.16 deg
+    assert max(tilt["held"]) < 0.5
+    heights = np.array([held.poses()[k][2, 3] for k in range(len(gt))])
+    assert np.abs(heights).max() < 1.0 < np.abs([plain.poses()[k][2, 3] for k in range(len(gt))]).max()
+    # Yaw is not gravity's to fix: the heading the odometry gave stays.
+    yaw = [np.arctan2(held.poses()[k][1, 0], held.poses()[k][0, 0]) for k in (30, 60)]
+    np.testing.assert_allclose(yaw, [np.arctan2(o[1, 0], o[0, 0]) for o in (odo[30], odo[60])], atol=np.radians(0.5))
+    assert sum(f.kind == "gravity" for f in held.active_factors) == len(gt)
+
+
+def test_bad_gravity_input():
+    graph = PoseGraph()
+    graph.add_keyframe(0, np.eye(4), 0.0)
+    with pytest.raises(DataError, match="direction"):
+        graph.add_gravity(0, np.zeros(3), np.eye(3), UP)
+    with pytest.raises(DataError, match="direction"):
+        graph.add_gravity(0, [np.nan, 0, 1], np.eye(3), UP)
