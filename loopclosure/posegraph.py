@@ -160,19 +160,31 @@ class PoseGraph:
         self._queue(Factor("prior", id, id, checked_pose(pose, id), np.diag(1.0 / sigmas**2)))
 
     def add_odometry(self, i: int, j: int, T_ij: np.ndarray, information: np.ndarray | None = None) -> None:
-        """Odometry between-factor; without ``information`` the distance-proportional default noise is used."""
+        """Odometry between-factor; without ``information`` the distance-proportional default noise is used
+        (its roll and pitch about the world's horizontal axes at keyframe ``j``'s current estimate)."""
         T_ij = checked_pose(T_ij, j)
         if information is None:
-            information = self.odometry_information(float(np.linalg.norm(T_ij[:3, 3])))
+            rotation = self._current(j)[:3, :3] if j in self._initial else None
+            information = self.odometry_information(float(np.linalg.norm(T_ij[:3, 3])), rotation)
         self._queue(Factor("odometry", i, j, T_ij, np.asarray(information, dtype=np.float64)))
 
-    def odometry_information(self, distance: float) -> np.ndarray:
+    def odometry_information(self, distance: float, rotation: np.ndarray | None = None) -> np.ndarray:
+        """Information of an odometry factor over ``distance`` metres. With a tilt sigma, ``rotation`` (the later
+        keyframe's ``R_world_sensor``) turns the rotation noise into its body frame: tilt about the world's
+        horizontal axes, heading about its vertical. (A body-frame roll/pitch sigma on a sensor that is tilted
+        on a slope would let the pose graph buy the tilt that gravity asks for with the cheaper heading: the
+        route then bends.) Without ``rotation`` the sensor is taken to be level."""
         cfg = self.config
         rot = max(cfg.odometry_min_rot_sigma, cfg.odometry_rot_sigma_per_m * distance)
         tilt = rot if cfg.odometry_tilt_sigma_per_m is None else cfg.odometry_tilt_sigma_per_m * distance
         tilt = min(rot, max(tilt, TILT_SIGMA_FLOOR))
         trans = max(cfg.odometry_min_trans_sigma, cfg.odometry_trans_sigma_per_m * distance)
-        return np.diag(1.0 / np.array([tilt, tilt, rot] + [trans] * 3) ** 2)
+        information = np.diag(1.0 / np.array([tilt, tilt, rot] + [trans] * 3) ** 2)
+        if rotation is not None and tilt < rot:
+            # The between factor's rotation error lies in the sensor frame: Sigma_body = R^T Sigma_world R.
+            R = np.asarray(rotation, dtype=np.float64)
+            information[:3, :3] = R.T @ information[:3, :3] @ R
+        return information
 
     def add_gravity(self, id: int, up_sensor: np.ndarray, covariance: np.ndarray, up_world: np.ndarray) -> None:
         """Attitude factor (GTSAM's ``AttitudeFactorPose3``): keyframe ``id``'s rotation should map the up
