@@ -6,7 +6,7 @@ from _loop_world import box_surface, scan, world
 from scipy.spatial.transform import Rotation
 
 from loopclosure.gravity import GravityConfig, estimate_up
-from loopclosure.posegraph import PoseGraph
+from loopclosure.posegraph import PoseGraph, PoseGraphConfig
 from odometry.base.errors import DataError
 from odometry.base.geometry import invert, make_pose, yaw_pose
 
@@ -106,3 +106,49 @@ def test_bad_gravity_input():
         graph.add_gravity(0, np.zeros(3), np.eye(3), UP)
     with pytest.raises(DataError, match="direction"):
         graph.add_gravity(0, [np.nan, 0, 1], np.eye(3), UP)
+
+
+def _up_a_slope(n=80, step=4.0, slope_deg=8.0, turn=0.01) -> list[np.ndarray]:
+    """Ground truth up a constant slope round a long bend: the sensor is pitched with the road."""
+    poses, position = [], np.zeros(3)
+    for k in range(n):
+        rotation = Rotation.from_euler("zy", [turn * k, -np.radians(slope_deg)]).as_matrix()
+        poses.append(make_pose(rotation, position.copy()))
+        position = position + rotation @ [step, 0.0, 0.0]
+    return poses
+
+
+def test_gravity_on_a_slope_leaves_the_heading():
+    # Exact odometry, noisy measured up (0.3 deg). The odometry's tight tilt sigma must be about the world's
+    # horizontal axes: about the pitched sensor's own axes, the graph buys gravity's tilt with heading instead.
+    gt = _up_a_slope()
+    config = PoseGraphConfig(odometry_tilt_sigma_per_m=2e-4, prior_sigmas=[1.0, 1.0, 1e-6, 1e-4, 1e-4, 1e-4])
+    world, body = PoseGraph(config), PoseGraph(config)
+    rng = np.random.default_rng(0)
+    for k, pose in enumerate(gt):
+        world.add_keyframe(k, pose, float(k))
+        body.add_pose(k, pose, pose, float(k))
+        if k == 0:
+            body.add_prior(0, pose)
+        else:  # the same sigmas, about the sensor's axes
+            body.add_odometry(k - 1, k, invert(gt[k - 1]) @ pose, body.odometry_information(4.0))
+        measured = Rotation.from_rotvec(rng.normal(0, np.radians(0.3), 3)).apply(pose[:3, :3].T @ UP)
+        covariance = np.radians(0.3) ** 2 * (np.eye(3) - np.outer(measured, measured))
+        world.add_gravity(k, measured, covariance, UP)
+        body.add_gravity(k, measured, covariance, UP)
+    world.optimize(5)
+    body.optimize(5)
+
+    def worst(graph):
+        poses = graph.poses()
+        heading = [abs(_yaw(poses[k]) - _yaw(gt[k])) for k in range(len(gt))]
+        position = [np.linalg.norm(poses[k][:3, 3] - gt[k][:3, 3]) for k in range(len(gt))]
+        return np.degrees(max(heading)), max(position)
+
+    heading_deg, position_m = worst(world)
+    assert heading_deg < 0.1 and position_m < 0.3
+    assert worst(body)[0] > 5 * heading_deg  # the failure the world-frame noise avoids
+
+
+def _yaw(pose: np.ndarray) -> float:
+    return float(np.arctan2(pose[1, 0], pose[0, 0]))
