@@ -13,11 +13,12 @@ from odometry.datasets import open_sequence, parse_uri
 SOURCE_FILE = "source_uri.txt"
 
 
-def kitti_layout(uri: str, work_dir: Path) -> tuple[Path, str]:
+def kitti_layout(uri: str, work_dir: Path, workers: int = 1) -> tuple[Path, str]:
     """(dataset root holding ``sequences/<seq>`` and ``poses/<seq>.txt``, sequence id) for ``uri``.
 
     A ``kitti:`` URI is used in place; anything else is exported into ``work_dir/kitti`` with
-    `odometry.sim.export_kitti`, reused only when `SOURCE_FILE` there names the same URI.
+    `odometry.sim.export_kitti` (rendering in ``workers`` processes), reused only when `SOURCE_FILE` there names
+    the same URI.
     """
     parsed = parse_uri(uri)
     if parsed.scheme == "kitti":
@@ -34,7 +35,7 @@ def kitti_layout(uri: str, work_dir: Path) -> tuple[Path, str]:
 
         if root.exists():
             shutil.rmtree(root)
-        export_kitti(open_sequence(uri), root, seq="00")
+        export_kitti(open_sequence(uri), root, seq="00", workers=workers)
         with atomic_write(source) as handle:  # last, so an interrupted export is redone
             handle.write(uri + "\n")
     return root, "00"

@@ -1,15 +1,17 @@
 """SLAM benchmark: every system side by side on one exported KITTI-layout sequence (HDL-64E).
 
     python -m eval.bench.slam [--route FILE|kitti00] [--quick] [--json PATH] [--work DIR] [--no-baseline]
+                              [--export-workers N]
 
 Sequence: ``sim:town`` by default; with ``--route`` a simulated town built along a recorded trajectory,
 ``sim:trajectory?poses=FILE`` (any KITTI ground-truth file; ``kitti00`` names KITTI 00, 4,541 poses over
 3.7 km with revisits along the drive, some in the opposite direction, looked up under
 ``$LOOPCLOSURE_TEST_DATA/kitti_gt_poses/00.txt`` or the checkout's ``../shared/data``). It is rendered once
-into the KITTI layout, already deskewed (the layout has no per-point times), and every system reads the same
-``.bin`` scans: the KISS-ICP odometry alone, ours with Scan Context and with MinkUNeXt-SI, the perfect-loop
-reference of `eval.metrics.loop_bound`, kiss-slam 0.0.2 and map_closures 2.2.0 (where their environment
-exists: ``loopclosure-eval compare ... --create-venv`` builds it).
+(in ``--export-workers`` processes, two by default; ``export_s`` is its time) into the KITTI layout,
+already deskewed (the layout has no per-point times), and every system reads the same ``.bin`` scans: the
+KISS-ICP odometry alone, ours with Scan Context and with MinkUNeXt-SI, the perfect-loop reference of
+`eval.metrics.loop_bound`, kiss-slam 0.0.2 and map_closures 2.2.0 (where their environment exists:
+``loopclosure-eval compare ... --create-venv`` builds it).
 
 Figures, per system ``<s>`` in odometry, scancontext, minkunext, perfect_loops, kiss_slam, map_closures:
 ``ate_<s>_m`` (SE(3)-aligned ATE RMSE), ``ate_ratio_<s>`` (over the odometry's), ``kitti_t_pct_<s>``,
@@ -94,6 +96,8 @@ def main() -> None:
     parser.add_argument("--uri", default=None, help="benchmark this sequence instead (exported to the KITTI layout)")
     parser.add_argument("--no-baseline", action="store_true", help="skip kiss-slam and map_closures")
     parser.add_argument("--work", default=None, help="folder for the export and the outputs (default: temporary)")
+    workers = min(2, os.cpu_count() or 1)
+    parser.add_argument("--export-workers", type=int, default=workers, help="processes rendering the export")
     args = parser.parse_args()
 
     from eval.baselines.export import kitti_layout
@@ -101,7 +105,7 @@ def main() -> None:
     uri = args.uri or benchmark_uri(args.route, args.quick)
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="bench-slam-"))
     start = time.perf_counter()
-    root, seq = kitti_layout(uri, work)
+    root, seq = kitti_layout(uri, work, workers=args.export_workers)
     figures: dict = {"export_s": time.perf_counter() - start}
     kitti_uri = f"kitti:{root}?seq={seq}"
     skipped: dict[str, str] = {}

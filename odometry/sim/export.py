@@ -58,25 +58,37 @@ def calib_text(tr: np.ndarray = KITTI_TR) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: Frames a worker of a parallel export renders per task (small enough to balance, large enough to be cheap).
+EXPORT_CHUNK = 16
+
+
 def write_scan(path: Path, points: np.ndarray, intensity: np.ndarray) -> None:
     records = np.column_stack([points, intensity]).astype(np.float32)
     with atomic_write(path, "wb") as handle:
         handle.write(records.tobytes())
 
 
-def export_kitti(sequence: Sequence, out_dir: str | Path, seq: str = "00", progress: bool = True) -> Path:
-    """Write ``sequence`` under ``out_dir`` (see the module docstring); returns the sequence folder."""
+def export_kitti(
+    sequence: Sequence, out_dir: str | Path, seq: str = "00", progress: bool = True, workers: int = 1
+) -> Path:
+    """Write ``sequence`` under ``out_dir`` (see the module docstring); returns the sequence folder.
+
+    ``workers`` > 1 renders the scans in that many processes, each opening the sequence again from its
+    ``uri`` (a simulated frame renders the same in any process, `odometry.sim.sequence`); each builds the
+    world once. A sequence without a ``uri`` is written in this process.
+    """
     out_dir = Path(out_dir)
     seq_dir = out_dir / "sequences" / seq
     velodyne = seq_dir / "velodyne"
     velodyne.mkdir(parents=True, exist_ok=True)
-    scale = float(sequence.sensor.intensity_max)
     with progress_bar(transient=not progress) as bar:
         task = bar.add_task(f"export {sequence.name}", total=len(sequence), unit="scans", visible=progress)
-        for frame in sequence:
-            intensity = np.zeros(len(frame)) if frame.intensity is None else frame.intensity / scale
-            write_scan(velodyne / f"{frame.index:06d}.bin", frame.points, np.clip(intensity, 0.0, 1.0))
-            bar.advance(task)
+        if workers > 1 and sequence.uri:
+            _write_scans_in_processes(sequence.uri, velodyne, len(sequence), workers, lambda n: bar.advance(task, n))
+        else:
+            for k in range(len(sequence)):
+                _write_frame(sequence, k, velodyne)
+                bar.advance(task)
     with atomic_write(seq_dir / "calib.txt") as handle:
         handle.write(calib_text())
     with atomic_write(seq_dir / "times.txt") as handle:
@@ -88,3 +100,33 @@ def export_kitti(sequence: Sequence, out_dir: str | Path, seq: str = "00", progr
         lidar = invert(poses[0]) @ poses
         write_kitti_poses(out_dir / "poses" / f"{seq}.txt", KITTI_TR @ lidar @ invert(KITTI_TR))
     return seq_dir
+
+
+def _write_frame(sequence: Sequence, k: int, velodyne: Path) -> None:
+    frame = sequence[k]
+    scale = float(sequence.sensor.intensity_max)
+    intensity = np.zeros(len(frame)) if frame.intensity is None else frame.intensity / scale
+    write_scan(velodyne / f"{k:06d}.bin", frame.points, np.clip(intensity, 0.0, 1.0))
+
+
+def _write_scans_in_processes(uri: str, velodyne: Path, count: int, workers: int, advance) -> None:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    size = min(EXPORT_CHUNK, -(-count // workers))
+    chunks = [range(start, min(start + size, count)) for start in range(0, count, size)]
+    context = multiprocessing.get_context("spawn")  # embree and BLAS threads do not survive a fork
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        futures = [pool.submit(_write_chunk, uri, str(velodyne), chunk.start, chunk.stop) for chunk in chunks]
+        for future in as_completed(futures):
+            advance(future.result())
+
+
+def _write_chunk(uri: str, velodyne: str, start: int, stop: int) -> int:
+    """Render frames ``start..stop-1`` of ``uri`` (the worker keeps the world it built for the next chunk)."""
+    from odometry.datasets import open_sequence
+
+    sequence = open_sequence(uri)
+    for k in range(start, stop):
+        _write_frame(sequence, k, Path(velodyne))
+    return stop - start

@@ -143,7 +143,7 @@ def test_progress_seconds_takes_the_last_finished_bar():
 def test_an_export_is_redone_for_another_uri(tmp_path, monkeypatch):
     written = []
 
-    def fake_export(sequence, root, seq):
+    def fake_export(sequence, root, seq, workers=1):
         written.append(sequence)
         (root / "sequences" / seq).mkdir(parents=True)
         (root / "sequences" / seq / "times.txt").write_text("0.1\n")

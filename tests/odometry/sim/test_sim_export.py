@@ -21,3 +21,13 @@ def test_export_round_trip_through_the_kitti_reader(tmp_path, short_uri):
         np.testing.assert_allclose(b.intensity, a.intensity / 255.0, atol=1e-6)
     raw = np.fromfile(tmp_path / "sequences" / "00" / "velodyne" / "000000.bin", dtype=np.float32)
     assert raw.size == 4 * len(sim[0])
+
+
+def test_an_export_in_two_processes_writes_the_same_files(tmp_path, short_uri):
+    sim = open_sequence(short_uri + "&frames=5")
+    export_kitti(sim, tmp_path / "one", progress=False)
+    export_kitti(sim, tmp_path / "two", progress=False, workers=2)
+    for name in ("velodyne/000000.bin", "velodyne/000004.bin", "times.txt", "calib.txt"):
+        one, two = (tmp_path / p / "sequences" / "00" / name for p in ("one", "two"))
+        assert one.read_bytes() == two.read_bytes(), name
+    assert (tmp_path / "one/poses/00.txt").read_bytes() == (tmp_path / "two/poses/00.txt").read_bytes()
