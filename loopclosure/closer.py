@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import BaseModel, Field, ValidationError
 
 from loopclosure.detector import DetectorConfig, LoopDetector
-from loopclosure.gravity import GravityConfig, estimate_up
+from loopclosure.gravity import GravityConfig, GravityEstimator
 from loopclosure.mapstore import MapContent, read_map, write_map
 from loopclosure.posegraph import PoseGraph, PoseGraphConfig, checked_pose
 from loopclosure.types import Keyframe, LoopConstraint
@@ -98,6 +98,7 @@ class LoopCloser:
         self.sensor = sensor
         self.detector = LoopDetector(descriptor, self.config.detector)
         self.verifier = Verifier(self.config.verifier)
+        self.gravity = GravityEstimator(self.config.gravity)
         self.graph = PoseGraph(_graph_config(self.config))
         self.keyframes: dict[int, Keyframe] = {}
         self.constraints: list[LoopConstraint] = []
@@ -235,8 +236,8 @@ class LoopCloser:
     def _measure_gravity(self, keyframe: Keyframe, points: np.ndarray) -> None:
         """The keyframe's up (`loopclosure.gravity`), searched about the up its current pose predicts, and its
         attitude factor: the map's z axis is where the keyframes' measured up points."""
-        rotation = self.graph.poses()[keyframe.id][:3, :3]
-        estimate = estimate_up(points, rotation.T @ WORLD_UP, self.config.gravity)
+        rotation = self.graph.pose(keyframe.id)[:3, :3]
+        estimate = self.gravity.estimate(points, rotation.T @ WORLD_UP)
         if estimate is None:
             return
         keyframe.up, keyframe.up_covariance = estimate.up, estimate.covariance

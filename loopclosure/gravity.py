@@ -83,6 +83,16 @@ class UpEstimate:
     normals: int
 
 
+class GravityEstimator:
+    """`estimate_up` under one config: the loop closer's (``LoopCloser.gravity``), timed by the pipeline."""
+
+    def __init__(self, config: GravityConfig | None = None):
+        self.config = config or GravityConfig()
+
+    def estimate(self, points: np.ndarray, predicted_up: np.ndarray) -> UpEstimate | None:
+        return estimate_up(points, predicted_up, self.config)
+
+
 def estimate_up(points: np.ndarray, predicted_up: np.ndarray, config: GravityConfig | None = None) -> UpEstimate | None:
     """Up in the frame of ``points`` ((N, 3), sensor frame) near ``predicted_up``; None without enough
     vertical structure (open ground, too few points)."""
@@ -141,4 +151,4 @@ def _tilt_covariance(up: np.ndarray, scatter: np.ndarray, weights: np.ndarray, c
     return (axes * variances) @ axes.T
 
 
-__all__ = ["GravityConfig", "UpEstimate", "estimate_up"]
+__all__ = ["GravityConfig", "GravityEstimator", "UpEstimate", "estimate_up"]

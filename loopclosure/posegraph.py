@@ -132,7 +132,7 @@ class PoseGraph:
             self.add_prior(id, odometry_pose)
         else:
             T = relative(self._odometry[previous], odometry_pose)
-            self.add_pose(id, self._current(previous) @ T, odometry_pose, stamp)
+            self.add_pose(id, self.pose(previous) @ T, odometry_pose, stamp)
             self.add_odometry(previous, id, T)
         self.optimize()
 
@@ -164,7 +164,7 @@ class PoseGraph:
         (its roll and pitch about the world's horizontal axes at keyframe ``j``'s current estimate)."""
         T_ij = checked_pose(T_ij, j)
         if information is None:
-            rotation = self._current(j)[:3, :3] if j in self._initial else None
+            rotation = self.pose(j)[:3, :3] if j in self._initial else None
             information = self.odometry_information(float(np.linalg.norm(T_ij[:3, 3])), rotation)
         self._queue(Factor("odometry", i, j, T_ij, np.asarray(information, dtype=np.float64)))
 
@@ -192,7 +192,7 @@ class PoseGraph:
         covariance in the sensor frame (`loopclosure.gravity.UpEstimate`). Only roll and pitch are constrained,
         under a Huber kernel of the loops' width."""
         up_sensor, up_world = _unit(up_sensor, id), _unit(up_world, id)
-        rotation = self._current(id)[:3, :3]
+        rotation = self.pose(id)[:3, :3]
         basis = np.asarray(gtsam.Unit3(up_world).basis())
         world_covariance = basis.T @ rotation @ np.asarray(covariance, dtype=np.float64) @ rotation.T @ basis
         information = np.linalg.inv(world_covariance + 1e-12 * np.eye(2))
@@ -254,16 +254,22 @@ class PoseGraph:
                 out[id] = self._estimate.atPose3(X(id)).matrix()
         return out
 
+    def pose(self, id: int) -> np.ndarray:
+        """Current estimate of one keyframe pose (its initial guess until it is optimised)."""
+        if self._estimate.exists(X(id)):
+            return self._estimate.atPose3(X(id)).matrix()
+        return self._initial[id].copy()
+
     def loop_chi2(self, factor: Factor) -> float:
         """Whitened squared residual of a between-factor at the current estimate (no robust kernel)."""
-        Ti, Tj = (gtsam.Pose3(self._current(k)) for k in (factor.i, factor.j))
+        Ti, Tj = (gtsam.Pose3(self.pose(k)) for k in (factor.i, factor.j))
         error = gtsam.Pose3.Logmap(gtsam.Pose3(factor.T).between(Ti.between(Tj)))
         return float(error @ factor.information @ error)
 
     def position_covariance(self, id: int) -> np.ndarray:
         """(3, 3) marginal covariance of the keyframe's position in the world frame (iSAM2 only)."""
         cov = self._isam.marginalCovariance(X(id))
-        R = self._current(id)[:3, :3]
+        R = self.pose(id)[:3, :3]
         return R @ cov[3:, 3:] @ R.T
 
     @property
@@ -292,10 +298,6 @@ class PoseGraph:
         return interpolate_poses(kf_stamps, corrections, stamps) @ odometry_poses
 
     # ----------------------------------------------------------------- internals
-    def _current(self, id: int) -> np.ndarray:
-        if self._estimate.exists(X(id)):
-            return self._estimate.atPose3(X(id)).matrix()
-        return self._initial[id]
 
     def _noise(self, factor: Factor):
         base = gtsam.noiseModel.Gaussian.Information(factor.information)
@@ -363,7 +365,7 @@ class PoseGraph:
                 graph.add(self._gtsam_factor(f))
         values = gtsam.Values()
         for id in self._initial:
-            values.insert(X(id), gtsam.Pose3(self._current(id)))
+            values.insert(X(id), gtsam.Pose3(self.pose(id)))
         return float(graph.error(values))
 
     def _single(self, factor: Factor) -> gtsam.NonlinearFactorGraph:
@@ -380,7 +382,7 @@ class PoseGraph:
             graph.add(self._gtsam_factor(f))
         initial = gtsam.Values()
         for id in self._initial:
-            initial.insert(X(id), gtsam.Pose3(self._current(id)))
+            initial.insert(X(id), gtsam.Pose3(self.pose(id)))
         params = gtsam.GncLMParams()
         params.setLossType(gtsam.GncLossType.TLS)
         params.setKnownInliers([k for k, f in enumerate(active) if f.kind != "loop"])

@@ -52,6 +52,7 @@ class SlamPipeline:
         self.closer = LoopCloser(TimedDescriptor(descriptor, self.timer), config.loop_closer, sensor=sequence.sensor)
         self.timer.wrap(self.closer.verifier, "downsample", "icp_preparation")
         self.timer.wrap(self.closer.verifier, "verify", "verification")
+        self.timer.wrap(self.closer.gravity, "estimate", "gravity")
         self.timer.wrap(self.closer.graph, "add_keyframe", "pose_graph")
         self.timer.wrap(self.closer.graph, "add_loop", "pose_graph")
         self.stamps: list[float] = []

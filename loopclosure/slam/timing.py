@@ -2,7 +2,8 @@
 
 Stages: ``read`` and ``odometry`` (in the odometry process, merged back), ``odometry_wait`` (the loop closer
 waiting for it), ``loop_closure`` per keyframe, which holds ``descriptor``, ``icp_preparation``,
-``verification`` and ``pose_graph`` (timed inside it; the rest of it is ``retrieval``),
+``gravity`` (the up of `loopclosure.gravity`), ``verification`` and ``pose_graph`` (timed inside it; the rest
+of it is ``retrieval``),
 ``final_optimisation`` and ``outputs``.
 """
 
@@ -19,6 +20,7 @@ STAGES = (
     "odometry",
     "descriptor",
     "icp_preparation",
+    "gravity",
     "retrieval",
     "verification",
     "pose_graph",
@@ -26,7 +28,7 @@ STAGES = (
     "outputs",
 )
 #: The stages timed inside ``loop_closure``.
-LOOP_CLOSURE_PARTS = ("descriptor", "icp_preparation", "verification", "pose_graph")
+LOOP_CLOSURE_PARTS = ("descriptor", "icp_preparation", "gravity", "verification", "pose_graph")
 #: The top-level stages that process frames (the others lie inside them or produce no pose).
 FRAME_STAGES = ("odometry", "loop_closure", "final_optimisation")
 

@@ -16,6 +16,7 @@ from loopclosure.closer import LoopCloserConfig
 from loopclosure.slam import SlamConfig, run_slam, torch_threads
 from loopclosure.slam.outputs import LOOP_COLUMNS
 from odometry.base.errors import ConfigError, EmptyScanError
+from odometry.base.geometry import invert, rotation_angle
 from odometry.base.pose_files import read_kitti_poses, read_tum_poses
 from odometry.datasets import open_sequence
 from odometry.frame import Sequence
@@ -125,8 +126,10 @@ def test_drive_without_revisit_reports_no_loop(finished):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["loops_accepted"] == 0 and not result.accepted_loops
     assert summary["loops_false"] == 0
-    # Without loops the optimised trajectory is the odometry.
-    np.testing.assert_allclose(result.poses, result.odometry_poses, atol=1e-6)
+    # Without loops only the gravity factors move the odometry, and only within their noise: its tilt is right.
+    shift = np.linalg.norm(result.poses[:, :3, 3] - result.odometry_poses[:, :3, 3], axis=1)
+    turn = rotation_angle(invert(result.odometry_poses) @ result.poses)
+    assert shift.max() < 0.05 and np.degrees(turn.max()) < 0.3
 
 
 def test_unreadable_frame_is_skipped_and_the_run_goes_on(tiny, tmp_path):
