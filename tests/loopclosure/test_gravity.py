@@ -38,6 +38,22 @@ def test_up_of_a_tilted_scan_among_buildings(roll, pitch):
     assert np.all(variances >= np.radians(GravityConfig().sigma_floor_deg) ** 2 * 0.999)
 
 
+def test_the_claimed_tilt_sigma_is_the_spread_over_noise_draws():
+    # Without the model-error floor the covariance is the estimate's own statistics: over 30 scans of the same
+    # place that differ only in their range noise, the up spreads as much as it claims (independent of its maths).
+    points = world(seed=3)
+    pose = _tilted(-1.2, 1.7)
+    truth = pose[:3, :3].T @ UP
+    config = GravityConfig(sigma_floor_deg=1e-3)
+    found = [estimate_up(scan(points, pose, np.random.default_rng(100 + k)), truth, config) for k in range(30)]
+    ups = np.array([f.up for f in found])
+    spread = np.cov((ups - ups.mean(axis=0)).T)
+    claimed = np.mean([f.covariance for f in found], axis=0)
+    for direction in np.linalg.eigh(claimed)[1][:, 1:].T:  # the two tilt directions
+        ratio = np.sqrt(direction @ spread @ direction / (direction @ claimed @ direction))
+        assert 0.5 < ratio < 2.0
+
+
 def test_parallel_walls_fix_roll_but_not_pitch():
     # A street canyon along x: two long walls, normals +-y only; the ground alone says nothing of gravity.
     walls = np.concatenate([box_surface((0.0, 9.0), (200.0, 2.0, 10.0)), box_surface((0.0, -9.0), (200.0, 2.0, 10.0))])
