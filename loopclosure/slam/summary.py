@@ -37,6 +37,10 @@ def run_summary(
         "candidates": len(result.constraints),
         "loops_accepted": len(accepted),
         "loops_rejected": len(result.constraints) - len(accepted),
+        # keyframes whose scan measured up (their roll and pitch held by a gravity factor); None: factors off
+        "gravity_keyframes": sum(k.up is not None for k in result.closer.keyframes.values())
+        if result.config.loop_closer.gravity.enabled
+        else None,
         "interrupted": interrupted,
         "wall_s": wall_s,
         "fps": frames / wall_s if wall_s > 0 else float("nan"),
@@ -99,6 +103,8 @@ def summary_rows(summary: dict) -> list[tuple[str, str]]:
         ("loop candidates verified", str(summary["candidates"])),
         ("loops accepted", str(summary["loops_accepted"])),
     ]
+    if summary.get("gravity_keyframes") is not None:
+        rows.append(("keyframes held to gravity", f"{summary['gravity_keyframes']} of {summary['keyframes']}"))
     if "loops_false" in summary:
         truth = summary.get("loop_truth", {})
         limits = f" (off > {truth['translation_m']:g} m or {truth['rotation_deg']:g} deg)" if truth else ""
