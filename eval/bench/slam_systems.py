@@ -26,6 +26,7 @@ import numpy as np
 
 from eval.metrics.loop_bound import perfect_loop_poses
 from eval.metrics.loops import RevisitParams, closed_windows, revisit_windows
+from loopclosure.posegraph import PoseGraphConfig
 from odometry.base.geometry import invert
 from odometry.base.loop_truth import loop_truth
 from odometry.base.trajectory_metrics import trajectory_figures
@@ -104,6 +105,8 @@ class OursRun:
     keyframe_frames: list[int]
     summary: dict
     odometry_rss_mb: float
+    graph_config: PoseGraphConfig  # the run's own (gravity factors tighten its tilt noise)
+    gravity: dict[int, tuple[np.ndarray, np.ndarray]]  # keyframe id -> measured up, its covariance
 
 
 def run_ours(kitti_uri: str, descriptor: str, out: Path) -> OursRun:
@@ -132,7 +135,17 @@ def _run_ours_here(kitti_uri: str, descriptor: str, out: str) -> OursRun:
         seconds=wall,
         peak_rss_mb=own + odometry,
     )
-    return OursRun(system, result.odometry_poses, result.stamps, list(frames), result.summary, odometry)
+    gravity = {k.id: (k.up, k.up_covariance) for k in result.closer.keyframes.values() if k.up is not None}
+    return OursRun(
+        system,
+        result.odometry_poses,
+        result.stamps,
+        list(frames),
+        result.summary,
+        odometry,
+        result.closer.graph.config,
+        gravity,
+    )
 
 
 def odometry_run(ours: OursRun) -> SystemRun:
@@ -142,7 +155,8 @@ def odometry_run(ours: OursRun) -> SystemRun:
 
 
 def perfect_loops_run(ours: OursRun, gt: np.ndarray, revisit: RevisitParams) -> tuple[SystemRun, dict]:
-    """`eval.metrics.loop_bound.perfect_loop_poses` on our run's keyframes; its loops are true by construction."""
+    """`eval.metrics.loop_bound.perfect_loop_poses` on our run's keyframes, noise models and gravity factors;
+    its loops are true by construction."""
     from loopclosure.slam import SlamConfig
 
     config = SlamConfig()
@@ -151,10 +165,11 @@ def perfect_loops_run(ours: OursRun, gt: np.ndarray, revisit: RevisitParams) -> 
         ours.odometry_poses,
         ours.stamps,
         ours.keyframe_frames,
-        config.loop_closer.posegraph,
+        ours.graph_config,
         revisit_radius_m=revisit.radius_m,
         exclude_recent_m=config.loop_closer.detector.exclude_recent_m,
         final_iterations=config.final_iterations,
+        gravity=ours.gravity,
     )
     frames = np.asarray(ours.keyframe_frames, dtype=np.int64)
     loops = np.array([[frames[q], frames[m]] for m, q in bound.loops], dtype=np.int64).reshape(-1, 2)

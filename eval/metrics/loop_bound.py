@@ -8,7 +8,9 @@ test), and at every keyframe that revisits a place adds the loop a perfect detec
 to the nearest earlier keyframe within ``revisit_radius_m`` by the ground truth, outside the recent window,
 with the ground-truth relative pose. The ATE of those poses is what the route lets loops correct: a run close
 to it has little to gain from better loops. It is a reference, not a strict bound: a run's own loops carry the
-verifier's (looser) information and may sit elsewhere, which can place it a little above or below.
+verifier's (looser) information and may sit elsewhere, which can place it a little above or below. A run
+with gravity factors (`loopclosure.gravity`) hands its keyframes' measured up over, so that its reference
+graph holds the same attitude factors.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from loopclosure.closer import WORLD_UP
 from loopclosure.posegraph import PoseGraph, PoseGraphConfig
 from odometry.base.errors import PoseMismatchError
 from odometry.base.geometry import cumulative_distance, invert
@@ -65,12 +68,16 @@ def perfect_loop_poses(
     revisit_radius_m: float = 5.0,
     exclude_recent_m: float = 30.0,
     final_iterations: int = 10,
+    gravity: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> PerfectLoops:
     """Poses of every frame after the pose graph of ``keyframe_frames`` got a perfect loop at each revisit.
 
     ``gt``, ``odometry_poses`` and ``stamps`` are per frame, in the same sensor frame; ``keyframe_frames`` the
     frame index of each keyframe id, as a SLAM run reports them. The radius default is an offset ICP
-    verification handles; ``exclude_recent_m`` is the loop detector's default window.
+    verification handles; ``exclude_recent_m`` is the loop detector's default window. ``gravity``: keyframe id
+    -> (measured up, its covariance) of the run, each an attitude factor as in the run's graph (whose
+    ``config`` should then be the run's own, ``LoopCloser.graph.config``); the poses stay in the odometry's
+    first frame.
     """
     gt, odometry_poses = np.asarray(gt, dtype=np.float64), np.asarray(odometry_poses, dtype=np.float64)
     if len(gt) != len(odometry_poses) or len(stamps) != len(odometry_poses):
@@ -88,9 +95,12 @@ def perfect_loop_poses(
     loops, rejected = [], []
     for id, frame in enumerate(frames):
         graph.add_keyframe(id, odometry_poses[frame], float(stamps[frame]))
+        if gravity and id in gravity:
+            graph.add_gravity(id, *gravity[id], WORLD_UP)
         if id in revisits:
             match = revisits[id]
             T = invert(gt[frames[match]]) @ gt[frame]
             (loops if graph.add_loop(match, id, T, information) else rejected).append((match, id))
     graph.optimize(iterations=final_iterations)
-    return PerfectLoops(graph.interpolate(stamps, odometry_poses), loops, rejected)
+    poses = graph.interpolate(stamps, odometry_poses)
+    return PerfectLoops(odometry_poses[0] @ invert(poses[0]) @ poses, loops, rejected)

@@ -70,8 +70,33 @@ def test_without_a_revisit_the_poses_stay_the_odometry():
 
 
 def test_mismatched_inputs_are_refused():
-    gt = square_laps(1)
+    gt = square_laps(1, side=100.0)
     with pytest.raises(PoseMismatchError, match="odometry poses"):
         perfect_loop_poses(gt, gt[:-1], np.arange(len(gt)) * 0.1, [0, 3])
     with pytest.raises(PoseMismatchError, match="keyframe frames"):
         perfect_loop_poses(gt, gt, np.arange(len(gt)) * 0.1, [0, len(gt)])
+
+
+def test_the_runs_gravity_factors_join_the_reference_graph():
+    # One 400 m lap, the odometry pitching 0.01 deg per metre (KISS-ICP's VLP-16 tilt drift): loops at the lap's
+    # end alone leave the height of its middle off; the run's measured up (here the true one) removes most of it.
+    from scipy.spatial.transform import Rotation
+
+    from loopclosure.closer import LoopCloser
+
+    gt = square_laps(1, side=100.0)
+    pitch = np.eye(4)
+    pitch[:3, :3] = Rotation.from_euler("y", np.radians(0.01)).as_matrix()
+    odometry = [gt[0]]
+    for a, b in zip(gt[:-1], gt[1:], strict=True):
+        odometry.append(odometry[-1] @ invert(a) @ b @ pitch)
+    odometry = np.stack(odometry)
+    stamps = np.arange(len(gt)) * 0.1
+    keyframes = list(range(0, len(gt), 4))
+    config = LoopCloser("scancontext").graph.config  # the loop closer's, gravity factors on
+    up = {k: (gt[f][:3, :3].T @ [0.0, 0.0, 1.0], np.radians(0.3) ** 2 * np.eye(3)) for k, f in enumerate(keyframes)}
+    plain = perfect_loop_poses(gt, odometry, stamps, keyframes)
+    held = perfect_loop_poses(gt, odometry, stamps, keyframes, config, gravity=up)
+    height = {name: np.abs(b.poses[:, 2, 3] - gt[:, 2, 3]).max() for name, b in (("plain", plain), ("held", held))}
+    assert height["plain"] > 1.0 and height["held"] < 0.3 * height["plain"]
+    np.testing.assert_allclose(held.poses[0], odometry[0], atol=1e-9)  # in the odometry's first frame
