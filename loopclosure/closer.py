@@ -5,7 +5,9 @@ detector for candidates among earlier keyframes, verifies them with GICP, adds t
 GTSAM pose graph and returns the loops it accepted. ``optimized_poses()`` gives the corrected keyframe poses.
 With gravity factors (`loopclosure.gravity`, on by default) each keyframe's roll and pitch are held to the up
 its scan measures, and the map frame is the odometry's turned so that its z axis is that up: its origin and
-heading are the first keyframe's.
+heading are the first keyframe's. They join the graph once the odometry's tilt is seen to drift (the up the
+scans measure, taken into the odometry frame, moves by ``drift_gate_deg``), not before: an odometry that holds
+its tilt better than a scan measures up would only take on the measurements' errors (``gravity_active``).
 
 A saved map (``save``/``load``, file layout in `loopclosure.mapstore`) relocalises new scans (``localize``) and
 can take in a second session (`loopclosure.merge.merge_maps`). Importing this module imports neither the
@@ -102,6 +104,9 @@ class LoopCloser:
         self.graph = PoseGraph(_graph_config(self.config))
         self.keyframes: dict[int, Keyframe] = {}
         self.constraints: list[LoopConstraint] = []
+        #: Whether gravity factors hold the keyframes' tilt (`GravityConfig.drift_gate_deg`).
+        self.gravity_active = False
+        self._odometry_ups: dict[int, list[np.ndarray]] = {}  # per session, for the drift gate
         self._session = 0
         self._last: Keyframe | None = None  # the odometry chain continues from here
 
@@ -226,7 +231,7 @@ class LoopCloser:
         elif previous.session == keyframe.session:
             self.graph.add_odometry(previous.id, keyframe.id, invert(previous.pose) @ keyframe.pose)
         if keyframe.up is not None and self.config.gravity.enabled:
-            self.graph.add_gravity(keyframe.id, keyframe.up, keyframe.up_covariance, WORLD_UP)
+            self._take_up(keyframe)
         self.keyframes[keyframe.id] = keyframe
         self.verifier.add(keyframe.id, keyframe.cloud)
         self.detector.add(keyframe)
@@ -241,7 +246,30 @@ class LoopCloser:
         if estimate is None:
             return
         keyframe.up, keyframe.up_covariance = estimate.up, estimate.covariance
-        self.graph.add_gravity(keyframe.id, estimate.up, estimate.covariance, WORLD_UP)
+        self._take_up(keyframe)
+
+    def _take_up(self, keyframe: Keyframe) -> None:
+        """A keyframe's measured up: its gravity factor once the drift gate is open, else one more sample for
+        the gate (`GravityConfig.drift_gate_deg`), which, when it opens, adds the factors of every keyframe
+        measured so far."""
+        if self.gravity_active:
+            self.graph.add_gravity(keyframe.id, keyframe.up, keyframe.up_covariance, WORLD_UP)
+            return
+        samples = self._odometry_ups.setdefault(keyframe.session, [])
+        samples.append(keyframe.pose[:3, :3] @ keyframe.up)  # where this keyframe sees up, in the odometry frame
+        n = self.config.gravity.gate_keyframes
+        if self.config.gravity.drift_gate_deg > 0 and len(samples) < 2 * n:
+            return
+        first, last = (np.mean(part, axis=0) for part in (samples[:n], samples[-n:]))
+        cosine = first @ last / (np.linalg.norm(first) * np.linalg.norm(last))
+        if np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))) < self.config.gravity.drift_gate_deg:
+            return
+        self.gravity_active = True
+        for earlier in [*self.keyframes.values(), keyframe]:
+            if earlier.up is not None:
+                self.graph.add_gravity(earlier.id, earlier.up, earlier.up_covariance, WORLD_UP)
+        # The map's z axis becomes the measured up of all keyframes together, not the first scan's own.
+        self.graph.replace_prior([GRAVITY_PRIOR_TILT_SIGMA] * 2 + list(self.config.posegraph.prior_sigmas[2:]))
 
     def _describe_or_none(self, points: np.ndarray, intensity: np.ndarray | None, id: int | None) -> np.ndarray | None:
         # An empty or all-out-of-range scan keeps its place in the pose graph but cannot be a loop candidate.
@@ -280,16 +308,13 @@ class LoopCloser:
 
 
 def _graph_config(config: LoopCloserConfig) -> PoseGraphConfig:
-    """The pose graph's config; with gravity factors on, the first keyframe's prior leaves roll and pitch to
-    them (the map's z axis becomes the measured up of all keyframes together, not of the first scan alone),
-    and the odometry's roll and pitch get `GravityConfig`'s tighter sigma unless the pose-graph config sets one."""
+    """The pose graph's config; with gravity factors on, the odometry's roll and pitch get `GravityConfig`'s
+    tighter sigma unless the pose-graph config sets one. (The first keyframe's prior leaves roll and pitch to the
+    gravity factors once they join: `LoopCloser._take_up`.)"""
     graph = config.posegraph
-    if not config.gravity.enabled:
+    if not config.gravity.enabled or graph.odometry_tilt_sigma_per_m is not None:
         return graph
-    update = {"prior_sigmas": [GRAVITY_PRIOR_TILT_SIGMA] * 2 + list(graph.prior_sigmas[2:])}
-    if graph.odometry_tilt_sigma_per_m is None:
-        update["odometry_tilt_sigma_per_m"] = config.gravity.odometry_tilt_sigma_per_m
-    return graph.model_copy(update=update)
+    return graph.model_copy(update={"odometry_tilt_sigma_per_m": config.gravity.odometry_tilt_sigma_per_m})
 
 
 def _checked_scan(

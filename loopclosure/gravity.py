@@ -59,6 +59,15 @@ class GravityConfig(YamlConfig):
     max_sigma_deg: float = Field(
         5.0, gt=0, description="a tilt direction less certain than this carries no information (parallel walls only)"
     )
+    drift_gate_deg: float = Field(
+        1.0,
+        ge=0,
+        description="gravity factors join the graph (for every keyframe measured so far, then each new one) once "
+        "the odometry's tilt has drifted this far: the up the last gate_keyframes measured, taken into the odometry "
+        "frame, against that of the first ones. A front end that holds its tilt better than scans measure up "
+        "(KISS-ICP on a 64-beam LiDAR) gets none; 0: from the first keyframe",
+    )
+    gate_keyframes: int = Field(20, ge=1, description="keyframes averaged at each end of the drift gate's comparison")
     odometry_tilt_sigma_per_m: float = Field(
         2e-4,
         gt=0,

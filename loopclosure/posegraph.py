@@ -199,6 +199,22 @@ class PoseGraph:
         record = Factor("gravity", id, id, np.eye(4), information, up_sensor=up_sensor, up_world=up_world)
         self._queue(record)
 
+    def replace_prior(self, sigmas: np.ndarray) -> None:
+        """Give the first prior other sigmas (same pose), bringing the queued factors in with it in one iSAM2
+        update, so that the graph is never without one (as when gravity factors take over roll and pitch)."""
+        old = next(f for f in self.factors + self._pending_records if f.kind == "prior" and f.active)
+        self.add_prior(old.i, old.T, np.asarray(sigmas, dtype=np.float64))
+        old.active = False
+        if old.slot < 0:  # still queued: drop it from the queue
+            keep = [f for f in self._pending_records if f is not old]
+            self._pending_factors, self._pending_records = gtsam.NonlinearFactorGraph(), []
+            for f in keep:
+                self._queue(f)
+            self._flush()
+        else:
+            self._flush(remove=[old.slot])
+        self._iterate(1)
+
     def add_loop(self, i: int, j: int, T_ij: np.ndarray, information: np.ndarray, check: bool = True) -> bool:
         """Loop factor ``T_ij = T_i^-1 T_j``; True when it is consistent with the graph (else it is removed).
 
@@ -332,10 +348,10 @@ class PoseGraph:
         self._pending_factors.add(self._gtsam_factor(factor))
         self._pending_records.append(factor)
 
-    def _flush(self) -> None:
-        if self._pending_factors.size() == 0 and self._pending_values.size() == 0:
+    def _flush(self, remove: list[int] | None = None) -> None:
+        if self._pending_factors.size() == 0 and self._pending_values.size() == 0 and not remove:
             return
-        result = self._isam.update(self._pending_factors, self._pending_values)
+        result = self._isam.update(self._pending_factors, self._pending_values, remove or [])
         for record, slot in zip(self._pending_records, result.getNewFactorsIndices(), strict=True):
             record.slot = int(slot)
         self.factors.extend(self._pending_records)

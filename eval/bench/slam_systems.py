@@ -135,7 +135,9 @@ def _run_ours_here(kitti_uri: str, descriptor: str, out: str) -> OursRun:
         seconds=wall,
         peak_rss_mb=own + odometry,
     )
-    gravity = {k.id: (k.up, k.up_covariance) for k in result.closer.keyframes.values() if k.up is not None}
+    closer = result.closer
+    gravity = {k.id: (k.up, k.up_covariance) for k in closer.keyframes.values() if k.up is not None}
+    gravity = gravity if closer.gravity_active else {}
     return OursRun(
         system,
         result.odometry_poses,
@@ -143,7 +145,7 @@ def _run_ours_here(kitti_uri: str, descriptor: str, out: str) -> OursRun:
         list(frames),
         result.summary,
         odometry,
-        result.closer.graph.config,
+        closer.graph.config,
         gravity,
     )
 

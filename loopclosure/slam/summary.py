@@ -37,8 +37,8 @@ def run_summary(
         "candidates": len(result.constraints),
         "loops_accepted": len(accepted),
         "loops_rejected": len(result.constraints) - len(accepted),
-        # keyframes whose scan measured up (their roll and pitch held by a gravity factor); None: factors off
-        "gravity_keyframes": sum(k.up is not None for k in result.closer.keyframes.values())
+        # keyframes whose roll and pitch a gravity factor holds (0: the drift gate never opened); None: off
+        "gravity_keyframes": sum(f.kind == "gravity" for f in result.closer.graph.active_factors)
         if result.config.loop_closer.gravity.enabled
         else None,
         "interrupted": interrupted,

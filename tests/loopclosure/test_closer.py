@@ -43,7 +43,7 @@ def test_keyframes_and_returned_constraints():
 def test_no_revisit_gives_no_loop_and_the_odometry():
     gt, odo, scans = drive()
     plain = LoopCloser("scancontext", LoopCloserConfig(gravity={"enabled": False}))
-    held = LoopCloser("scancontext")  # with gravity factors
+    held = LoopCloser("scancontext", LoopCloserConfig(gravity={"drift_gate_deg": 0}))  # gravity factors from the start
     for i in range(20):  # less than one lap
         assert plain.add_keyframe(i, scans[i], None, odo[i], stamp=float(i)) == []
         assert held.add_keyframe(i, scans[i], None, odo[i], stamp=float(i)) == []

@@ -2,9 +2,10 @@
 
 import numpy as np
 import pytest
-from _loop_world import box_surface, scan, world
+from _loop_world import box_surface, drive, scan, world
 from scipy.spatial.transform import Rotation
 
+from loopclosure.closer import LoopCloser, LoopCloserConfig
 from loopclosure.gravity import GravityConfig, estimate_up
 from loopclosure.posegraph import PoseGraph, PoseGraphConfig
 from odometry.base.errors import DataError
@@ -168,3 +169,28 @@ def test_gravity_on_a_slope_leaves_the_heading():
 
 def _yaw(pose: np.ndarray) -> float:
     return float(np.arctan2(pose[1, 0], pose[0, 0]))
+
+
+def test_the_drift_gate_opens_for_a_tilting_odometry_only():
+    # The same scans twice: once with an odometry whose tilt is right (it drifts in yaw only), once pitching
+    # 0.06 deg more at every 4 m step (KISS-ICP's VLP-16 tilt drift, 0.013 deg/m). Only the second gets gravity
+    # factors, for every keyframe, and loses its tilt.
+    gt, level_odometry, scans = drive()
+    pitch = make_pose(Rotation.from_euler("y", np.radians(0.06)).as_matrix())
+    tilting = [level_odometry[0]]
+    for a, b in zip(level_odometry[:-1], level_odometry[1:], strict=True):
+        tilting.append(tilting[-1] @ invert(a) @ b @ pitch)
+    config = LoopCloserConfig(gravity={"gate_keyframes": 5, "drift_gate_deg": 0.5})
+    level, tilted = LoopCloser("scancontext", config), LoopCloser("scancontext", config)
+    for i, points in enumerate(scans):
+        level.add_keyframe(i, points, None, level_odometry[i], stamp=float(i))
+        tilted.add_keyframe(i, points, None, tilting[i], stamp=float(i))
+    assert not level.gravity_active and not any(f.kind == "gravity" for f in level.graph.active_factors)
+    assert tilted.gravity_active
+    measured = sum(k.up is not None for k in tilted.keyframes.values())
+    assert measured > 0.9 * len(scans)
+    assert sum(f.kind == "gravity" for f in tilted.graph.active_factors) == measured
+    poses = tilted.optimized_poses()
+    tilt = [_angle_deg(poses[i][:3, :3] @ gt[i][:3, :3].T @ UP, UP) for i in range(len(scans))]
+    drifted = [_angle_deg(tilting[i][:3, :3] @ gt[i][:3, :3].T @ UP, UP) for i in range(len(scans))]
+    assert max(drifted) > 0.5 and max(tilt) < 0.5 * max(drifted)
