@@ -17,7 +17,10 @@ attitude factor (`loopclosure.posegraph.PoseGraph.add_gravity`).
 
 Measured on ``sim:town`` (every 60th frame, the prediction 5 deg off): VLP-16 median 0.15 deg, worst 0.54
 deg from the true up; HDL-64E median 0.35 deg, worst 0.57 deg (its uncorrected beam elevation bias tilts walls
-by 0.22 deg).
+by 0.22 deg). Along KITTI 00's route (HDL-64E, `kitti:` reader's vertical correction, every 40th of the first
+1,600 frames): median 0.31 deg, worst 0.89 deg, with a mean 0.1 deg toward the sensor's x axis. KISS-ICP holds
+its tilt better than that there, which is why the loop closer adds the factors only behind a drift gate
+(`GravityConfig.drift_gate_deg`).
 """
 
 from __future__ import annotations

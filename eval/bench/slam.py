@@ -28,7 +28,7 @@ Targets (issues 6 and 15): ours ATE <= 0.3x the odometry's and at most kiss-slam
 odometry's, no false loop, >= 10 frames/s end to end on 2 cores, peak RSS under 4 GB. ``--quick``: the
 first 300 frames of ``sim:town`` (no revisit yet: a test of the wiring), or with ``--route`` its first
 1,600 frames (KITTI 00's first revisits). A figure that could not be measured is null, with the reason
-under ``skipped``.
+under ``skipped``. The JSON is written after each system too, with ``"complete": false`` until the end.
 """
 
 from __future__ import annotations
@@ -111,17 +111,28 @@ def main() -> None:
     skipped: dict[str, str] = {}
     revisit = RevisitParams()
 
+    machine = machine_info(threads=SlamConfig().frontend.max_threads)
+
+    def checkpoint(done: list[SystemRun]) -> None:
+        # The systems scored so far, so that a run stopped part way keeps them (``"complete": false``).
+        partial = dict(figures)
+        for run in done:
+            partial.update(system_figures(run, gt, revisit))
+        save_benchmark(args.json, partial, machine, skipped=skipped, uri=uri, work=str(work), complete=False)
+
     sc = run_ours(kitti_uri, "scancontext", work / "ours-scancontext")
     gt = read_kitti_poses(work / "ours-scancontext" / "gt_poses_kitti.txt")
     perfect, perfect_counts = perfect_loops_run(sc, gt, revisit)
     runs: list[SystemRun] = [odometry_run(sc), sc.system, perfect]
     rss = [sc.system.peak_rss_mb]
     odometry_rss = [sc.odometry_rss_mb]
+    checkpoint(runs)
     if DEFAULT_WEIGHTS.is_file():
         mk = run_ours(kitti_uri, "minkunext-si", work / "ours-minkunext")
         runs.insert(2, mk.system)
         rss.append(mk.system.peak_rss_mb)
         odometry_rss.append(mk.odometry_rss_mb)
+        checkpoint(runs)
     else:
         skipped["minkunext"] = f"no default weights at {DEFAULT_WEIGHTS}"
     for name in () if args.no_baseline else BASELINES:
@@ -130,6 +141,7 @@ def main() -> None:
             skipped[name.replace("-", "_")] = reason
         else:
             runs.append(run)
+            checkpoint(runs)
     if args.no_baseline:
         skipped.update({name.replace("-", "_"): "--no-baseline" for name in BASELINES})
 
@@ -154,8 +166,7 @@ def main() -> None:
 
     _print_tables(uri, runs, figures, skipped)
     _plot(runs, gt, work / "trajectories.png", uri)
-    machine = machine_info(threads=SlamConfig().frontend.max_threads)
-    save_benchmark(args.json, figures, machine, skipped=skipped, uri=uri, work=str(work))
+    save_benchmark(args.json, figures, machine, skipped=skipped, uri=uri, work=str(work), complete=True)
 
 
 def _revisits(gt, revisit: RevisitParams) -> int:
