@@ -107,6 +107,7 @@ class LoopCloser:
         #: Whether gravity factors hold the keyframes' tilt (`GravityConfig.drift_gate_deg`).
         self.gravity_active = False
         self._odometry_ups: dict[int, list[np.ndarray]] = {}  # per session, for the drift gate
+        self._adopted = False  # whether keyframes came with estimates (a loaded or merged map)
         self._session = 0
         self._last: Keyframe | None = None  # the odometry chain continues from here
 
@@ -225,6 +226,7 @@ class LoopCloser:
         another map by `loopclosure.merge.merge_maps`): it continues its session's odometry chain; the first
         keyframe of an empty map gets the prior that fixes the gauge. No loop search."""
         previous = self._last
+        self._adopted = True
         self.graph.add_pose(keyframe.id, estimate, keyframe.pose, keyframe.stamp)
         if previous is None:
             self.graph.add_prior(keyframe.id, estimate)
@@ -265,11 +267,38 @@ class LoopCloser:
         if np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))) < self.config.gravity.drift_gate_deg:
             return
         self.gravity_active = True
+        tilt_free_prior = [GRAVITY_PRIOR_TILT_SIGMA] * 2 + list(self.config.posegraph.prior_sigmas[2:])
+        if not self._adopted:
+            self._rebuild_graph_with_gravity([*self.keyframes.values(), keyframe], tilt_free_prior)
+            return
         for earlier in [*self.keyframes.values(), keyframe]:
             if earlier.up is not None:
                 self.graph.add_gravity(earlier.id, earlier.up, earlier.up_covariance, WORLD_UP)
         # The map's z axis becomes the measured up of all keyframes together, not the first scan's own.
-        self.graph.replace_prior([GRAVITY_PRIOR_TILT_SIGMA] * 2 + list(self.config.posegraph.prior_sigmas[2:]))
+        self.graph.replace_prior(tilt_free_prior)
+
+    def _rebuild_graph_with_gravity(self, keyframes: list[Keyframe], prior_sigmas: list[float]) -> None:
+        """The graph again, keyframe by keyframe, as if gravity factors had held it from the start: the prior
+        leaves roll and pitch to them, and each odometry factor's tilt axes are those of a gravity-aligned
+        estimate. (Adding the factors to the graph as it stands leaves the tilt axes of the odometry factors
+        before them in the drifted odometry frame: on the demo, factors joining at keyframe 60 instead of 40 gave
+        a 4.1 m ATE instead of 0.43 m; rebuilt, 0.21 m either way.)"""
+        loops: dict[int, list[LoopConstraint]] = {}
+        for con in self.constraints:
+            if con.accepted:
+                loops.setdefault(con.query_id, []).append(con)
+        self.graph.restart()
+        for n, k in enumerate(keyframes):
+            if n == 0:
+                self.graph.add_pose(k.id, k.pose, k.pose, k.stamp)
+                self.graph.add_prior(k.id, k.pose, np.asarray(prior_sigmas))
+            else:
+                self.graph.add_keyframe(k.id, k.pose, k.stamp)
+            if k.up is not None:
+                self.graph.add_gravity(k.id, k.up, k.up_covariance, WORLD_UP)
+            for con in loops.get(k.id, []):
+                self.graph.add_loop(con.match_id, con.query_id, con.relative_pose, con.information, check=False)
+            self.graph.optimize()
 
     def _describe_or_none(self, points: np.ndarray, intensity: np.ndarray | None, id: int | None) -> np.ndarray | None:
         # An empty or all-out-of-range scan keeps its place in the pose graph but cannot be a loop candidate.

@@ -102,6 +102,10 @@ class PoseGraph:
 
     def __init__(self, config: PoseGraphConfig | None = None):
         self.config = config or PoseGraphConfig()
+        self.restart()
+
+    def restart(self) -> None:
+        """Forget every variable and factor (the config stays): the graph is rebuilt from scratch."""
         self.factors: list[Factor] = []
         self._odometry: dict[int, np.ndarray] = {}
         self._stamps: dict[int, float] = {}

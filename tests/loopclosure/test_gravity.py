@@ -182,9 +182,11 @@ def test_the_drift_gate_opens_for_a_tilting_odometry_only():
         tilting.append(tilting[-1] @ invert(a) @ b @ pitch)
     config = LoopCloserConfig(gravity={"gate_keyframes": 5, "drift_gate_deg": 0.5})
     level, tilted = LoopCloser("scancontext", config), LoopCloser("scancontext", config)
+    from_start = LoopCloser("scancontext", LoopCloserConfig(gravity={"drift_gate_deg": 0}))
     for i, points in enumerate(scans):
         level.add_keyframe(i, points, None, level_odometry[i], stamp=float(i))
         tilted.add_keyframe(i, points, None, tilting[i], stamp=float(i))
+        from_start.add_keyframe(i, points, None, tilting[i], stamp=float(i))
     assert not level.gravity_active and not any(f.kind == "gravity" for f in level.graph.active_factors)
     assert tilted.gravity_active
     measured = sum(k.up is not None for k in tilted.keyframes.values())
@@ -194,3 +196,8 @@ def test_the_drift_gate_opens_for_a_tilting_odometry_only():
     tilt = [_angle_deg(poses[i][:3, :3] @ gt[i][:3, :3].T @ UP, UP) for i in range(len(scans))]
     drifted = [_angle_deg(tilting[i][:3, :3] @ gt[i][:3, :3].T @ UP, UP) for i in range(len(scans))]
     assert max(drifted) > 0.5 and max(tilt) < 0.5 * max(drifted)
+    # The graph is rebuilt when the gate opens: as if the factors had held it from the first keyframe.
+    start = from_start.optimized_poses()
+    for i in range(len(scans)):
+        assert np.linalg.norm(poses[i][:3, 3] - start[i][:3, 3]) < 0.01
+        assert _angle_deg(poses[i][:3, 0], start[i][:3, 0]) < 0.01
