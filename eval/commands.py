@@ -14,6 +14,7 @@ from rich import box
 from rich.console import Console
 from rich.table import Table
 
+from loopclosure.cli import positive
 from odometry.base.errors import LoopClosureError
 from odometry.base.files import write_json
 
@@ -57,7 +58,7 @@ def trajectory(
     est: Path = typer.Option(..., "--est", help="estimated trajectory, same format"),
     fmt: str = typer.Option("auto", "--format", help="kitti | tum | auto (by the number of columns)"),
     align: str = typer.Option("se3", help="se3 | sim3 | origin | none"),
-    max_diff: float = typer.Option(0.01, help="TUM: largest stamp difference (s) that associates two poses"),
+    max_diff: float = typer.Option(0.01, min=0, help="TUM: largest stamp difference (s) that associates two poses"),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
     plot: Path = typer.Option(None, "--plot", help="PNG: both trajectories (aligned), the error and height along them"),
 ) -> None:
@@ -110,9 +111,13 @@ def loops(
     gt_poses: Path = typer.Option(
         None, "--gt-poses", help="ground truth of every frame, KITTI format (default: the run's gt_poses_kitti.txt)"
     ),
-    revisit: float = typer.Option(5.0, help="a frame revisits a place this close (m) to an earlier one"),
-    exclusion_m: float = typer.Option(30.0, help="... that lies at least this far back along the route (m)"),
-    window_m: float = typer.Option(20.0, help="revisits are windows of this much travel (m), each closed or missed"),
+    revisit: float = typer.Option(
+        5.0, callback=positive, help="a frame revisits a place this close (m) to an earlier one"
+    ),
+    exclusion_m: float = typer.Option(30.0, min=0, help="... that lies at least this far back along the route (m)"),
+    window_m: float = typer.Option(
+        20.0, callback=positive, help="revisits are windows of this much travel (m), each closed or missed"
+    ),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
 ) -> None:
     """True and false accepted loops (by relative pose), missed revisits, and how descriptor distance ranks
@@ -195,10 +200,12 @@ def recall(
     protocol: str = typer.Option("pnv", help="pnv | kitti | loops"),
     descriptor: str = typer.Option("scancontext", help="scancontext | minkunext-si"),
     weights: Path = typer.Option(None, help="MinkUNeXt-SI checkpoint (implies minkunext-si)"),
-    radius: float = typer.Option(None, help="true-positive radius (m); default: the paper's for the dataset"),
-    every: int = typer.Option(1, help="use every N-th scan"),
-    exclusion_s: float = typer.Option(30.0, help="loops: exclusion window (s)"),
-    revisit: float = typer.Option(3.0, help="loops: revisit radius (m)"),
+    radius: float = typer.Option(
+        None, callback=positive, help="true-positive radius (m); default: the paper's for the dataset"
+    ),
+    every: int = typer.Option(1, min=1, help="use every N-th scan"),
+    exclusion_s: float = typer.Option(30.0, min=0, help="loops: exclusion window (s)"),
+    revisit: float = typer.Option(3.0, callback=positive, help="loops: revisit radius (m)"),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
     plot: Path = typer.Option(None, "--plot", help="PNG: Recall@N curve (pnv, kitti) or PR curve (loops)"),
     save_gt: Path = typer.Option(None, "--save-gt", help="loops: write the ground truth used (.json or .npz)"),
@@ -347,7 +354,7 @@ def paper_tables(
     nclt: Path = typer.Option(None, help="NCLT root (date folders)"),
     arvc: Path = typer.Option(None, help="ARVC root (one folder per run)"),
     boxes: Path = typer.Option(None, help='JSON {"usyd": [[northing, easting, half_width], ...], ...}'),
-    every: int = typer.Option(1, help="use every N-th scan (quick looks; the paper uses all)"),
+    every: int = typer.Option(1, min=1, help="use every N-th scan (quick looks; the paper uses all)"),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
 ) -> None:
     """Recall@1 / Recall@1% tables laid out like the paper's (training, KITTI, NCLT/ARVC generalisation)."""
@@ -407,7 +414,7 @@ def compare(
     out: Path = typer.Option(Path("compare"), "--out", help="folder for the runs and report.md"),
     baselines: bool = typer.Option(True, help="also run kiss-slam 0.0.2 and map_closures 2.2.0"),
     create_venv: bool = typer.Option(False, help="build ~/.cache/loopclosure/baselines-venv if missing (~1 GB)"),
-    max_frames: int = typer.Option(None, help="our pipeline: only the first N frames"),
+    max_frames: int = typer.Option(None, min=1, help="our pipeline: only the first N frames"),
     json_path: Path = typer.Option(None, "--json", help="write the figures here"),
 ) -> None:
     """All methods on one sequence: KISS-ICP odometry, ours + Scan Context / MinkUNeXt-SI, kiss-slam, MapClosures."""

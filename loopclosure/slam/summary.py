@@ -19,10 +19,17 @@ def run_summary(
     interrupted: str | None,
     wall_s: float,
     timings: dict,
+    finished: bool = True,
+    stopped_by: str | None = None,
 ) -> dict:
     """The content of summary.json; ``metrics``, ``loops_false``, ``loop_truth`` (its thresholds) and
     ``loop_errors`` only with ground truth: a loop is false when its relative pose is off the ground truth's
-    (`odometry.base.loop_truth`), however near or far apart its two poses are."""
+    (`odometry.base.loop_truth`), however near or far apart its two poses are.
+
+    ``finished``: the run processed every frame it was given. A run that did not finish says what stopped it
+    in ``stopped_by`` (``SIGINT``, ``SIGTERM``, ``SIGHUP`` or ``error``, with ``interrupted`` the message); with
+    ``stopped_by`` null it is still running, or was killed outright after this summary was flushed.
+    """
     frames = len(result.poses)
     accepted = result.accepted_loops
     summary = {
@@ -41,6 +48,8 @@ def run_summary(
         "gravity_keyframes": sum(f.kind == "gravity" for f in result.closer.graph.active_factors)
         if result.config.loop_closer.gravity.enabled
         else None,
+        "finished": finished,
+        "stopped_by": stopped_by,
         "interrupted": interrupted,
         "wall_s": wall_s,
         "fps": frames / wall_s if wall_s > 0 else float("nan"),

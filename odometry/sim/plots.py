@@ -13,6 +13,7 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import LightSource, ListedColormap  # noqa: E402
 from skimage.exposure import equalize_hist  # noqa: E402
 
+from odometry.base.errors import ConfigError  # noqa: E402
 from odometry.sim.materials import Material  # noqa: E402
 from odometry.sim.raycast import WorldScene  # noqa: E402
 
@@ -99,12 +100,7 @@ def plot_world(sequence, path: str | Path, resolution_m: float = 0.4) -> Path:
     ax.set_ylabel("y [m]")
     ax.set_title(f"{sequence.name}: {len(sequence)} frames, {sequence.path_length():.0f} m")
     ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def scan_images(sequence, index: int) -> tuple[np.ndarray, np.ndarray]:
@@ -156,16 +152,22 @@ def plot_scan(sequence, index: int, path: str | Path) -> Path:
         ax.set_ylim(-50, 50)
         ax.set_title(f"frame {index} from above, coloured by {title}", fontsize=9)
     fig.suptitle(f"{sequence.name} frame {index}: {len(frame)} points")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def preview(sequence, out_dir: str | Path, index: int | None = None) -> list[Path]:
     """Write ``world.png`` and ``scan_XXXXXX.png`` into ``out_dir``."""
     out_dir = Path(out_dir)
     index = len(sequence) // 3 if index is None else index
+    if not 0 <= index < len(sequence):
+        raise ConfigError(f"frame {index} is not a frame of {sequence.name}, which has {len(sequence)}")
     return [plot_world(sequence, out_dir / "world.png"), plot_scan(sequence, index, out_dir / f"scan_{index:06d}.png")]
+
+
+def _save(fig, path) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
