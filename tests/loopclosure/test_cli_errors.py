@@ -138,6 +138,8 @@ CRAFTED = {
     "descriptor-options": (lambda a: a.update(descriptor=np.array('{"name": "minkunext-si", "options": {"x": 1}}')),
                            "does not take its options"),
     "reasons-count": (lambda a: a.update(loop_reasons=np.array('["a", "b"]')), "JSON list of 0 strings"),
+    "up-not-unit": (lambda a: a["up"].__setitem__(0, [0.0, 0.0, 2.0]), "'up': a measured up must be a finite unit"),
+    "up-short": (lambda a: a.update(up=a["up"][:-1]), "'up' has"),
 }  # fmt: skip
 
 
