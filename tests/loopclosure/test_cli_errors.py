@@ -88,7 +88,7 @@ CASES = [
      "{run}/poses_kitti.txt", "--max-diff", "-1"], "Invalid value for '--max-diff'"),
     ("eval-loops-zero-revisit", eval_app, ["loops", "{run}", "--gt-poses", "{run}/poses_kitti.txt", "--revisit",
      "0"], "must be above 0"),
-    ("eval-loops-zero-rate", eval_app, ["loops", "{run}", "--gt-poses", "{run}/poses_kitti.txt", "--rate-hz", "0"],
+    ("eval-loops-zero-window", eval_app, ["loops", "{run}", "--gt-poses", "{run}/poses_kitti.txt", "--window-m", "0"],
      "must be above 0"),
     ("eval-recall-every-zero", eval_app, ["recall", "{scans}", "--every", "0"], "Invalid value for '--every'"),
     ("eval-report-out-file", eval_app, ["report", "{run}", "--out", "{file}"], "File exists"),
