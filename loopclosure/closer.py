@@ -3,6 +3,11 @@
 Feed it keyframes (scan, intensity, odometry pose ``T_world_sensor``); for each it describes the scan, asks the
 detector for candidates among earlier keyframes, verifies them with GICP, adds the verified loops to the
 GTSAM pose graph and returns the loops it accepted. ``optimized_poses()`` gives the corrected keyframe poses.
+With gravity factors (`loopclosure.gravity`, on by default) each keyframe's roll and pitch are held to the up
+its scan measures, and the map frame is the odometry's turned so that its z axis is that up: its origin and
+heading are the first keyframe's. They join the graph once the odometry's tilt is seen to drift (the up the
+scans measure, taken into the odometry frame, moves by ``drift_gate_deg``), not before: an odometry that holds
+its tilt better than a scan measures up would only take on the measurements' errors (``gravity_active``).
 
 A saved map (``save``/``load``, file layout in `loopclosure.mapstore`) relocalises new scans (``localize``) and
 can take in a second session (`loopclosure.merge.merge_maps`). Importing this module imports neither the
@@ -18,6 +23,7 @@ import numpy as np
 from pydantic import BaseModel, Field, ValidationError
 
 from loopclosure.detector import DetectorConfig, LoopDetector
+from loopclosure.gravity import GravityConfig, GravityEstimator
 from loopclosure.mapstore import MapContent, read_map, write_map
 from loopclosure.posegraph import PoseGraph, PoseGraphConfig, checked_pose
 from loopclosure.types import Keyframe, LoopConstraint
@@ -33,6 +39,11 @@ from odometry.base.errors import (
 )
 from odometry.base.geometry import invert
 
+#: Up in the map frame: gravity factors map each keyframe's measured up onto it.
+WORLD_UP = np.array([0.0, 0.0, 1.0])
+#: Roll and pitch sigma (rad) of the first keyframe's prior while gravity factors fix them.
+GRAVITY_PRIOR_TILT_SIGMA = 1.0
+
 
 class LoopCloserConfig(YamlConfig):
     """Everything the loop closer does, one nested config (YAML: ``from_yaml`` / ``to_yaml``)."""
@@ -42,6 +53,10 @@ class LoopCloserConfig(YamlConfig):
     detector: DetectorConfig = Field(default_factory=DetectorConfig, description="loop candidate selection")
     verifier: VerifierConfig = Field(default_factory=VerifierConfig, description="ICP verification")
     posegraph: PoseGraphConfig = Field(default_factory=PoseGraphConfig, description="pose graph optimisation")
+    gravity: GravityConfig = Field(
+        default_factory=GravityConfig,
+        description="roll and pitch held to the up each scan measures on vertical structure",
+    )
     max_loops_per_keyframe: int = Field(1, ge=1, description="stop verifying a keyframe's candidates after this many")
     use_odometry_guess: bool = Field(
         True, description="also start ICP from the relative pose of the current estimates (useful at low drift)"
@@ -92,9 +107,14 @@ class LoopCloser:
         self.sensor = sensor
         self.detector = LoopDetector(descriptor, self.config.detector)
         self.verifier = Verifier(self.config.verifier)
-        self.graph = PoseGraph(self.config.posegraph)
+        self.gravity = GravityEstimator(self.config.gravity)
+        self.graph = PoseGraph(_graph_config(self.config))
         self.keyframes: dict[int, Keyframe] = {}
         self.constraints: list[LoopConstraint] = []
+        #: Whether gravity factors hold the keyframes' tilt (`GravityConfig.drift_gate_deg`).
+        self.gravity_active = False
+        self._odometry_ups: dict[int, list[np.ndarray]] = {}  # per session, for the drift gate
+        self._adopted = False  # whether keyframes came with estimates (a loaded or merged map)
         self._session = 0
         self._last: Keyframe | None = None  # the odometry chain continues from here
 
@@ -134,6 +154,8 @@ class LoopCloser:
             cloud_intensity=cloud_intensity,
         )
         self.graph.add_keyframe(id, pose, stamp)
+        if self.config.gravity.enabled:
+            self._measure_gravity(keyframe, points)
         self.verifier.add(id, cloud)
         self.keyframes[id] = keyframe
         self._last = keyframe
@@ -209,17 +231,80 @@ class LoopCloser:
         another map by `loopclosure.merge.merge_maps`): it continues its session's odometry chain; the first
         keyframe of an empty map gets the prior that fixes the gauge. No loop search."""
         previous = self._last
+        self._adopted = True
         self.graph.add_pose(keyframe.id, estimate, keyframe.pose, keyframe.stamp)
         if previous is None:
             self.graph.add_prior(keyframe.id, estimate)
         elif previous.session == keyframe.session:
             self.graph.add_odometry(previous.id, keyframe.id, invert(previous.pose) @ keyframe.pose)
+        if keyframe.up is not None and self.config.gravity.enabled:
+            self._take_up(keyframe)
         self.keyframes[keyframe.id] = keyframe
         self.verifier.add(keyframe.id, keyframe.cloud)
         self.detector.add(keyframe)
         self._session, self._last = keyframe.session, keyframe
 
     # ----------------------------------------------------------------- internals
+    def _measure_gravity(self, keyframe: Keyframe, points: np.ndarray) -> None:
+        """The keyframe's up (`loopclosure.gravity`), searched about the up its current pose predicts, and its
+        attitude factor: the map's z axis is where the keyframes' measured up points."""
+        rotation = self.graph.pose(keyframe.id)[:3, :3]
+        estimate = self.gravity.estimate(points, rotation.T @ WORLD_UP)
+        if estimate is None:
+            return
+        keyframe.up, keyframe.up_covariance = estimate.up, estimate.covariance
+        self._take_up(keyframe)
+
+    def _take_up(self, keyframe: Keyframe) -> None:
+        """A keyframe's measured up: its gravity factor once the drift gate is open, else one more sample for
+        the gate (`GravityConfig.drift_gate_deg`), which, when it opens, adds the factors of every keyframe
+        measured so far."""
+        if self.gravity_active:
+            self.graph.add_gravity(keyframe.id, keyframe.up, keyframe.up_covariance, WORLD_UP)
+            return
+        samples = self._odometry_ups.setdefault(keyframe.session, [])
+        samples.append(keyframe.pose[:3, :3] @ keyframe.up)  # where this keyframe sees up, in the odometry frame
+        n = self.config.gravity.gate_keyframes
+        if self.config.gravity.drift_gate_deg > 0 and len(samples) < 2 * n:
+            return
+        first, last = (np.mean(part, axis=0) for part in (samples[:n], samples[-n:]))
+        cosine = first @ last / (np.linalg.norm(first) * np.linalg.norm(last))
+        if np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))) < self.config.gravity.drift_gate_deg:
+            return
+        self.gravity_active = True
+        tilt_free_prior = [GRAVITY_PRIOR_TILT_SIGMA] * 2 + list(self.config.posegraph.prior_sigmas[2:])
+        if not self._adopted:
+            self._rebuild_graph_with_gravity([*self.keyframes.values(), keyframe], tilt_free_prior)
+            return
+        for earlier in [*self.keyframes.values(), keyframe]:
+            if earlier.up is not None:
+                self.graph.add_gravity(earlier.id, earlier.up, earlier.up_covariance, WORLD_UP)
+        # The map's z axis becomes the measured up of all keyframes together, not the first scan's own.
+        self.graph.replace_prior(tilt_free_prior)
+
+    def _rebuild_graph_with_gravity(self, keyframes: list[Keyframe], prior_sigmas: list[float]) -> None:
+        """The graph again, keyframe by keyframe, as if gravity factors had held it from the start: the prior
+        leaves roll and pitch to them, and each odometry factor's tilt axes are those of a gravity-aligned
+        estimate. (Adding the factors to the graph as it stands leaves the tilt axes of the odometry factors
+        before them in the drifted odometry frame: on the demo, factors joining at keyframe 60 instead of 40 gave
+        a 4.1 m ATE instead of 0.43 m; rebuilt, 0.21 m either way.)"""
+        loops: dict[int, list[LoopConstraint]] = {}
+        for con in self.constraints:
+            if con.accepted:
+                loops.setdefault(con.query_id, []).append(con)
+        self.graph.restart()
+        for n, k in enumerate(keyframes):
+            if n == 0:
+                self.graph.add_pose(k.id, k.pose, k.pose, k.stamp)
+                self.graph.add_prior(k.id, k.pose, np.asarray(prior_sigmas))
+            else:
+                self.graph.add_keyframe(k.id, k.pose, k.stamp)
+            if k.up is not None:
+                self.graph.add_gravity(k.id, k.up, k.up_covariance, WORLD_UP)
+            for con in loops.get(k.id, []):
+                self.graph.add_loop(con.match_id, con.query_id, con.relative_pose, con.information, check=False)
+            self.graph.optimize()
+
     def _describe_or_none(self, points: np.ndarray, intensity: np.ndarray | None, id: int | None) -> np.ndarray | None:
         # An empty or all-out-of-range scan keeps its place in the pose graph but cannot be a loop candidate.
         try:
@@ -254,6 +339,16 @@ class LoopCloser:
             self.constraints.append(con)
         # No solve here: the saved optimum stays the estimate (bit for bit) until the next keyframe or merge
         # brings the restored factors into iSAM2.
+
+
+def _graph_config(config: LoopCloserConfig) -> PoseGraphConfig:
+    """The pose graph's config; with gravity factors on, the odometry's roll and pitch get `GravityConfig`'s
+    tighter sigma unless the pose-graph config sets one. (The first keyframe's prior leaves roll and pitch to the
+    gravity factors once they join: `LoopCloser._take_up`.)"""
+    graph = config.posegraph
+    if not config.gravity.enabled or graph.odometry_tilt_sigma_per_m is not None:
+        return graph
+    return graph.model_copy(update={"odometry_tilt_sigma_per_m": config.gravity.odometry_tilt_sigma_per_m})
 
 
 def _checked_scan(

@@ -7,7 +7,9 @@ File: the magic bytes ``LCMAP\\0\\0\\1``, a little-endian uint32 header length, 
 Arrays (`write_map` / `read_map` turn a `MapContent` into them and back): keyframe ids, frame indices, stamps,
 travelled distances, sessions, odometry and optimised poses, descriptors (with a flag for undescribed
 keyframes), the downsampled clouds (concatenated, with offsets), every verified loop constraint (accepted or
-not, with its reason), and JSON strings for the loop-closer config and the descriptor's name and options.
+not, with its reason), each keyframe's measured up and its covariance (NaN where none; files written before
+gravity factors read back without them), and JSON strings for the
+loop-closer config and the descriptor's name and options.
 A file that is truncated, altered, not a map, or of another format version raises ``MapFileError`` naming it.
 """
 
@@ -138,6 +140,10 @@ def write_map(path: str | os.PathLike[str], content: MapContent) -> None:
         "loop_reasons": np.array(json.dumps([c.reason for c in cons])),
         "config": np.array(content.config),
         "descriptor": np.array(json.dumps(content.descriptor)),
+        "up": np.array([np.full(3, np.nan) if k.up is None else k.up for k in kfs], dtype=np.float64).reshape(-1, 3),
+        "up_covariance": np.array(
+            [np.full((3, 3), np.nan) if k.up is None else k.up_covariance for k in kfs], dtype=np.float64
+        ).reshape(-1, 3, 3),
     }
     save_map(path, arrays)
 
@@ -165,6 +171,11 @@ ARRAYS = {
     "config": ("U", ()),
     "descriptor": ("U", ()),
 }
+#: Arrays a file may lack (written before they existed), checked like `ARRAYS` where present.
+OPTIONAL_ARRAYS = {
+    "up": ("f", ("n", 3)),
+    "up_covariance": ("f", ("n", 3, 3)),
+}
 _KINDS = {"i": "iu", "f": "f", "b": "b", "U": "U"}
 _KIND_NAMES = {"i": "integers", "f": "floats", "b": "booleans", "U": "text"}
 
@@ -175,7 +186,8 @@ def check_arrays(a: dict[str, np.ndarray], path: str | os.PathLike[str]) -> None
     poses): a checksum catches a damaged file, this a crafted or mis-written one. ``MapFileError`` names the
     file and the array."""
     sizes: dict[str, int] = {}
-    for name, (kind, shape) in ARRAYS.items():
+    optional = {name: spec for name, spec in OPTIONAL_ARRAYS.items() if name in a}
+    for name, (kind, shape) in {**ARRAYS, **optional}.items():
         if name not in a:
             raise MapFileError(f"map array {name!r} is missing", path=path)
         array = a[name]
@@ -207,6 +219,15 @@ def _check_values(a: dict[str, np.ndarray], path) -> None:
     for name in ("cloud_points", "odometry_poses", "optimized_poses"):
         if not np.isfinite(a[name]).all():
             raise bad(name, "holds NaN or infinite values")
+    if "up" in a:  # NaN rows: no up measured; others unit vectors with a finite covariance
+        measured = ~np.isnan(a["up"]).any(axis=1)
+        if (
+            not np.isfinite(a["up"][measured]).all()
+            or (np.abs(np.linalg.norm(a["up"][measured], axis=1) - 1) > 1e-6).any()
+        ):
+            raise bad("up", "a measured up must be a finite unit vector")
+        if "up_covariance" in a and not np.isfinite(a["up_covariance"][measured]).all():
+            raise bad("up_covariance", "holds NaN or infinite values where up was measured")
     if not np.isfinite(a["descriptors"][a["described"]]).all():
         raise bad("descriptors", "a described keyframe's descriptor holds NaN or infinite values")
     accepted = a["loop_accepted"]
@@ -263,6 +284,8 @@ def read_map(path: str | os.PathLike[str]) -> MapContent:
                 descriptor=a["descriptors"][row].copy() if a["described"][row] else None,
                 travelled=float(a["travelled"][row]),
                 session=int(a["sessions"][row]),
+                up=_measured(a["up"][row]) if "up" in a else None,
+                up_covariance=_measured(a["up_covariance"][row]) if "up_covariance" in a else None,
             )
             for row, id in enumerate(a["ids"].tolist())
         ]
@@ -289,3 +312,8 @@ def read_map(path: str | os.PathLike[str]) -> MapContent:
         return MapContent(keyframes, optimized, constraints, str(a["config"]), descriptor, a["descriptors"].shape[1])
     except (KeyError, IndexError, TypeError, ValueError) as err:  # what check_arrays could not foresee
         raise MapFileError(f"map content is not valid: {err}", path=path) from None
+
+
+def _measured(values: np.ndarray) -> np.ndarray | None:
+    """A stored measurement, or None where it was written as NaN (none measured)."""
+    return None if np.isnan(values).any() else values.copy()

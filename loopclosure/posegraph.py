@@ -2,7 +2,10 @@
 
 - A prior on the first keyframe fixes the gauge (``prior_sigmas``).
 - Odometry factors ``T_ij = inv(T_odo_i) @ T_odo_j`` get diagonal noise growing with the distance travelled
-  between the keyframes: ``sigma = max(min_sigma, sigma_per_m * distance)``, rotation first (GTSAM order).
+  between the keyframes: ``sigma = max(min_sigma, sigma_per_m * distance)``, rotation first (GTSAM order);
+  roll and pitch may get their own, tighter sigma (``odometry_tilt_sigma_per_m``), as they do when gravity
+  factors hold them: the odometry then carries the tilt from keyframe to keyframe and gravity only removes
+  its slow drift, rather than each keyframe taking its own gravity measurement's noise.
 - Loop factors carry the verifier's information matrix under a robust kernel (Cauchy or Huber, width in
   whitened units). A new loop first enters as a plain Gaussian and iSAM2 iterates ``loop_iterations`` times:
   the rise of the total graph error (times two) is the loop's innovation chi2, i.e. how badly the loop and
@@ -11,6 +14,8 @@
   version, which keeps later contradicting loops from dragging the graph. (Adding a loop straight under a
   robust kernel fails the other way: odometry drift makes a true loop's whitened residual huge, and the kernel
   then ignores it.)
+- Gravity factors (``add_gravity``, GTSAM's ``AttitudeFactorPose3``) hold a keyframe's roll and pitch to the
+  up its scan measured (`loopclosure.gravity`), under a Huber kernel.
 - ``optimizer="gnc"`` replaces iSAM2 by batch Levenberg-Marquardt under graduated non-convexity (truncated
   least squares; the prior and odometry are known inliers): a loop whose GNC weight ends below 0.5 is removed.
 
@@ -35,6 +40,9 @@ from odometry.base.config import YamlConfig
 from odometry.base.errors import DataError, PoseMismatchError
 from odometry.base.geometry import interpolate_poses, invert, relative
 
+#: Least odometry roll/pitch sigma (rad) between two keyframes when a tilt sigma per metre is set.
+TILT_SIGMA_FLOOR = 1e-4
+
 
 class PoseGraphConfig(YamlConfig):
     """Noise models and optimiser of the pose graph (sigmas rotation first: radians, then metres)."""
@@ -48,6 +56,12 @@ class PoseGraphConfig(YamlConfig):
     odometry_trans_sigma_per_m: float = Field(0.02, gt=0, description="odometry translation sigma (m) per metre")
     odometry_min_rot_sigma: float = Field(2e-3, gt=0, description="odometry rotation sigma floor (rad)")
     odometry_min_trans_sigma: float = Field(0.02, gt=0, description="odometry translation sigma floor (m)")
+    odometry_tilt_sigma_per_m: float | None = Field(
+        None,
+        gt=0,
+        description="odometry roll and pitch sigma (rad) per metre, floored like rotation, for a sensor mounted z up; "
+        "None: the rotation sigma. The loop closer tightens it when gravity factors hold the tilt (GravityConfig)",
+    )
     robust_kernel: Literal["cauchy", "huber", "none"] = Field("cauchy", description="M-estimator on loop factors")
     robust_width: float = Field(
         5.0, gt=0, description="kernel width in whitened (sigma) units; wide enough for accepted loops to keep weight"
@@ -69,11 +83,14 @@ class PoseGraphConfig(YamlConfig):
 class Factor:
     """A factor as recorded beside GTSAM (GTSAM's graph is not easy to inspect or rebuild)."""
 
-    kind: str  # "prior", "odometry" or "loop"
+    kind: str  # "prior", "odometry", "loop" or "gravity"
     i: int
     j: int
     T: np.ndarray
     information: np.ndarray
+    #: A gravity factor's measured up (sensor frame) and the up of the world it must map onto.
+    up_sensor: np.ndarray | None = None
+    up_world: np.ndarray | None = None
     slot: int = -1
     active: bool = True
     robust: bool = True
@@ -85,6 +102,10 @@ class PoseGraph:
 
     def __init__(self, config: PoseGraphConfig | None = None):
         self.config = config or PoseGraphConfig()
+        self.restart()
+
+    def restart(self) -> None:
+        """Forget every variable and factor (the config stays): the graph is rebuilt from scratch."""
         self.factors: list[Factor] = []
         self._odometry: dict[int, np.ndarray] = {}
         self._stamps: dict[int, float] = {}
@@ -115,7 +136,7 @@ class PoseGraph:
             self.add_prior(id, odometry_pose)
         else:
             T = relative(self._odometry[previous], odometry_pose)
-            self.add_pose(id, self._current(previous) @ T, odometry_pose, stamp)
+            self.add_pose(id, self.pose(previous) @ T, odometry_pose, stamp)
             self.add_odometry(previous, id, T)
         self.optimize()
 
@@ -143,17 +164,60 @@ class PoseGraph:
         self._queue(Factor("prior", id, id, checked_pose(pose, id), np.diag(1.0 / sigmas**2)))
 
     def add_odometry(self, i: int, j: int, T_ij: np.ndarray, information: np.ndarray | None = None) -> None:
-        """Odometry between-factor; without ``information`` the distance-proportional default noise is used."""
+        """Odometry between-factor; without ``information`` the distance-proportional default noise is used
+        (its roll and pitch about the world's horizontal axes at keyframe ``j``'s current estimate)."""
         T_ij = checked_pose(T_ij, j)
         if information is None:
-            information = self.odometry_information(float(np.linalg.norm(T_ij[:3, 3])))
+            rotation = self.pose(j)[:3, :3] if j in self._initial else None
+            information = self.odometry_information(float(np.linalg.norm(T_ij[:3, 3])), rotation)
         self._queue(Factor("odometry", i, j, T_ij, np.asarray(information, dtype=np.float64)))
 
-    def odometry_information(self, distance: float) -> np.ndarray:
+    def odometry_information(self, distance: float, rotation: np.ndarray | None = None) -> np.ndarray:
+        """Information of an odometry factor over ``distance`` metres. With a tilt sigma, ``rotation`` (the later
+        keyframe's ``R_world_sensor``) turns the rotation noise into its body frame: tilt about the world's
+        horizontal axes, heading about its vertical. (A body-frame roll/pitch sigma on a sensor that is tilted
+        on a slope would let the pose graph buy the tilt that gravity asks for with the cheaper heading: the
+        route then bends.) Without ``rotation`` the sensor is taken to be level."""
         cfg = self.config
         rot = max(cfg.odometry_min_rot_sigma, cfg.odometry_rot_sigma_per_m * distance)
+        tilt = rot if cfg.odometry_tilt_sigma_per_m is None else cfg.odometry_tilt_sigma_per_m * distance
+        tilt = min(rot, max(tilt, TILT_SIGMA_FLOOR))
         trans = max(cfg.odometry_min_trans_sigma, cfg.odometry_trans_sigma_per_m * distance)
-        return np.diag(1.0 / np.array([rot] * 3 + [trans] * 3) ** 2)
+        information = np.diag(1.0 / np.array([tilt, tilt, rot] + [trans] * 3) ** 2)
+        if rotation is not None and tilt < rot:
+            # The between factor's rotation error lies in the sensor frame: Sigma_body = R^T Sigma_world R.
+            R = np.asarray(rotation, dtype=np.float64)
+            information[:3, :3] = R.T @ information[:3, :3] @ R
+        return information
+
+    def add_gravity(self, id: int, up_sensor: np.ndarray, covariance: np.ndarray, up_world: np.ndarray) -> None:
+        """Attitude factor (GTSAM's ``AttitudeFactorPose3``): keyframe ``id``'s rotation should map the up
+        measured in its sensor frame onto ``up_world``; ``covariance`` (3, 3, rad^2) is the measurement's tilt
+        covariance in the sensor frame (`loopclosure.gravity.UpEstimate`). Only roll and pitch are constrained,
+        under a Huber kernel of the loops' width."""
+        up_sensor, up_world = _unit(up_sensor, id), _unit(up_world, id)
+        rotation = self.pose(id)[:3, :3]
+        basis = np.asarray(gtsam.Unit3(up_world).basis())
+        world_covariance = basis.T @ rotation @ np.asarray(covariance, dtype=np.float64) @ rotation.T @ basis
+        information = np.linalg.inv(world_covariance + 1e-12 * np.eye(2))
+        record = Factor("gravity", id, id, np.eye(4), information, up_sensor=up_sensor, up_world=up_world)
+        self._queue(record)
+
+    def replace_prior(self, sigmas: np.ndarray) -> None:
+        """Give the first prior other sigmas (same pose), bringing the queued factors in with it in one iSAM2
+        update, so that the graph is never without one (as when gravity factors take over roll and pitch)."""
+        old = next(f for f in self.factors + self._pending_records if f.kind == "prior" and f.active)
+        self.add_prior(old.i, old.T, np.asarray(sigmas, dtype=np.float64))
+        old.active = False
+        if old.slot < 0:  # still queued: drop it from the queue
+            keep = [f for f in self._pending_records if f is not old]
+            self._pending_factors, self._pending_records = gtsam.NonlinearFactorGraph(), []
+            for f in keep:
+                self._queue(f)
+            self._flush()
+        else:
+            self._flush(remove=[old.slot])
+        self._iterate(1)
 
     def add_loop(self, i: int, j: int, T_ij: np.ndarray, information: np.ndarray, check: bool = True) -> bool:
         """Loop factor ``T_ij = T_i^-1 T_j``; True when it is consistent with the graph (else it is removed).
@@ -210,16 +274,22 @@ class PoseGraph:
                 out[id] = self._estimate.atPose3(X(id)).matrix()
         return out
 
+    def pose(self, id: int) -> np.ndarray:
+        """Current estimate of one keyframe pose (its initial guess until it is optimised)."""
+        if self._estimate.exists(X(id)):
+            return self._estimate.atPose3(X(id)).matrix()
+        return self._initial[id].copy()
+
     def loop_chi2(self, factor: Factor) -> float:
         """Whitened squared residual of a between-factor at the current estimate (no robust kernel)."""
-        Ti, Tj = (gtsam.Pose3(self._current(k)) for k in (factor.i, factor.j))
+        Ti, Tj = (gtsam.Pose3(self.pose(k)) for k in (factor.i, factor.j))
         error = gtsam.Pose3.Logmap(gtsam.Pose3(factor.T).between(Ti.between(Tj)))
         return float(error @ factor.information @ error)
 
     def position_covariance(self, id: int) -> np.ndarray:
         """(3, 3) marginal covariance of the keyframe's position in the world frame (iSAM2 only)."""
         cov = self._isam.marginalCovariance(X(id))
-        R = self._current(id)[:3, :3]
+        R = self.pose(id)[:3, :3]
         return R @ cov[3:, 3:] @ R.T
 
     @property
@@ -248,13 +318,13 @@ class PoseGraph:
         return interpolate_poses(kf_stamps, corrections, stamps) @ odometry_poses
 
     # ----------------------------------------------------------------- internals
-    def _current(self, id: int) -> np.ndarray:
-        if self._estimate.exists(X(id)):
-            return self._estimate.atPose3(X(id)).matrix()
-        return self._initial[id]
 
     def _noise(self, factor: Factor):
         base = gtsam.noiseModel.Gaussian.Information(factor.information)
+        if factor.kind == "gravity":  # convex: a tilted start is pulled back, not ignored as an outlier
+            return gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Huber.Create(self.config.robust_width), base
+            )
         if (
             factor.kind != "loop"
             or not factor.robust
@@ -270,6 +340,9 @@ class PoseGraph:
     def _gtsam_factor(self, factor: Factor):
         if factor.kind == "prior":
             return gtsam.PriorFactorPose3(X(factor.i), gtsam.Pose3(factor.T), self._noise(factor))
+        if factor.kind == "gravity":
+            up_world, up_sensor = gtsam.Unit3(factor.up_world), gtsam.Unit3(factor.up_sensor)
+            return gtsam.AttitudeFactorPose3(X(factor.i), up_world, self._noise(factor), up_sensor)
         return gtsam.BetweenFactorPose3(X(factor.i), X(factor.j), gtsam.Pose3(factor.T), self._noise(factor))
 
     def _queue(self, factor: Factor) -> None:
@@ -279,10 +352,10 @@ class PoseGraph:
         self._pending_factors.add(self._gtsam_factor(factor))
         self._pending_records.append(factor)
 
-    def _flush(self) -> None:
-        if self._pending_factors.size() == 0 and self._pending_values.size() == 0:
+    def _flush(self, remove: list[int] | None = None) -> None:
+        if self._pending_factors.size() == 0 and self._pending_values.size() == 0 and not remove:
             return
-        result = self._isam.update(self._pending_factors, self._pending_values)
+        result = self._isam.update(self._pending_factors, self._pending_values, remove or [])
         for record, slot in zip(self._pending_records, result.getNewFactorsIndices(), strict=True):
             record.slot = int(slot)
         self.factors.extend(self._pending_records)
@@ -312,7 +385,7 @@ class PoseGraph:
                 graph.add(self._gtsam_factor(f))
         values = gtsam.Values()
         for id in self._initial:
-            values.insert(X(id), gtsam.Pose3(self._current(id)))
+            values.insert(X(id), gtsam.Pose3(self.pose(id)))
         return float(graph.error(values))
 
     def _single(self, factor: Factor) -> gtsam.NonlinearFactorGraph:
@@ -329,7 +402,7 @@ class PoseGraph:
             graph.add(self._gtsam_factor(f))
         initial = gtsam.Values()
         for id in self._initial:
-            initial.insert(X(id), gtsam.Pose3(self._current(id)))
+            initial.insert(X(id), gtsam.Pose3(self.pose(id)))
         params = gtsam.GncLMParams()
         params.setLossType(gtsam.GncLossType.TLS)
         params.setKnownInliers([k for k, f in enumerate(active) if f.kind != "loop"])
@@ -340,6 +413,14 @@ class PoseGraph:
         for f, weight in zip(active, weights, strict=True):
             if f.kind == "loop" and weight < 0.5:
                 f.active = False
+
+
+def _unit(vector: np.ndarray, id: int) -> np.ndarray:
+    vector = np.asarray(vector, dtype=np.float64).reshape(-1)
+    norm = np.linalg.norm(vector) if vector.shape == (3,) else 0.0
+    if not (np.isfinite(norm) and norm > 0):
+        raise DataError(f"a direction must be a finite non-zero 3-vector, got {vector}", frame=id)
+    return vector / norm
 
 
 def checked_pose(pose: np.ndarray, id: int | None) -> np.ndarray:

@@ -60,6 +60,7 @@ class SlamPipeline:
         self.closer = LoopCloser(TimedDescriptor(descriptor, self.timer), config.loop_closer, sensor=sequence.sensor)
         self.timer.wrap(self.closer.verifier, "downsample", "icp_preparation")
         self.timer.wrap(self.closer.verifier, "verify", "verification")
+        self.timer.wrap(self.closer.gravity, "estimate", "gravity")
         self.timer.wrap(self.closer.graph, "add_keyframe", "pose_graph")
         self.timer.wrap(self.closer.graph, "add_loop", "pose_graph")
         self.stamps: list[float] = []
@@ -153,7 +154,10 @@ class SlamPipeline:
             return odometry.copy()
         if final:
             self.closer.graph.optimize(iterations=self.config.final_iterations)
-        return self.closer.graph.interpolate(self._stamps(), odometry)
+        poses = self.closer.graph.interpolate(self._stamps(), odometry)
+        # The loop closer's map is turned so that z is up (gravity factors); the outputs stay in the frame of the
+        # first scan, like the odometry and the ground truth beside them.
+        return odometry[0] @ invert(poses[0]) @ poses
 
     def _odometry(self) -> np.ndarray:
         return np.stack(self.odometry_poses) if self.odometry_poses else np.zeros((0, 4, 4))
