@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _processes import wait_until_gone
 from _street import write_street
 from typer.testing import CliRunner
 
@@ -59,14 +60,6 @@ def runs(tmp_path_factory):
         log.close()
 
 
-def process_alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-    return stat.rpartition(")")[2].split()[0] != "Z"
-
-
 def descendants(pid: int) -> list[int]:
     """Every process below ``pid`` (children, grandchildren...), from the parent field of /proc/*/stat."""
     parents = {}
@@ -97,13 +90,6 @@ def flushed_summary(process, out: Path, frames: int = 10, timeout_s: float = 180
             pass
         time.sleep(0.05)
     raise AssertionError(f"no flush with {frames} frames in {timeout_s} s")
-
-
-def wait_until_gone(pids: list[int], timeout_s: float = 10.0) -> list[int]:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and any(process_alive(pid) for pid in pids):
-        time.sleep(0.05)
-    return [pid for pid in pids if process_alive(pid)]
 
 
 def check_records(out: Path) -> dict:

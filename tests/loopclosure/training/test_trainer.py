@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _processes import wait_until_gone
 from _training_toy import FakeSession, ToyPointNet
 
 from loopclosure.training.config import TrainConfig
@@ -210,7 +211,6 @@ def test_scan_cache_key_follows_the_simulator_render_version(monkeypatch):
 
 
 def test_a_deadline_stops_after_one_step_with_a_state_that_resumes_exactly(tmp_path):
-    import time
 
     straight = Trainer(small_config(tmp_path / "a", batch_size=8), model=toy(), sequences=sessions(), quiet=True)
     straight.run()
@@ -356,7 +356,7 @@ def test_loader_processes_end_when_the_training_process_is_killed(tmp_path):
     script = tmp_path / "loaders.py"
     script.write_text(LOADERS)
     here = Path(__file__).resolve().parent
-    env = {**os.environ, "PYTHONPATH": str(here.parents[2])}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(here.parents[2]), str(here.parents[1])])}  # repo, tests
     trainer = subprocess.Popen(
         [sys.executable, str(script), str(here), str(tmp_path / "run")], env=env, stdout=subprocess.PIPE, text=True
     )
@@ -367,14 +367,4 @@ def test_loader_processes_end_when_the_training_process_is_killed(tmp_path):
     finally:
         trainer.kill()
         trainer.wait()
-    deadline = time.monotonic() + 30
-    while any(_running(p) for p in loaders) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not any(_running(p) for p in loaders)
-
-
-def _running(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
-    except (FileNotFoundError, ProcessLookupError):
-        return False
+    assert wait_until_gone(loaders, timeout_s=30.0) == []

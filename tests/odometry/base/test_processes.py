@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _processes import process_alive, wait_until_gone
 
 from odometry.base import processes
 from odometry.base.processes import StopRequested, deferring_stops, stop_on_signals, stopped_by
@@ -47,26 +48,6 @@ if __name__ == "__main__":
     print(" ".join(map(str, family)), flush=True)
     time.sleep(600)
 """
-
-
-def process_alive(pid: int) -> bool:
-    """The process exists and is not a zombie (a killed orphan may wait for its new parent to reap it)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-    return stat.rpartition(")")[2].split()[0] != "Z"
-
-
-def wait_until_gone(pids: list[int], timeout_s: float = 10.0) -> list[int]:
-    """The pids still alive after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        alive = [pid for pid in pids if process_alive(pid)]
-        if not alive:
-            return []
-        time.sleep(0.05)
-    return alive
 
 
 @posix_only
