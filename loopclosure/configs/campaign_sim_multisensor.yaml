@@ -1,20 +1,21 @@
 # A long, low-priority continuation of the shipped weights' training (train_sim_multisensor.yaml): same data and
 # model, warm-started from the installed default weights, checkpointed every 20 steps into the cache so that a
-# stopped run resumes exactly where it was. Recipe changes against the shipped run, for the revisits the held-out
-# benchmark (eval.bench.recall) found it weakest on: every cloud turned about its sensor by up to 180 deg and
-# moved ~2 m sideways (opposite direction 18 %, lateral 36 %, against same direction 72 % R@1), and positives
-# across LiDAR models too (cross-sensor 5 %).
+# stopped run resumes exactly where it was. Recipe of the run that made the shipped weights (v2, see the model
+# card): every cloud turned about its sensor by up to 180 deg and moved ~2 m sideways, positives across LiDAR
+# models too. This run (v3) keeps that and doubles the batch to 64: the truncated smooth-AP loss ranks each query
+# against the rest of its batch, so twice the negatives per query for the same compute per sample; lr 5e-4, x0.1
+# after epoch 7.
 # Run in the background:  make campaign   (nice 19, one thread; `touch OUT_DIR/PAUSE` holds it)
-# Then:  loopclosure-eval ... / python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v2/final.pt
+# Then:  python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v3/final.pt
 seed: 44
-epochs: 16
-batch_size: 32
+epochs: 10
+batch_size: 64
 chunk_size: 32
 val_chunk_size: 16
 val_every: 1
 device: auto
 threads: 1
-out_dir: ~/.cache/loopclosure/campaign/sim_multisensor_v2
+out_dir: ~/.cache/loopclosure/campaign/sim_multisensor_v3
 final_weights: null
 resume: true
 init_weights: default
@@ -103,7 +104,7 @@ loss:
   positives_per_query: 4
   similarity: euclidean
 optim:
-  lr: 0.001
+  lr: 0.0005
   weight_decay: 0.0001
-  milestones: [12]
+  milestones: [7]
   gamma: 0.1
