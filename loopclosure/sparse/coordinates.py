@@ -169,7 +169,9 @@ class CoordinateManager:
             reach = tuple(r + s for r, s in zip(kernel_reach(kernel_size, step), out_key.tensor_stride, strict=True))
             index = self._index(in_key, reach, None if same_set else out_key)
             if index.keys.device.type == "cpu":
-                kernel_map = build_neighbor_map(index, self.coordinates(in_key), out_coordinates, offsets)
+                kernel_map = build_neighbor_map(
+                    index, self.coordinates(in_key), out_coordinates, offsets, in_key.tensor_stride[-1]
+                )
             else:
                 kernel_map = build_kernel_map(index, out_coordinates, offsets, in_key.tensor_stride[-1])
         self._kernel_maps[cache_key] = kernel_map

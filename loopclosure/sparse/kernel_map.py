@@ -204,9 +204,15 @@ def build_kernel_map(
     return KernelMap(n_in, n_out, volume, identity, None, in_maps, out_maps, device)
 
 
-def build_neighbor_map(index: SortedIndex, in_coordinates: torch.Tensor, out_coordinates: torch.Tensor | None, offsets):
+def build_neighbor_map(
+    index: SortedIndex,
+    in_coordinates: torch.Tensor,
+    out_coordinates: torch.Tensor | None,
+    offsets: torch.Tensor,
+    last_axis_step: int,
+) -> KernelMap:
     """The CPU form of ``build_kernel_map``: the output rows' keys, sorted, merged with the input set's sorted
-    keys once per offset."""
+    keys, one cursor per column of offsets (``last_axis_step``: the input set's stride on the last axis)."""
     same_set = out_coordinates is None
     n_in = in_coordinates.shape[0]
     n_out = n_in if same_set else out_coordinates.shape[0]
@@ -223,20 +229,54 @@ def build_neighbor_map(index: SortedIndex, in_coordinates: torch.Tensor, out_coo
         else:
             query_keys, query_rows = _sorted_keys(index.linearizer.keys(out_coordinates).numpy())
         deltas = index.linearizer.delta(offsets).numpy()
-        # Within one set, row j is row i's neighbour at -d exactly when i is j's at d: look up one of each pair.
-        mirror = _mirror(offsets) if same_set else None
-        columns = np.array([k for k in range(volume) if mirror is None or k <= mirror[k]], dtype=np.int64)
+        rows_of_offsets = offsets.cpu().to(torch.int64).numpy()
+        members, heads, mirror_pairs = _lookup_plan(
+            rows_of_offsets.shape, rows_of_offsets.tobytes(), same_set, last_axis_step
+        )
         spans = parallel.blocks(n_out, _MAP_BLOCK_ROWS)
         parallel.run_blocks(
             spans,
             lambda a, b: kernels.sorted_neighbor_table(
-                keys, rows, query_keys, query_rows, deltas, columns, table, a, b
+                keys, rows, query_keys, query_rows, deltas, members, heads, table, a, b
             ),
         )
-        if mirror is not None:
-            pairs = np.array([(k, mirror[k]) for k in columns if mirror[k] != k], dtype=np.int64).reshape(-1, 2)
-            kernels.mirror_columns(table, pairs)
+        if len(mirror_pairs):
+            kernels.mirror_columns(table, mirror_pairs)
     return KernelMap(n_in, n_out, volume, identity, neighbors=table)
+
+
+@functools.lru_cache(maxsize=64)
+def _lookup_plan(
+    shape: tuple[int, ...], data: bytes, same_set: bool, last_axis_step: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which offsets ``sorted_neighbor_table`` looks up, in what order, and which it chains.
+
+    Offsets go column by column (all but the last component equal), ascending on the last axis; an offset one
+    ``last_axis_step`` beyond the previous one is chained to it. Within one set, row j is row i's neighbour at
+    -d exactly when i is j's at d: only one of each pair of mirrored columns is looked up (of the central
+    column, its non-negative half), and the pairs (looked up, mirror) fill the rest.
+    """
+    offsets = torch.from_numpy(np.frombuffer(data, dtype=np.int64).reshape(shape).copy())
+    rows = offsets.tolist()
+    mirror = _mirror(offsets) if same_set else None
+    members: list[int] = []
+    heads: list[bool] = []
+    for prefix, ks in _offset_columns(offsets).items():
+        if mirror is not None:
+            negated = tuple(-v for v in prefix)
+            if prefix > negated:
+                continue  # the mirror of a column looked up
+            if prefix == negated:
+                ks = [k for k in ks if rows[k][-1] >= 0]
+        for position, k in enumerate(ks):
+            members.append(k)
+            heads.append(position == 0 or rows[k][-1] - rows[ks[position - 1]][-1] != last_axis_step)
+    pairs = [] if mirror is None else [(k, mirror[k]) for k in members if mirror[k] != k]
+    return (
+        np.array(members, dtype=np.int64),
+        np.array(heads, dtype=np.bool_),
+        np.array(pairs, dtype=np.int64).reshape(-1, 2),
+    )
 
 
 def _sorted_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -22,29 +22,38 @@ _GOLDEN = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: cells of neighbour
 
 
 @numba.njit(**_JIT)
-def sorted_neighbor_table(keys, rows, query_keys, query_rows, deltas, columns, out, start, stop):
+def sorted_neighbor_table(keys, rows, query_keys, query_rows, deltas, members, heads, out, start, stop):
     """``out[query_rows[p], k]`` = the row whose key is ``query_keys[p] + deltas[k]``, or -1, for the positions p
-    in [start, stop) of the ascending ``query_keys`` and the offsets k in ``columns``.
+    in [start, stop) of the ascending ``query_keys`` and the offsets k in ``members``.
 
-    ``keys`` ascending, ``rows[j]`` the row of ``keys[j]``. A merge of sorted lists, one cursor per offset, so
-    the keys are read in order (1.65x faster than a hash lookup per pair on 25k LiDAR voxels, whose random
-    probes miss the cache).
+    ``keys`` ascending, ``rows[j]`` the row of ``keys[j]``. A merge of sorted lists, so the keys are read in
+    order (1.65x faster than a hash lookup per pair on 25k LiDAR voxels, whose random probes miss the cache).
+    Where ``heads[m]`` is False, offset ``members[m]`` is ``members[m - 1]`` moved one stride of the set along
+    the last axis: no key lies strictly between their targets, so its position is the previous one plus
+    whether that was hit, and only each head keeps a cursor (one per column of a 5x5x5 kernel, not per offset).
     """
     n = keys.shape[0]
-    cursors = np.empty(columns.shape[0], dtype=np.int64)
-    for c in range(columns.shape[0]):
-        cursors[c] = np.searchsorted(keys, query_keys[start] + deltas[columns[c]])
+    cursors = np.empty(members.shape[0], dtype=np.int64)
+    for m in range(members.shape[0]):
+        if heads[m]:
+            cursors[m] = np.searchsorted(keys, query_keys[start] + deltas[members[m]])
     for p in range(start, stop):
         query = query_keys[p]
         row = query_rows[p]
-        for c in range(columns.shape[0]):
-            k = columns[c]
+        j = 0
+        for m in range(members.shape[0]):
+            k = members[m]
             target = query + deltas[k]
-            j = cursors[c]
-            while j < n and keys[j] < target:
+            if heads[m]:
+                j = cursors[m]
+                while j < n and keys[j] < target:
+                    j += 1
+                cursors[m] = j
+            if j < n and keys[j] == target:
+                out[row, k] = rows[j]
                 j += 1
-            cursors[c] = j
-            out[row, k] = rows[j] if j < n and keys[j] == target else -1
+            else:
+                out[row, k] = -1
 
 
 @numba.njit(**_JIT)

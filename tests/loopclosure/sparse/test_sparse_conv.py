@@ -265,3 +265,30 @@ def test_the_per_offset_cuda_form_matches_the_cpu_tables(size, stride):
         kernel_gradient(features, grad, pair_map, kernel.shape),
         kernel_gradient(features, grad, table_map, kernel.shape),
     )
+
+
+@pytest.mark.parametrize(
+    ("size", "in_stride", "out_stride", "dilation"),
+    [(5, 1, 1, 1), (3, 2, 2, 1), (5, 1, 1, 3), (3, 2, 4, 2), (2, 1, 2, 1), (4, 1, 1, 1)],
+)
+def test_neighbour_tables_match_a_dictionary_lookup(size, in_stride, out_stride, dilation):
+    """Every table entry equals a brute-force lookup of the row at ``out + offset`` (dilated offsets are not
+    one set stride apart, so they cannot share a cursor; even kernels have no mirror)."""
+    from loopclosure.sparse.kernel_map import kernel_offsets
+
+    x = _input(1, stride=in_stride, seed=40 + size + dilation, density=0.5)
+    manager = x.coordinate_manager
+    out_key = (
+        manager.stride(x.coordinate_key, (out_stride // in_stride,) * 3) if out_stride > in_stride else x.coordinate_key
+    )
+    table = manager.kernel_map(x.coordinate_key, out_key, (size,) * 3, (dilation,) * 3).neighbors
+    row_of = {tuple(r): i for i, r in enumerate(x.C.tolist())}
+    offsets = kernel_offsets((size,) * 3, (in_stride * dilation,) * 3).tolist()
+    expected = np.array(
+        [
+            [row_of.get((r[0], *(c + o for c, o in zip(r[1:], offset, strict=True))), -1) for offset in offsets]
+            for r in manager.coordinates(out_key).tolist()
+        ]
+    )
+    assert (expected >= 0).sum() > len(expected)  # neighbours found beyond the centre
+    assert np.array_equal(table, expected)
