@@ -9,7 +9,7 @@ from odometry.base.files import atomic_write
 from odometry.base.pose_files import read_kitti_poses
 from odometry.datasets import open_sequence, parse_uri
 
-#: Written next to an export: the URI it holds.
+#: Written next to an export: the URI it holds (and a simulator's render version).
 SOURCE_FILE = "source_uri.txt"
 
 
@@ -18,7 +18,8 @@ def kitti_layout(uri: str, work_dir: Path, workers: int = 1) -> tuple[Path, str]
 
     A ``kitti:`` URI is used in place; anything else is exported into ``work_dir/kitti`` with
     `odometry.sim.export_kitti` (rendering in ``workers`` processes), reused only when `SOURCE_FILE` there names
-    the same URI.
+    the same URI and, for a simulated sequence, the same render version (a changed simulator renders other
+    scans from the same URI).
     """
     parsed = parse_uri(uri)
     if parsed.scheme == "kitti":
@@ -29,15 +30,20 @@ def kitti_layout(uri: str, work_dir: Path, workers: int = 1) -> tuple[Path, str]
         return root, f"{int(seq):02d}" if seq.isdigit() else seq
     root = work_dir / "kitti"
     source = root / SOURCE_FILE
-    # A folder exported from another URI would silently score the baselines on the wrong sequence.
-    if not (source.is_file() and source.read_text().strip() == uri and (root / "sequences/00/times.txt").is_file()):
+    sequence = open_sequence(uri)
+    version = getattr(sequence, "render_version", None)
+    identity = uri if version is None else f"{uri}\nrender {version}"
+    # A folder exported from another URI or simulator would silently score the baselines on the wrong scans.
+    if not (
+        source.is_file() and source.read_text().strip() == identity and (root / "sequences/00/times.txt").is_file()
+    ):
         from odometry.sim import export_kitti
 
         if root.exists():
             shutil.rmtree(root)
-        export_kitti(open_sequence(uri), root, seq="00", workers=workers)
+        export_kitti(sequence, root, seq="00", workers=workers)
         with atomic_write(source) as handle:  # last, so an interrupted export is redone
-            handle.write(uri + "\n")
+            handle.write(identity + "\n")
     return root, "00"
 
 

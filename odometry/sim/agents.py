@@ -1,4 +1,4 @@
-"""Moving agents (pedestrians, cars) as oriented boxes on straight back-and-forth paths.
+"""Moving agents (pedestrians, cars) as oriented boxes driving along polylines.
 
 They are intersected exactly per ray at each ray's firing time, so a car passing the sensor during a
 sweep is smeared the way it is in real scans. Only rays whose azimuth points at an agent are tested.
@@ -6,7 +6,7 @@ sweep is smeared the way it is in real scans. Only rays whose azimuth points at 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -17,13 +17,13 @@ from odometry.sim.world import CURB_HEIGHT_M
 
 @dataclass
 class AgentBoxes:
-    """K agents moving on segments ``start -> end``, yaw along the motion.
+    """K agents moving along polylines, yaw along the motion.
 
-    Pedestrians walk back and forth; cars (``wrap``) drive to the end and start over (their streets end
+    Pedestrians walk back and forth; cars (``wrap``) drive to the end and start over (their paths end
     beyond the sensor's reach, so the jump is not seen).
 
     Attributes:
-        start, end: (K, 2) endpoints of the path of each box's centre.
+        paths: K polylines (P_k >= 2, 2) of each box's bottom centre, in the order it drives them.
         lift: (K,) height of the bottom face above the terrain.
         speed: (K,) metres per second.
         phase: (K,) metres already travelled at time 0.
@@ -33,8 +33,7 @@ class AgentBoxes:
         terrain: the ground they move on.
     """
 
-    start: np.ndarray
-    end: np.ndarray
+    paths: list[np.ndarray]
     lift: np.ndarray
     speed: np.ndarray
     phase: np.ndarray
@@ -42,39 +41,53 @@ class AgentBoxes:
     material: np.ndarray
     wrap: np.ndarray
     terrain: Terrain | None
+    _arcs: list[np.ndarray] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.paths = [np.asarray(path, dtype=np.float64).reshape(-1, 2) for path in self.paths]
+        self._arcs = [
+            np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]) for p in self.paths
+        ]
 
     def __len__(self) -> int:
-        return len(self.start)
+        return len(self.paths)
+
+    @property
+    def start(self) -> np.ndarray:
+        """(K, 2) first point of each path."""
+        return np.array([path[0] for path in self.paths]).reshape(-1, 2)
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.array([arc[-1] for arc in self._arcs])
 
     @classmethod
     def empty(cls) -> AgentBoxes:
-        flat = np.zeros((0, 2))
         return cls(
-            flat,
-            flat,
-            np.zeros(0),
-            np.zeros(0),
-            np.zeros(0),
-            np.zeros((0, 3)),
-            np.zeros(0, int),
-            np.zeros(0, bool),
-            None,
+            [], np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 3)), np.zeros(0, int), np.zeros(0, bool), None
         )
 
     def subset(self, keep: np.ndarray) -> AgentBoxes:
-        fields = ("start", "end", "lift", "speed", "phase", "size", "material", "wrap")
-        return AgentBoxes(*(getattr(self, f)[keep] for f in fields), terrain=self.terrain)
+        rows = np.arange(len(self))[keep]
+        fields = ("lift", "speed", "phase", "size", "material", "wrap")
+        return AgentBoxes(
+            [self.paths[k] for k in rows], *(getattr(self, f)[rows] for f in fields), terrain=self.terrain
+        )
 
     def state(self, times: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Bottom-centre positions (T, 3) and unit heading (T, 3) of agent k at ``times``."""
-        span = self.end[k] - self.start[k]
-        length = max(float(np.linalg.norm(span)), 1e-6)
+        path, arc = self.paths[k], self._arcs[k]
+        length = max(float(arc[-1]), 1e-6)
         period = length if self.wrap[k] else 2.0 * length
         travelled = (self.phase[k] + self.speed[k] * np.asarray(times)) % period
         forward = travelled <= length
         s = np.where(forward, travelled, 2.0 * length - travelled)
-        heading = np.where(forward[:, None], span / length, -span / length)
-        xy = self.start[k] + (s / length)[:, None] * span
+        piece = np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(path) - 2)
+        span = path[piece + 1] - path[piece]
+        piece_length = np.maximum(arc[piece + 1] - arc[piece], 1e-6)
+        xy = path[piece] + ((s - arc[piece]) / piece_length)[:, None] * span
+        direction = span / piece_length[:, None]
+        heading = np.where(forward[:, None], direction, -direction)
         z = self.terrain.height(xy[:, 0], xy[:, 1]) + self.lift[k]
         return np.column_stack([xy, z]), np.column_stack([heading, np.zeros(len(heading))])
 
@@ -196,8 +209,7 @@ def town_agents(
     starts, ends = np.array(starts).reshape(-1, 2), np.array(ends).reshape(-1, 2)
     lengths = np.linalg.norm(ends - starts, axis=1)
     return AgentBoxes(
-        start=starts,
-        end=ends,
+        paths=[np.stack([a, b]) for a, b in zip(starts, ends, strict=True)],
         # Pedestrians walk on the sidewalk, a curb higher than the road.
         lift=np.array([CURB_HEIGHT_M if m == Material.CLOTH else 0.0 for m in mats]).reshape(-1),
         speed=np.array(speeds),

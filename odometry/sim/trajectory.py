@@ -15,7 +15,8 @@ The window: ``start=K`` skips the first K poses (frame 0 is then a sweep that en
 it (the file's own path where it has one, a straight road beyond its ends): a recording starts in motion,
 in the middle of a street. The streets (`odometry.sim.street`, `odometry.sim.lots`): a road with lane
 markings under the path (the path keeps to the right lane), side streets branching off it, and along every
-road a parking lane, a sidewalk and lots, with the irregular spacing of real streets.
+road a parking lane, a sidewalk and lots, with the irregular spacing of real streets. With ``agents=1`` (the
+default) cars come the other way and people walk the sidewalks (`route_agents`).
 """
 
 from __future__ import annotations
@@ -29,13 +30,14 @@ from scipy.spatial import cKDTree
 from odometry.base.errors import ConfigError, DataError, FileFormatError
 from odometry.base.pose_files import read_trajectory
 from odometry.base.sensors import get_sensor
+from odometry.sim.agents import AgentBoxes
 from odometry.sim.ground import GridTerrain, RoadFit, fit_road, path_samples
 from odometry.sim.layout import TOWN
 from odometry.sim.lots import lay_out, side_streets
 from odometry.sim.materials import Material
 from odometry.sim.routes import RecordedRoute
 from odometry.sim.scenarios import Plan, SimOptions
-from odometry.sim.street import Polyline, mark_revisits
+from odometry.sim.street import OPEN_ROAD_SPEED_MPS, Polyline, mark_revisits
 from odometry.sim.world import CURB_HEIGHT_M, PAINT_LIFT_M, MeshBuilder, World, quads
 
 #: cam0 axes -> vehicle axes: x_vehicle = z_cam, y_vehicle = -x_cam, z_vehicle = -y_cam.
@@ -48,8 +50,13 @@ LANE_M = TOWN.lane_offset_m
 CORRIDOR_M = 90.0
 #: Road built before and after the rendered window.
 LEAD_M = 120.0
-#: Version of the street worlds (`Plan.world_version`): 2 has turbid foliage, gardens and fewer parked cars.
-STREETS_VERSION = "streets2"
+#: Version of the street worlds (`Plan.world_version`): 2 has turbid foliage, gardens and fewer parked cars;
+#: 3 has moving traffic (`route_agents`).
+STREETS_VERSION = "streets3"
+#: Traffic along a recorded route (``agents=1``): cars in the oncoming lane per kilometre of road (KITTI's
+#: residential drives meet one every few hundred metres) and people per kilometre of sidewalk.
+ONCOMING_CARS_PER_KM = 5.0
+PEDESTRIANS_PER_KM = 10.0
 
 
 def load_poses(path: str, fmt: str = "auto", frame: str = "auto") -> tuple[np.ndarray, np.ndarray]:
@@ -192,9 +199,46 @@ def _markings(mesh: MeshBuilder, terrain, centre, tangent, left) -> None:
     mesh.add(quads(np.concatenate([quad, z[..., None]], axis=-1)), Material.PAINT)
 
 
-def plan_trajectory(opts: SimOptions) -> Plan:
-    from odometry.sim.agents import AgentBoxes
+def route_agents(main: Polyline, terrain, rng: np.random.Generator) -> AgentBoxes:
+    """Cars in the oncoming lane of the route's road, each driving all of it at its own steady speed, and
+    people walking up and down stretches of its sidewalks (not along open roads).
 
+    No car drives in the route's own lane: one at a steady speed would run into the recorded vehicle where
+    it stops. A car starts over at the far end of the road, `LEAD_M` beyond the rendered window.
+    """
+    km = main.length / 1000.0
+    cars = int(rng.poisson(ONCOMING_CARS_PER_KM * km))
+    lane = main.at(np.arange(0.0, main.length, 2.0), LANE_M)[0][::-1]
+    cruise = float(np.median(main.speed[main.speed > 1.0])) if bool((main.speed > 1.0).any()) else 10.0
+    paths = [lane] * cars
+    speeds = list(cruise * rng.uniform(0.75, 1.1, cars))
+    sizes = [[rng.uniform(4.0, 4.8), 1.8, rng.uniform(1.4, 1.6)] for _ in range(cars)]
+    phases = list(rng.uniform(0.0, main.length, cars))
+    walkers = 0
+    for _ in range(int(rng.poisson(PEDESTRIANS_PER_KM * km))):
+        s0 = rng.uniform(0.0, max(main.length - 60.0, 1.0))
+        if main.speed_at(s0) > OPEN_ROAD_SPEED_MPS:
+            continue
+        walk = rng.uniform(20.0, 60.0)
+        offset = rng.choice([-1.0, 1.0]) * (ROAD_HALF_M + rng.uniform(0.6, SIDEWALK_M - 0.4))
+        paths.append(main.at(np.linspace(s0, s0 + walk, 16), offset)[0])
+        speeds.append(rng.uniform(0.9, 1.6))
+        sizes.append([0.5, 0.6, rng.uniform(1.55, 1.9)])
+        phases.append(rng.uniform(0.0, 2.0 * walk))
+        walkers += 1
+    return AgentBoxes(
+        paths=paths,
+        lift=np.array([0.0] * cars + [CURB_HEIGHT_M] * walkers),
+        speed=np.array(speeds),
+        phase=np.array(phases),
+        size=np.array(sizes).reshape(-1, 3),
+        material=np.array([Material.CAR_PAINT] * cars + [Material.CLOTH] * walkers, dtype=np.int64),
+        wrap=np.array([True] * cars + [False] * walkers),
+        terrain=terrain,
+    )
+
+
+def plan_trajectory(opts: SimOptions) -> Plan:
     stamps, poses = load_poses(opts.poses, opts.format, opts.frame)
     if not 0 <= opts.start < len(poses) - 1:
         raise ConfigError(f"start={opts.start}: the trajectory has {len(poses)} poses")
@@ -211,7 +255,7 @@ def plan_trajectory(opts: SimOptions) -> Plan:
         route,
         key,
         partial(build_streets, fit.terrain, main, opts.seed),
-        AgentBoxes.empty(),
+        route_agents(main, fit.terrain, np.random.default_rng([opts.seed, 272])) if opts.agents else AgentBoxes.empty(),
         opts.seed,
         world_version=STREETS_VERSION,
     )

@@ -157,6 +157,26 @@ def test_an_export_is_redone_for_another_uri(tmp_path, monkeypatch):
     assert (tmp_path / "kitti" / export.SOURCE_FILE).read_text().strip() == "sim:town?frames=4"
 
 
+def test_an_export_is_redone_when_the_simulator_renders_otherwise(tmp_path, monkeypatch):
+    """Same URI, another render version (the streets changed): the old scans are not reused."""
+    written = []
+
+    class Rendered:
+        def __init__(self, version):
+            self.render_version = version
+
+    def fake_export(sequence, root, seq, workers=1):
+        written.append(sequence.render_version)
+        (root / "sequences" / seq).mkdir(parents=True)
+        (root / "sequences" / seq / "times.txt").write_text("0.1\n")
+
+    monkeypatch.setattr("odometry.sim.export_kitti", fake_export)
+    for version in ("3.streets2", "3.streets2", "3.streets3"):
+        monkeypatch.setattr(export, "open_sequence", lambda uri, version=version: Rendered(version))
+        export.kitti_layout("sim:trajectory?poses=00.txt", tmp_path)
+    assert written == ["3.streets2", "3.streets3"]
+
+
 def test_ratios_divide_our_last_scored_run_by_each_row():
     rows = [MethodRow(n, None, None) for n in ("KISS-ICP odometry", "ours + scancontext", "ours + minkunext-si", "b")]
     figures = {

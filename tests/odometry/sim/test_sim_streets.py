@@ -147,9 +147,12 @@ CLASSES = {
 
 
 def test_streets_are_green_like_real_ones(street):
+    # What the streets are built of: without the moving traffic, a car passing at one of four frames would
+    # swing the shares by 15 points.
+    static = open_sequence(street.uri + "&agents=0")
     counts = dict.fromkeys(CLASSES, 0)
     for index in (40, 130, 220, 310):
-        sweep = street.render(index)
+        sweep = static.render(index)
         above = sweep.materials[sweep.points[:, 2] > 0.3 - 1.73]  # higher than a curb above the road
         for name, materials in CLASSES.items():
             counts[name] += int(np.isin(above, materials).sum())
@@ -158,3 +161,41 @@ def test_streets_are_green_like_real_ones(street):
     assert share["vegetation"] > 0.5 * SEMANTIC_KITTI_ABOVE_GROUND["vegetation"]
     assert share["car"] < 4 * SEMANTIC_KITTI_ABOVE_GROUND["car"]
     assert share["building"] < 2.5 * SEMANTIC_KITTI_ABOVE_GROUND["building"]
+
+
+def test_traffic_comes_the_other_way_and_people_keep_to_the_sidewalks(street):
+    """``agents=1`` (the default): cars drive the oncoming lane against the route, people walk the sidewalks,
+    nothing moves in the route's own lane, and the scans see the cars pass; ``agents=0``: nothing moves."""
+    agents = street.plan.agents
+    cars = agents.material == Material.CAR_PAINT
+    assert cars.any() and (~cars).any()
+    path, heading = street.gt_poses[:, :2, 3], street.gt_poses[:, :2, 0]
+    tree = cKDTree(path)
+    times = np.linspace(0.0, street.stamps[-1], 200)
+    for k in range(len(agents)):
+        position, direction = agents.state(times, k)
+        _, nearest = tree.query(position[:, :2])
+        beside = (nearest > 0) & (nearest < len(path) - 1)  # beside the recorded path, not beyond its ends
+        if not beside.any():
+            continue
+        left = np.column_stack([-heading[nearest, 1], heading[nearest, 0]])
+        from_centre = ((position[:, :2] - path[nearest]) * left).sum(1)[beside] - 1.75
+        if cars[k]:
+            assert np.abs(from_centre - 1.75).max() < 0.3  # the middle of the oncoming lane
+            assert ((direction[:, :2] * heading[nearest]).sum(1)[beside] < -0.9).all()
+        else:
+            assert np.abs(from_centre).min() > 5.7  # behind the curb
+    assert len(open_sequence(street.uri + "&agents=0").plan.agents) == 0
+    # The frame where a car passes closest: its returns are there with traffic and not without.
+    car_ids = np.flatnonzero(cars)
+    gaps = np.array([np.linalg.norm(agents.state(street.stamps, k)[0][:, :2] - path, axis=1) for k in car_ids])
+    car, frame = np.unravel_index(np.argmin(gaps), gaps.shape)
+    assert gaps[car, frame] < 15.0
+    where = agents.state(street.stamps[frame : frame + 1], car_ids[car])[0][0]
+    counts = []
+    for sequence in (street, open_sequence(street.uri + "&agents=0")):
+        scan = sequence[frame]
+        world = scan.points @ sequence.gt_poses[frame][:3, :3].T + sequence.gt_poses[frame][:3, 3]
+        body = (world[:, 2] > where[2] + 0.4) & (world[:, 2] < where[2] + 1.3)  # above the road, below the roof
+        counts.append(int((body & (np.linalg.norm(world[:, :2] - where[:2], axis=1) < 1.5)).sum()))
+    assert counts[0] > 30 and counts[1] < 5
