@@ -16,6 +16,11 @@ as it does on real data, and never diverge.
   HDL-64E's 0.22 deg elevation bias as it does KITTI's; without it the bent ground adds a height drift the
   real figures do not have). ``DIR`` defaults to ``$LOOPCLOSURE_TEST_DATA``; without it the routes are
   skipped.
+- The same estimate scored as KITTI scores real odometry, against the trajectory file itself
+  (``kiss_icp_segment_error_vs_file_pct_RR``), and the file against the simulator's ground truth
+  (``ground_truth_height_error_pct_RR``). The simulator drives a road consistent with the file's
+  orientations (`odometry.sim.ground`); the file's GPS heights are not, and a real odometry scored against
+  them carries their error: the real 0.49 % includes it, the simulated ground truth does not.
 
 ``--quick`` times fewer scans, estimates the demo wall time from the per-scan time (marked so in the JSON:
 ``demo_sequence_estimated`` = 1), runs KISS-ICP on the first 250 frames of the town and on the first
@@ -35,10 +40,12 @@ from pathlib import Path
 import numpy as np
 
 from eval.bench.common import machine_info, print_table, save_benchmark
+from odometry.base.geometry import interpolate_poses
 from odometry.base.progress import progress_bar
 from odometry.base.trajectory_metrics import kitti_segment_error, kitti_segments
 from odometry.datasets import open_sequence
 from odometry.datasets.kitti import correct_kitti_scan
+from odometry.sim.trajectory import load_poses
 
 # The town with its default HDL-64E (`loopclosure slam` without argument renders it with a VLP-16).
 DEMO_URI = "sim:town"
@@ -61,9 +68,12 @@ def seconds_per_scan(sensor: str, frames: int) -> tuple[float, int]:
     return float(np.median(times)), seq.sim_sensor.beams * seq.sim_sensor.columns
 
 
-def kiss_icp_run(uri: str, frames: int | None, label: str, kitti_correction: bool = False) -> dict:
+def kiss_icp_run(
+    uri: str, frames: int | None, label: str, kitti_correction: bool = False, poses_file: Path | None = None
+) -> dict:
     """Generate the frames and run KISS-ICP (default config, max range of the sensor) on them; its errors
-    against the ground truth. ``kitti_correction`` raises each scan as KISS-ICP's KITTI reader does.
+    against the ground truth. ``kitti_correction`` raises each scan as KISS-ICP's KITTI reader does. With the
+    ``poses_file`` a ``sim:trajectory`` URI drives along, also its errors against that file's own poses.
 
     The first frame builds the world, so ``generate_s`` and ``world_s`` include the build when nothing
     rendered this world before in the process (`main` runs the town first; each route is a world of its own).
@@ -97,7 +107,15 @@ def kiss_icp_run(uri: str, frames: int | None, label: str, kitti_correction: boo
     segments = kitti_segment_error(gt, est)
     hundred = kitti_segments(gt, est, lengths=(100.0,))
     deviation = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
+    vs_file = {}
+    if poses_file is not None:
+        recorded = recorded_poses(seq, poses_file)
+        vs_file = {
+            "t_err_vs_file_pct": kitti_segment_error(recorded, est)["t_pct"],
+            "file_vs_gt_pct": kitti_segment_error(gt, recorded)["t_pct"],
+        }
     return {
+        **vs_file,
         "frames": len(seq),
         "path_m": seq.path_length(),
         "generate_s": generate_s,
@@ -114,6 +132,14 @@ def kiss_icp_run(uri: str, frames: int | None, label: str, kitti_correction: boo
     }
 
 
+def recorded_poses(seq, poses_file: Path) -> np.ndarray:
+    """The trajectory file's own poses (heights as recorded) at the frames of a ``sim:trajectory`` sequence,
+    relative to the first frame: what the simulated ground truth would be without its road fit."""
+    stamps, poses = load_poses(str(poses_file), seq.options.format, seq.options.frame)
+    recorded = interpolate_poses(stamps - stamps[seq.options.start], poses, seq.stamps)
+    return np.linalg.inv(recorded[0]) @ recorded
+
+
 def route_figures(
     data: Path, routes: tuple[str, ...], frames: int | None, start: int = 0
 ) -> tuple[dict[str, float], list[tuple], dict]:
@@ -125,11 +151,12 @@ def route_figures(
     for route in routes:
         poses = data / "kitti_gt_poses" / f"{route}.txt"
         uri = ROUTE_URI.format(poses=poses) + (f"&start={start}" if start else "")
-        run = kiss_icp_run(uri, frames, f"route {route}", kitti_correction=True)
+        run = kiss_icp_run(uri, frames, f"route {route}", kitti_correction=True, poses_file=poses)
         runs[route] = run
         for name, key in (
             ("error_80_m", "error_80_m"),
             ("segment_error_pct", "t_err_pct"),
+            ("segment_error_vs_file_pct", "t_err_vs_file_pct"),
             ("rotation_error_deg_per_100m", "r_err_deg_per_100m"),
             ("worst_100m_pct", "worst_100m_pct"),
             ("max_deviation_m", "max_deviation_m"),
@@ -137,6 +164,7 @@ def route_figures(
             ("path_m", "path_m"),
         ):
             figures[f"kiss_icp_{name}_{route}"] = float(run[key])
+        figures[f"ground_truth_height_error_pct_{route}"] = float(run["file_vs_gt_pct"])
         figures[f"kiss_icp_start_{route}"] = float(start)
         figures[f"sim_world_s_{route}"] = run["world_s"]
         figures[f"sim_s_per_frame_{route}"] = run["render_s_per_frame"]
@@ -145,6 +173,7 @@ def route_figures(
                 f"route {route}",
                 run["error_80_m"],
                 run["t_err_pct"],
+                run["t_err_vs_file_pct"],
                 run["worst_100m_pct"],
                 run["max_deviation_m"],
                 f"{run['frames']} frames from {start}, {run['path_m']:.0f} m; world {run['world_s']:.0f} s, "
@@ -243,7 +272,15 @@ def main() -> None:
         figures.update(route_figs)
         if args.plot:
             plot_routes(runs, args.plot)
-        headers = ["route", "error after 80 frames [m]", "segment error [%]", "worst 100 m [%]", "max dev [m]", "run"]
+        headers = [
+            "route",
+            "error after 80 frames [m]",
+            "segment error [%]",
+            "vs the file [%]",
+            "worst 100 m [%]",
+            "max dev [m]",
+            "run",
+        ]
         print_table("KISS-ICP on KITTI's routes (targets: < 1 m, 0.3-1.5 %)", headers, route_rows)
     save_benchmark(args.json, figures, machine_info())
 
