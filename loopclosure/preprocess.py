@@ -27,6 +27,7 @@ import numpy as np
 
 from loopclosure.sparse import kernels
 from odometry.base.errors import ConfigError, DataError, EmptyScanError, NonFiniteError
+from odometry.base.processes import keep_freed_memory
 from odometry.base.sensors import SensorProfile, get_sensor
 
 SPHERICAL_QUANTIZATION: tuple[float, float, float] = (0.1, 2.0, 1.875)
@@ -304,6 +305,7 @@ def prepare_points(
     frame: int | None = None,
 ) -> PreparedPoints:
     """Filter and convert one scan (steps 1-4 of the module docstring)."""
+    keep_freed_memory()  # the scan's arrays reuse the last scan's pages instead of faulting in fresh ones
     config = config or PreprocessConfig()
     sensor = get_sensor(sensor)
     if config.uses_intensity and intensity is None:

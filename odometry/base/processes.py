@@ -172,3 +172,32 @@ def _end_at_end_of_file(reader: Connection) -> None:
     except (EOFError, OSError):
         pass
     os._exit(ORPHAN_EXIT_CODE)
+
+
+# glibc's mallopt parameters, and the bounds its own dynamic thresholds reach on 64-bit systems
+# (DEFAULT_MMAP_THRESHOLD_MAX, and twice it for trimming).
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD_BYTES = 32 << 20
+_TRIM_THRESHOLD_BYTES = 64 << 20
+_freed_memory_kept: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Let the C library keep up to 64 MB of freed heap for the next allocations instead of returning it at once.
+
+    Preprocessing a scan allocates and frees about 15 MB of arrays; with glibc's starting thresholds each of
+    them comes from fresh pages, and on a 124k-point HDL-64E scan the page faults took longer than the
+    arithmetic (13.4 -> 6.5 ms per scan, 36 -> 28 ms per descriptor). The values set are the bounds glibc's
+    own thresholds grow to; the process holds at most 64 MB more than it uses. Process-wide, set once (the
+    first preprocessing does); False where the C library has no ``mallopt`` (not glibc).
+    """
+    global _freed_memory_kept
+    if _freed_memory_kept is None:
+        try:
+            mallopt = ctypes.CDLL(None).mallopt
+            _freed_memory_kept = bool(
+                mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_BYTES) and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_BYTES)
+            )
+        except (OSError, AttributeError):
+            _freed_memory_kept = False
+    return _freed_memory_kept

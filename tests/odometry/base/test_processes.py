@@ -169,3 +169,29 @@ def test_a_pool_of_tied_workers_ends_when_the_pool_is_terminated(tmp_path):
     done = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["6", "6", "6"]
+
+
+_RSS_KEPT_AFTER_FREE = """
+import sys, numpy as np
+from odometry.base.processes import keep_freed_memory
+if sys.argv[1] == "keep":
+    assert keep_freed_memory() and keep_freed_memory()
+def resident():
+    return int(open("/proc/self/statm").read().split()[1]) * 4096
+before = resident()
+block = np.ones(20 << 17)  # 20 MiB
+del block
+print((resident() - before) >> 20)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt and /proc are Linux's")
+def test_freed_scan_sized_arrays_stay_with_the_process():
+    """A freed 20 MiB array goes back to the system by default; after keep_freed_memory its pages stay for the
+    next scan's arrays."""
+    kept = []
+    for mode in ("default", "keep"):
+        run = subprocess.run([sys.executable, "-c", _RSS_KEPT_AFTER_FREE, mode], capture_output=True, text=True)
+        assert run.returncode == 0, run.stderr
+        kept.append(int(run.stdout))
+    assert kept[0] < 5 and kept[1] >= 19
