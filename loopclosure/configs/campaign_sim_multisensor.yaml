@@ -1,21 +1,21 @@
 # A long, low-priority continuation of the shipped weights' training (train_sim_multisensor.yaml): same data and
 # model, warm-started from the installed default weights, checkpointed every 20 steps into the cache so that a
-# stopped run resumes exactly where it was. Recipe of the run that made the shipped weights (v2, see the model
-# card): every cloud turned about its sensor by up to 180 deg and moved ~2 m sideways, positives across LiDAR
-# models too. This run (v3) keeps that and doubles the batch to 64: the truncated smooth-AP loss ranks each query
-# against the rest of its batch, so twice the negatives per query for the same compute per sample; lr 5e-4, x0.1
-# after epoch 7.
+# stopped run resumes exactly where it was. Recipe of the runs that made the shipped weights (the model card's
+# stages 2 and 3): every cloud turned about its sensor by up to 180 deg and moved ~2 m sideways, positives across
+# LiDAR models too; stage 3 doubled the batch to 64 (the truncated smooth-AP loss ranks each query against the rest
+# of its batch) and beat stage 2 in every validation cell. This run (v4) doubles it again, to 128; lr 5e-4, x0.1
+# after epoch 7, 10 epochs.
 # Run in the background:  make campaign   (nice 19, one thread; `touch OUT_DIR/PAUSE` holds it)
-# Then:  python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v3/final.pt
+# Then:  python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v4/final.pt
 seed: 44
 epochs: 10
-batch_size: 64
+batch_size: 128
 chunk_size: 32
 val_chunk_size: 16
 val_every: 1
 device: auto
 threads: 1
-out_dir: ~/.cache/loopclosure/campaign/sim_multisensor_v3
+out_dir: ~/.cache/loopclosure/campaign/sim_multisensor_v4
 final_weights: null
 resume: true
 init_weights: default
