@@ -19,6 +19,16 @@ from odometry.base.processes import StopRequested, deferring_stops, stop_on_sign
 ROOT = Path(__file__).resolve().parents[3]
 posix_only = pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="POSIX signals")
 
+
+@pytest.fixture
+def ctrl_c_raises():
+    """Ctrl-C as a terminal session has it: a process started in the background without job control inherits an
+    ignored SIGINT, which Python and `deferring_stops` leave ignored."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 # A parent that starts two tied children (one of which starts a tied grandchild), prints their pids, then
 # waits to be killed. ``sys.argv[1]`` == "pipe" leaves the kernel's parent-death signal out.
 FAMILY = """
@@ -111,7 +121,7 @@ def test_an_application_handler_is_left_alone():
 
 
 @posix_only
-def test_a_stop_during_writing_waits_for_the_block_to_end():
+def test_a_stop_during_writing_waits_for_the_block_to_end(ctrl_c_raises):
     done = []
     with pytest.raises(StopRequested):
         with stop_on_signals():
@@ -129,7 +139,7 @@ def test_a_stop_during_writing_waits_for_the_block_to_end():
 
 
 @posix_only
-def test_a_second_ctrl_c_cuts_the_writing_short():
+def test_a_second_ctrl_c_cuts_the_writing_short(ctrl_c_raises):
     done = []
     with pytest.raises(KeyboardInterrupt):
         with deferring_stops():
