@@ -229,10 +229,7 @@ def build_neighbor_map(
         else:
             query_keys, query_rows = _sorted_keys(index.linearizer.keys(out_coordinates).numpy())
         deltas = index.linearizer.delta(offsets).numpy()
-        rows_of_offsets = offsets.cpu().to(torch.int64).numpy()
-        members, heads, mirror_pairs = _lookup_plan(
-            rows_of_offsets.shape, rows_of_offsets.tobytes(), same_set, last_axis_step
-        )
+        members, heads, mirror_pairs = _lookup_plan(*_offsets_key(offsets), same_set, last_axis_step)
         spans = parallel.blocks(n_out, _MAP_BLOCK_ROWS)
         parallel.run_blocks(
             spans,
@@ -258,7 +255,7 @@ def _lookup_plan(
     """
     offsets = torch.from_numpy(np.frombuffer(data, dtype=np.int64).reshape(shape).copy())
     rows = offsets.tolist()
-    mirror = _mirror(offsets) if same_set else None
+    mirror = _mirror_of_rows(shape, data) if same_set else None
     members: list[int] = []
     heads: list[bool] = []
     for prefix, ks in _offset_columns(offsets).items():
@@ -305,10 +302,15 @@ def _searchsorted(keys: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
     return torch.searchsorted(keys, query)
 
 
+def _offsets_key(offsets: torch.Tensor) -> tuple[tuple[int, ...], bytes]:
+    """(shape, int64 bytes) of an offset set: a key for the caches of what depends on the offsets alone."""
+    rows = offsets.cpu().to(torch.int64).numpy()
+    return rows.shape, rows.tobytes()
+
+
 def _mirror(offsets: torch.Tensor) -> list[int] | None:
     """For each offset the index of its negation, when the offset set is point-symmetric."""
-    rows = offsets.cpu().to(torch.int64).numpy()
-    return _mirror_of_rows(rows.shape, rows.tobytes())
+    return _mirror_of_rows(*_offsets_key(offsets))
 
 
 @functools.lru_cache(maxsize=64)

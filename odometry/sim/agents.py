@@ -57,10 +57,6 @@ class AgentBoxes:
         """(K, 2) first point of each path."""
         return np.array([path[0] for path in self.paths]).reshape(-1, 2)
 
-    @property
-    def lengths(self) -> np.ndarray:
-        return np.array([arc[-1] for arc in self._arcs])
-
     @classmethod
     def empty(cls) -> AgentBoxes:
         return cls(
