@@ -56,11 +56,14 @@ class FrontendConfig(YamlConfig):
         description="KISS-ICP map voxel (m); the scan is downsampled at 0.5x for the map and 1.5x for registration. "
         "None: max_range / 80, 1.5 m for an HDL-64E's 120 m",
     )
-    # KISS-ICP's default is 20; 10 halves its correspondence search.
-    max_points_per_voxel: int = Field(10, gt=0, description="KISS-ICP local-map points per voxel")
-    # KISS-ICP's default is 1e-4; 1e-3 cost 19 % less CPU at the same drift on 420 frames of sim:town HDL-64E.
+    # KISS-ICP's default is 20. Registration time is proportional to it; with convergence at 2e-3, 6 instead of 10
+    # cost 30-37 % less time per frame (HDL-64E on sim:town and KITTI 00's route, VLP-16 on sim:campus, 600-800
+    # frames each) at an ATE 20 % lower on the town, 5 % lower on the campus and 13 % higher on the route.
+    max_points_per_voxel: int = Field(6, gt=0, description="KISS-ICP local-map points per voxel")
+    # KISS-ICP's default is 1e-4; on its own, 2e-3 instead of 1e-3 cost 19 % less time per frame at +4 % ATE on the
+    # first 800 frames of KITTI 00's route (1e-3 had cost 19 % less than 1e-4 on 420 frames of sim:town).
     convergence_criterion: float = Field(
-        1e-3, gt=0, description="KISS-ICP stops iterating once an update is smaller than this"
+        2e-3, gt=0, description="KISS-ICP stops iterating once an update is smaller than this"
     )
     deskew: bool = Field(True, description="motion-compensate scans that carry per-point times")
     max_threads: int = Field(
