@@ -1,18 +1,19 @@
 """SLAM benchmark: every system side by side on one exported KITTI-layout sequence (HDL-64E).
 
     python -m eval.bench.slam [--route FILE|kitti00] [--quick] [--json PATH] [--work DIR] [--no-baseline]
-                              [--export-workers N] [--own-odometry]
+                              [--export-workers N] [--replay-odometry]
 
 Sequence: ``sim:town`` by default; with ``--route`` a simulated town built along a recorded trajectory,
 ``sim:trajectory?poses=FILE`` (any KITTI ground-truth file; ``kitti00`` names KITTI 00, 4,541 poses over
 3.7 km with revisits along the drive, some in the opposite direction, looked up under
 ``$LOOPCLOSURE_TEST_DATA/kitti_gt_poses/00.txt`` or the checkout's ``../shared/data``). It is rendered once
-(in ``--export-workers`` processes, two by default; ``export_s`` is its time) into the KITTI layout,
-already deskewed (the layout has no per-point times), and every system reads the same ``.bin`` scans: the
-KISS-ICP odometry alone, ours with Scan Context and with MinkUNeXt-SI (which replays the Scan Context run's
-odometry, the same KISS-ICP steps, unless ``--own-odometry``), the perfect-loop reference of
-`eval.metrics.loop_bound`, kiss-slam 0.0.2 and map_closures 2.2.0 (where their environment exists:
-``loopclosure-eval compare ... --create-venv`` builds it).
+(in ``--export-workers`` processes, two by default; ``export_s`` is its time, ``wall_s`` the whole run's) into
+the KITTI layout, already deskewed (the layout has no per-point times), and every system reads the same
+``.bin`` scans: the KISS-ICP odometry alone, ours with Scan Context and with MinkUNeXt-SI (each end to end, its
+own KISS-ICP included; ``--replay-odometry`` has the MinkUNeXt-SI run replay the Scan Context run's KISS-ICP
+steps instead, the same poses in less time), the perfect-loop reference of `eval.metrics.loop_bound`,
+kiss-slam 0.0.2 and map_closures 2.2.0 (where their environment exists: ``loopclosure-eval compare ...
+--create-venv`` builds it).
 
 Figures, per system ``<s>`` in odometry, scancontext, minkunext, perfect_loops, kiss_slam, map_closures:
 ``ate_<s>_m`` (SE(3)-aligned ATE RMSE), ``ate_ratio_<s>`` (over the odometry's), ``kitti_t_pct_<s>``,
@@ -111,8 +112,8 @@ def main() -> None:
     parser.add_argument("--work", default=None, help="folder for the export and the outputs (default: a cache folder)")
     workers = min(2, os.cpu_count() or 1)
     parser.add_argument("--export-workers", type=int, default=workers, help="processes rendering the export")
-    own = "MinkUNeXt-SI runs its own KISS-ICP (its end-to-end fps) instead of replaying the Scan Context run's"
-    parser.add_argument("--own-odometry", action="store_true", help=own)
+    replay = "MinkUNeXt-SI replays the Scan Context run's KISS-ICP steps (faster; no end-to-end fps for it)"
+    parser.add_argument("--replay-odometry", action="store_true", help=replay)
     args = parser.parse_args()
 
     from eval.baselines.export import kitti_layout
@@ -143,7 +144,7 @@ def main() -> None:
     odometry_rss = [sc.odometry_rss_mb]
     checkpoint(runs)
     if DEFAULT_WEIGHTS.is_file():
-        replayed = None if args.own_odometry else sc.odometry
+        replayed = sc.odometry if args.replay_odometry else None
         mk = run_ours(kitti_uri, "minkunext-si", work / "ours-minkunext", replayed)
         if replayed is not None:  # its wall time holds no odometry: not an end-to-end rate
             figures["fps_loop_closing_minkunext"] = len(mk.system.poses) / mk.system.seconds
@@ -171,6 +172,7 @@ def main() -> None:
         frames=len(gt),
         revisits=_revisits(gt, revisit),
         fps_ours=figures["fps_scancontext"],
+        wall_s=time.perf_counter() - start,
         peak_rss_mb=max(rss),
         peak_rss_odometry_process_mb=max(odometry_rss),
     )
