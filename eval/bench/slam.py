@@ -7,13 +7,13 @@ Sequence: ``sim:town`` by default; with ``--route`` a simulated town built along
 ``sim:trajectory?poses=FILE`` (any KITTI ground-truth file; ``kitti00`` names KITTI 00, 4,541 poses over
 3.7 km with revisits along the drive, some in the opposite direction, looked up under
 ``$LOOPCLOSURE_TEST_DATA/kitti_gt_poses/00.txt`` or the checkout's ``../shared/data``). It is rendered once
-(in ``--export-workers`` processes, two by default; ``export_s`` is its time, ``wall_s`` the whole run's) into
-the KITTI layout, already deskewed (the layout has no per-point times), and every system reads the same
-``.bin`` scans: the KISS-ICP odometry alone, ours with Scan Context and with MinkUNeXt-SI (each end to end, its
-own KISS-ICP included; ``--replay-odometry`` has the MinkUNeXt-SI run replay the Scan Context run's KISS-ICP
-steps instead, the same poses in less time), the perfect-loop reference of `eval.metrics.loop_bound`,
-kiss-slam 0.0.2 and map_closures 2.2.0 (where their environment exists: ``loopclosure-eval compare ...
---create-venv`` builds it).
+(in ``--export-workers`` processes, two by default; ``export_s`` is its time, ``wall_s`` the whole run's,
+``elapsed_s_<s>`` the time from the start until system ``<s>`` was done) into the KITTI layout, already
+deskewed (the layout has no per-point times), and every system reads the same ``.bin`` scans: the KISS-ICP
+odometry alone, ours with Scan Context and with MinkUNeXt-SI (each end to end, its own KISS-ICP included;
+``--replay-odometry`` has the MinkUNeXt-SI run replay the Scan Context run's KISS-ICP steps instead, the same
+poses in less time), the perfect-loop reference of `eval.metrics.loop_bound`, kiss-slam 0.0.2 and map_closures
+2.2.0 (where their environment exists: ``loopclosure-eval compare ... --create-venv`` builds it).
 
 Figures, per system ``<s>`` in odometry, scancontext, minkunext, perfect_loops, kiss_slam, map_closures:
 ``ate_<s>_m`` (SE(3)-aligned ATE RMSE), ``ate_ratio_<s>`` (over the odometry's), ``kitti_t_pct_<s>``,
@@ -129,8 +129,9 @@ def main() -> None:
 
     machine = machine_info(threads=SlamConfig().frontend.max_threads)
 
-    def checkpoint(done: list[SystemRun]) -> None:
+    def checkpoint(done: list[SystemRun], finished: SystemRun) -> None:
         # The systems scored so far, so that a run stopped part way keeps them (``"complete": false``).
+        figures[f"elapsed_s_{finished.key}"] = time.perf_counter() - start
         partial = dict(figures)
         for run in done:
             partial.update(system_figures(run, gt, revisit))
@@ -142,7 +143,7 @@ def main() -> None:
     runs: list[SystemRun] = [odometry_run(sc), sc.system, perfect]
     rss = [sc.system.peak_rss_mb]
     odometry_rss = [sc.odometry_rss_mb]
-    checkpoint(runs)
+    checkpoint(runs, sc.system)
     if DEFAULT_WEIGHTS.is_file():
         replayed = sc.odometry if args.replay_odometry else None
         mk = run_ours(kitti_uri, "minkunext-si", work / "ours-minkunext", replayed)
@@ -152,7 +153,7 @@ def main() -> None:
         runs.insert(2, mk.system)
         rss.append(mk.system.peak_rss_mb)
         odometry_rss.append(mk.odometry_rss_mb)
-        checkpoint(runs)
+        checkpoint(runs, mk.system)
     else:
         skipped["minkunext"] = f"no default weights at {DEFAULT_WEIGHTS}"
     for name in () if args.no_baseline else BASELINES:
@@ -161,7 +162,7 @@ def main() -> None:
             skipped[name.replace("-", "_")] = reason
         else:
             runs.append(run)
-            checkpoint(runs)
+            checkpoint(runs, run)
     if args.no_baseline:
         skipped.update({name.replace("-", "_"): "--no-baseline" for name in BASELINES})
 
