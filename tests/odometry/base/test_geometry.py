@@ -2,7 +2,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 from odometry.base.errors import FileFormatError, PoseMismatchError
 from odometry.base.files import atomic_write
@@ -49,6 +49,22 @@ def test_interpolation_clamps_and_validates():
         interpolate_poses([0.0, 0.0], poses, [0.5])
     with pytest.raises(PoseMismatchError, match="3 stamps for 2 poses"):
         interpolate_poses([0.0, 1.0, 2.0], poses, [0.5])
+
+
+def test_interpolation_of_a_few_stamps_on_a_long_trajectory_matches_the_whole_slerp():
+    # The function interpolates between the bracketing poses only; scipy's slerp over every pose is the reference.
+    rng = np.random.default_rng(5)
+    poses = _random_poses(400)
+    stamps = np.cumsum(rng.uniform(0.05, 0.2, 400))
+    for query in (rng.uniform(stamps[0] - 1, stamps[-1] + 1, 7), stamps[[3, 4]], stamps[[0]], stamps[[-1]], [50.0]):
+        query = np.asarray(query)
+        clamped = np.clip(query, stamps[0], stamps[-1])
+        expected = Slerp(stamps, Rotation.from_matrix(poses[:, :3, :3]))(clamped).as_matrix()
+        out = interpolate_poses(stamps, poses, query)
+        np.testing.assert_allclose(out[:, :3, :3], expected, atol=1e-12)
+        for axis in range(3):
+            np.testing.assert_allclose(out[:, axis, 3], np.interp(clamped, stamps, poses[:, axis, 3]), atol=1e-12)
+    assert interpolate_poses(stamps, poses, np.zeros(0)).shape == (0, 4, 4)
 
 
 def test_kitti_round_trip_full_precision(tmp_path: Path):
