@@ -28,10 +28,11 @@ run has a fresh process); ``peak_rss_odometry_process_mb`` the odometry process 
 the work folder draws every system against the ground truth.
 
 Targets (issues 6 and 15): ours ATE <= 0.3x the odometry's and at most kiss-slam's, KITTI t% below the
-odometry's, no false loop, >= 10 frames/s end to end on 2 cores, peak RSS under 4 GB. ``--quick``: the
-first 300 frames of ``sim:town`` (no revisit yet: a test of the wiring), or with ``--route`` its first
-1,600 frames (KITTI 00's first revisits). A figure that could not be measured is null, with the reason
-under ``skipped``. The JSON is written after each system too, with ``"complete": false`` until the end.
+odometry's, no false loop, >= 10 frames/s end to end on 2 cores, peak RSS under 4 GB. ``--quick``: the first
+300 frames of ``sim:town`` (no revisit yet: a test of the wiring), or with ``--route`` the 1,200 frames of the
+route with the most revisits (`quick_route_start`; KITTI 00: 2,300-3,499). A figure that could not be measured
+is null, with the reason under ``skipped``. The JSON is written after each system too, with ``"complete":
+false`` until the end.
 
 An export is rendered once per ``--work`` folder and URI (`eval.baselines.export.kitti_layout`); without
 ``--work`` it goes to a folder under ``$XDG_CACHE_HOME/loopclosure/bench-slam`` (``~/.cache`` by default)
@@ -47,6 +48,8 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
+
 from eval.bench.common import machine_info, print_table, save_benchmark
 from eval.bench.slam_systems import (
     SystemRun,
@@ -56,7 +59,7 @@ from eval.bench.slam_systems import (
     run_ours,
     system_figures,
 )
-from eval.metrics.loops import RevisitParams
+from eval.metrics.loops import RevisitParams, revisit_windows
 from loopclosure.descriptor import DEFAULT_WEIGHTS
 from loopclosure.slam import SlamConfig
 from odometry.base.errors import DataError
@@ -67,7 +70,10 @@ ROUTE_URI = "sim:trajectory?poses={path}&sensor=hdl64&deskewed=1"
 #: Routes known by name: a path under the shared data folder.
 ROUTES = {"kitti00": "kitti_gt_poses/00.txt"}
 QUICK_FRAMES = 300
-QUICK_ROUTE_FRAMES = 1600
+#: ``--quick`` on a route: this many frames, the stretch with the most revisits (`quick_route_start`).
+QUICK_ROUTE_FRAMES = 1200
+#: Stretches of the route tried by `quick_route_start` begin every this many frames.
+QUICK_ROUTE_STEP = 100
 BASELINES = ("kiss-slam", "map_closures")
 
 
@@ -91,8 +97,21 @@ def route_file(route: str) -> Path:
 def benchmark_uri(route: str | None, quick: bool) -> str:
     if route is None:
         return f"{URI}&frames={QUICK_FRAMES}" if quick else URI
-    uri = ROUTE_URI.format(path=route_file(route))
-    return f"{uri}&frames={QUICK_ROUTE_FRAMES}" if quick else uri
+    path = route_file(route)
+    uri = ROUTE_URI.format(path=path)
+    if not quick:
+        return uri
+    return f"{uri}&start={quick_route_start(read_kitti_poses(path))}&frames={QUICK_ROUTE_FRAMES}"
+
+
+def quick_route_start(poses: np.ndarray, frames: int = QUICK_ROUTE_FRAMES, step: int = QUICK_ROUTE_STEP) -> int:
+    """First pose of the ``frames``-long stretch of ``poses`` (starting at a multiple of ``step``) with the most
+    revisit windows (`eval.metrics.loops.revisit_windows`), the earliest of equals: what a short run can close.
+
+    KITTI 00: frames 2,300-3,499 (6 revisits; its first 1,600 frames hold 2)."""
+    starts = range(0, max(len(poses) - frames, 0) + 1, step)
+    counts = [len(revisit_windows(poses[start : start + frames])) for start in starts]
+    return starts[int(np.argmax(counts))]
 
 
 def cache_folder(uri: str) -> Path:
@@ -104,7 +123,7 @@ def cache_folder(uri: str) -> Path:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--route", default=None, help="KITTI ground-truth file (or kitti00) to build the town along")
-    quick = f"first {QUICK_FRAMES} frames ({QUICK_ROUTE_FRAMES} of a route)"
+    quick = f"first {QUICK_FRAMES} frames (of a route: the {QUICK_ROUTE_FRAMES} with the most revisits)"
     parser.add_argument("--quick", action="store_true", help=quick)
     parser.add_argument("--json", default=None, help="write the figures here")
     parser.add_argument("--uri", default=None, help="benchmark this sequence instead (exported to the KITTI layout)")
@@ -192,8 +211,6 @@ def main() -> None:
 
 
 def _revisits(gt, revisit: RevisitParams) -> int:
-    from eval.metrics.loops import revisit_windows
-
     return len(revisit_windows(gt, revisit))
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from eval.bench.slam import QUICK_ROUTE_FRAMES, benchmark_uri, route_file
+from eval.bench.slam import QUICK_ROUTE_FRAMES, benchmark_uri, quick_route_start, route_file
 from eval.bench.slam_systems import SystemRun, local_map_spans, system_figures
 from eval.metrics.loops import RevisitParams, revisit_windows
 from odometry.base.errors import DataError
@@ -26,13 +26,25 @@ def test_named_and_file_routes(tmp_path, monkeypatch):
     assert route_file(str(route)) == route.resolve()
     uri = benchmark_uri("kitti00", quick=True)
     assert uri.startswith(f"sim:trajectory?poses={route.resolve()}&sensor=hdl64&deskewed=1")
-    assert uri.endswith(f"&frames={QUICK_ROUTE_FRAMES}") and "frames" not in benchmark_uri("kitti00", quick=False)
+    assert uri.endswith(f"&start=0&frames={QUICK_ROUTE_FRAMES}")  # ten poses: no revisit, from the start
+    assert "frames" not in benchmark_uri("kitti00", quick=False)
     with pytest.raises(DataError, match="neither a file nor"):
         route_file(str(tmp_path / "missing.txt"))
     monkeypatch.setenv("LOOPCLOSURE_TEST_DATA", str(tmp_path / "elsewhere"))
     monkeypatch.setattr("eval.bench.slam.ROUTES", {"kitti00": "no/such/00.txt"})
     with pytest.raises(DataError, match="not found"):
         route_file("kitti00")
+
+
+def test_quick_route_stretch_is_the_one_with_the_most_revisits():
+    # 1,000 frames east on new ground, then the out-and-back: only stretches reaching the way back hold revisits.
+    lead = np.stack([yaw_pose(0.0, [x, -500.0, 0.0]) for x in np.arange(-1000.0, 0.0, 1.0)])
+    poses = np.concatenate([lead, _out_and_back()])
+    start = quick_route_start(poses, frames=500, step=50)
+    counts = {s: len(revisit_windows(poses[s : s + 500])) for s in range(0, len(poses) - 500 + 1, 50)}
+    assert counts[start] == max(counts.values()) > 0 and counts[0] == 0
+    assert start == min(s for s, c in counts.items() if c == counts[start])
+    assert quick_route_start(poses[:300], frames=500) == 0  # shorter than a stretch: from the start
 
 
 def test_local_map_spans_replay_the_splitting_rule():
