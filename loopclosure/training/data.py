@@ -19,7 +19,7 @@ import torch
 from loopclosure.preprocess import PreprocessConfig, Voxels, prepare_points
 from loopclosure.training.augment import Augmenter
 from loopclosure.training.tuples import sequence_positions
-from odometry.base.errors import DataError
+from odometry.base.errors import DataError, EmptyScanError
 from odometry.base.files import atomic_write
 from odometry.base.processes import Lifeline, lifeline, tie_to_parent
 from odometry.base.sensors import SensorProfile
@@ -258,9 +258,17 @@ class VoxelBatcher:
         if rng is not None and config.shuffle_seed is not None:
             config = _with_shuffle(config, int(rng.integers(2**31)))
         augment = self.augmenter is not None and rng is not None and self.augmenter.config.enabled
+        frame = int(self.scans.frame[i])
         if augment and self.augmenter.config.space == "cartesian":
-            points, intensity = self._augment(points.astype(np.float64), intensity, rng, transform)
-        prepared = prepare_points(points, intensity, sensor, config, frame=int(self.scans.frame[i]))
+            augmented = self._augment(points.astype(np.float64), intensity, rng, transform)
+            try:
+                prepared = prepare_points(*augmented, sensor, config, frame=frame)
+            except EmptyScanError:
+                # The erased block (up to a third of the cloud's extent) held every point in range, the sensor's
+                # surroundings included: this element keeps the batch's transform and loses its own ones.
+                prepared = prepare_points(points.astype(np.float64) @ transform, intensity, sensor, config, frame=frame)
+        else:
+            prepared = prepare_points(points, intensity, sensor, config, frame=frame)
         if augment and self.augmenter.config.space == "spherical":
             prepared.coordinates, prepared.features = self._augment(
                 prepared.coordinates, prepared.features, rng, transform

@@ -66,3 +66,37 @@ def test_element_yaw_and_shift_move_the_sensor_rigidly_and_leave_the_authors_dra
     assert np.array_equal(a[0], b[0])
     with pytest.raises(ConfigError, match="space='cartesian'"):
         Augmenter(AugmentConfig(space="spherical", element_shift_m=1.0))
+
+
+class _OneScan:
+    """A scan set of one scan (what `VoxelBatcher` reads of a `ScanSet`)."""
+
+    def __init__(self, points, sensor):
+        self.points, self._sensor, self.frame = points, sensor, np.array([7])
+
+    def scan(self, i):
+        return self.points, np.full(len(self.points), 0.5, dtype=np.float32)
+
+    def sensor(self, i):
+        return self._sensor
+
+
+def test_an_erased_block_holding_every_point_in_range_leaves_the_element_unaugmented():
+    from loopclosure.preprocess import PreprocessConfig
+    from loopclosure.training.data import VoxelBatcher
+    from odometry.base.sensors import get_sensor
+
+    rng = np.random.default_rng(3)
+    near = rng.normal(0.0, 2.0, (1000, 3))  # everything within the 60 m range limit...
+    angle = rng.uniform(0, 2 * np.pi, 500)
+    ring = np.column_stack([100 * np.cos(angle), 100 * np.sin(angle), rng.normal(0, 1, 500)])  # ...and beyond it
+    # A square erased block of a third of the [-100, 100] m box always covers the cluster at the origin.
+    config = AugmentConfig(remove_max_ratio=0.0, block_p=1.0, block_scale=(0.33, 0.33), block_ratio=(1.0, 1.0))
+    preprocess = PreprocessConfig(max_range=60.0)
+    batcher = VoxelBatcher(_OneScan(np.vstack([near, ring]), get_sensor("hdl64")), preprocess, Augmenter(config))
+    (voxels,) = batcher.batch([0], seed=[1, 2, 3])
+    transform = batcher.augmenter.batch_transform(np.random.default_rng([1, 2, 3, 2**31 - 1]))
+    plain = VoxelBatcher(_OneScan(np.vstack([near, ring]) @ transform, get_sensor("hdl64")), preprocess)
+    expected = plain.voxels(0)
+    assert len(voxels.coordinates) == len(expected.coordinates) > 0
+    np.testing.assert_array_equal(np.asarray(voxels.coordinates), np.asarray(expected.coordinates))
