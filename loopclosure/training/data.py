@@ -260,13 +260,14 @@ class VoxelBatcher:
         augment = self.augmenter is not None and rng is not None and self.augmenter.config.enabled
         frame = int(self.scans.frame[i])
         if augment and self.augmenter.config.space == "cartesian":
-            augmented = self._augment(points.astype(np.float64), intensity, rng, transform)
+            points = points.astype(np.float64)
+            augmented = self._augment(points, intensity, rng, transform)
             try:
                 prepared = prepare_points(*augmented, sensor, config, frame=frame)
             except EmptyScanError:
                 # The erased block (up to a third of the cloud's extent) held every point in range, the sensor's
                 # surroundings included: this element keeps the batch's transform and loses its own ones.
-                prepared = prepare_points(points.astype(np.float64) @ transform, intensity, sensor, config, frame=frame)
+                prepared = prepare_points(points @ transform, intensity, sensor, config, frame=frame)
         else:
             prepared = prepare_points(points, intensity, sensor, config, frame=frame)
         if augment and self.augmenter.config.space == "spherical":

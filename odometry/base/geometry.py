@@ -86,12 +86,13 @@ def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, query: np.ndarray) 
         return np.repeat(poses[:1], len(query), axis=0)
     if np.any(np.diff(stamps) <= 0):
         raise PoseMismatchError("trajectory stamps are not strictly increasing")
+    if len(query) == 0:
+        return np.zeros((0, 4, 4))
     clamped = np.clip(query, stamps[0], stamps[-1])
     # Only the poses that bracket a query take part: a sweep's few stamps on a long recorded trajectory would
     # otherwise convert every rotation of it (20 ms per sweep on KITTI 00's 4,541 poses), for the same result.
-    lo = int(np.searchsorted(stamps, clamped.min(), side="right")) - 1 if len(query) else 0
-    hi = int(np.searchsorted(stamps, clamped.max(), side="left")) + 1 if len(query) else 2
-    lo, hi = min(max(lo, 0), len(stamps) - 2), min(max(hi, lo + 2), len(stamps))
+    lo = min(max(int(np.searchsorted(stamps, clamped.min(), side="right")) - 1, 0), len(stamps) - 2)
+    hi = min(max(int(np.searchsorted(stamps, clamped.max(), side="left")) + 1, lo + 2), len(stamps))
     stamps, poses = stamps[lo:hi], poses[lo:hi]
     slerp = Slerp(stamps, Rotation.from_matrix(poses[:, :3, :3]))
     out = np.repeat(np.eye(4)[None], len(query), axis=0)
