@@ -109,40 +109,54 @@ def gather_mm_scatter(source: torch.Tensor, kernel: torch.Tensor, kernel_map: Ke
         out = mm(source, slices[identity])
     else:
         out = source.new_zeros(kernel_map.n_out, kernel.shape[2])
-    on_cpu = source.device.type == "cpu"
-    if on_cpu:
-        source, out_rows = source.contiguous(), out.numpy()
+    if source.device.type != "cpu":
+        for k, w in enumerate(slices):
+            sources, targets = kernel_map.in_maps[k], kernel_map.out_maps[k]
+            if k != identity and sources.numel():
+                out.index_add_(0, targets, mm(source.index_select(0, sources), w))
+        return out
+    sources, targets, bounds = kernel_map.pair_arrays()
+    features, out_rows = source.detach().contiguous().numpy(), out.numpy()
+    c_in, c_out = kernel.shape[1], kernel.shape[2]
     for k, w in enumerate(slices):
-        sources, targets = kernel_map.in_maps[k], kernel_map.out_maps[k]
-        if k == identity or not sources.numel():
+        first, last = int(bounds[k]), int(bounds[k + 1])
+        if k == identity or first == last:
             continue
-        if not on_cpu:
-            out.index_add_(0, targets, mm(source.index_select(0, sources), w))
-            continue
-        chunk = block_rows(len(sources), kernel.shape[1] * kernel.shape[2])
 
-        def product(start: int, stop: int, sources=sources, targets=targets.numpy(), w=w) -> None:
-            gathered, values = _scratch(stop - start, w.shape[0], w.shape[1], source.dtype)
-            torch.index_select(source, 0, sources[start:stop], out=gathered)
+        def product(start: int, stop: int, w=w) -> None:
+            gathered, values, gathered_rows, value_rows = _scratch(stop - start, c_in, c_out, source.dtype)
+            kernels.gather_rows(features, sources, start, stop, gathered_rows)
             torch.mm(gathered, w, out=values)
-            kernels.scatter_add_rows(out_rows, targets[start:stop], values.numpy())
+            kernels.scatter_add_rows(out_rows, targets, start, stop, value_rows)
 
-        run_blocks(blocks(len(sources), chunk), product)
+        chunk = block_rows(last - first, c_in * c_out)
+        run_blocks([(start, min(start + chunk, last)) for start in range(first, last, chunk)], product)
     return out
 
 
 _thread_scratch = threading.local()
+_SCRATCH_VIEWS = 64  # chunk shapes whose views a thread keeps (a layer has a full chunk and a remainder per offset)
 
 
-def _scratch(rows: int, c_in: int, c_out: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """This thread's buffers for a chunk's gathered rows and their product, reused from chunk to chunk: a fresh
-    pair of half-megabyte tensors per chunk cost 12-17 % of a 32 -> 32 layer on 20k KITTI voxels (allocation
-    and first touch)."""
+def _scratch(rows: int, c_in: int, c_out: int, dtype: torch.dtype):
+    """This thread's buffers for a chunk's gathered rows and their product, as torch and NumPy views, reused
+    from chunk to chunk: a fresh pair of half-megabyte tensors per chunk cost 12-17 % of a 32 -> 32 layer on 20k
+    KITTI voxels (allocation and first touch), and making the four views again for each chunk another 7 %."""
+    key = (rows, c_in, c_out, dtype, torch.is_inference_mode_enabled())  # views made in inference mode stay there
+    views = getattr(_thread_scratch, "views", None)
+    if views is not None and key in views:
+        return views[key]
     buffers = getattr(_thread_scratch, "buffers", None)
     if buffers is None or buffers.dtype != dtype or buffers.numel() < rows * (c_in + c_out):
         with torch.inference_mode(False):  # an inference tensor could not be written outside inference mode
             buffers = _thread_scratch.buffers = torch.empty(rows * (c_in + c_out), dtype=dtype)
-    return buffers[: rows * c_in].view(rows, c_in), buffers[rows * c_in : rows * (c_in + c_out)].view(rows, c_out)
+        views = None
+    if views is None or len(views) >= _SCRATCH_VIEWS:
+        views = _thread_scratch.views = {}
+    gathered = buffers[: rows * c_in].view(rows, c_in)
+    values = buffers[rows * c_in : rows * (c_in + c_out)].view(rows, c_out)
+    views[key] = gathered, values, gathered.numpy(), values.numpy()
+    return views[key]
 
 
 class SparseConvolutionFunction(torch.autograd.Function):

@@ -67,6 +67,7 @@ class KernelMap:
         self._volume = volume
         self._neighbors = neighbors
         self._in_maps, self._out_maps = in_maps, out_maps
+        self._pair_arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._transposed: KernelMap | None = None
 
     @property
@@ -85,9 +86,23 @@ class KernelMap:
             self._neighbors = table
         return self._neighbors
 
+    def pair_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All offsets' pairs as int64 arrays (sources, targets, bounds) on the CPU: offset k's pairs are
+        ``[bounds[k], bounds[k + 1])``, by ascending target (the identity offset's may be empty)."""
+        if self._pair_arrays is None:
+            if self._neighbors is not None:
+                self._pair_arrays = kernels.offset_pairs(self._neighbors)
+            else:
+                sources = [m.cpu().numpy().astype(np.int64, copy=False) for m in self._in_maps]
+                targets = [m.cpu().numpy().astype(np.int64, copy=False) for m in self._out_maps]
+                bounds = np.zeros(self._volume + 1, dtype=np.int64)
+                np.cumsum([len(m) for m in sources], out=bounds[1:])
+                self._pair_arrays = (np.concatenate(sources), np.concatenate(targets), bounds)
+        return self._pair_arrays
+
     def _pairs(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         if self._in_maps is None:
-            sources, targets, bounds = (torch.from_numpy(a) for a in kernels.offset_pairs(self._neighbors))
+            sources, targets, bounds = (torch.from_numpy(a) for a in self.pair_arrays())
             empty = torch.zeros(0, dtype=torch.int64)
             spans = [(int(bounds[k]), int(bounds[k + 1])) for k in range(self._volume)]
             self._in_maps = [empty if k == self.identity else sources[a:b] for k, (a, b) in enumerate(spans)]

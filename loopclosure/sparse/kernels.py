@@ -106,11 +106,22 @@ def offset_pairs(neighbors):
 
 
 @numba.njit(**_JIT)
-def scatter_add_rows(out, rows, values):
-    """``out[rows[p]] += values[p]`` in order of p (2.4x faster than ``index_add_`` for 32-channel rows)."""
-    for p in range(rows.shape[0]):
+def gather_rows(features, rows, start, stop, out):
+    """``out[p - start] = features[rows[p]]`` for p in [start, stop)."""
+    for p in range(start, stop):
+        source = features[rows[p]]
+        target = out[p - start]
+        for c in range(source.shape[0]):
+            target[c] = source[c]
+
+
+@numba.njit(**_JIT)
+def scatter_add_rows(out, rows, start, stop, values):
+    """``out[rows[p]] += values[p - start]`` for p in [start, stop), in order of p (2.4x faster than
+    ``index_add_`` for 32-channel rows)."""
+    for p in range(start, stop):
         target = out[rows[p]]
-        source = values[p]
+        source = values[p - start]
         for c in range(target.shape[0]):
             target[c] += source[c]
 
