@@ -60,9 +60,10 @@ def convolve(features: torch.Tensor, kernel: torch.Tensor, kernel_map: KernelMap
 def kernel_gradient(features: torch.Tensor, grad_out: torch.Tensor, kernel_map: KernelMap, shape) -> torch.Tensor:
     """``dL/dW[k] = sum over the pairs (i, o) of offset k of outer(features[i], grad_out[o])``.
 
-    Narrow layers on CPU: one partial sum per block of output rows (compiled), added in block order. Otherwise
-    offset by offset, each offset's sum in fixed row blocks (``outer_sum``); on CPU the offsets are shared
-    between the workers (each one is summed whole by one of them).
+    Narrow layers on CPU: one partial sum per block of output rows (compiled), added in block order. Wider ones
+    offset by offset: on CPU each offset's pairs gathered and summed by one single-threaded product, the offsets
+    shared between the workers (so the sum of an offset never depends on their number); on CUDA in fixed row
+    blocks (``outer_sum``).
     """
     volume, c_in, c_out = shape
     features, grad_out = features.contiguous(), grad_out.contiguous()
@@ -76,19 +77,29 @@ def kernel_gradient(features: torch.Tensor, grad_out: torch.Tensor, kernel_map: 
         run_blocks(spans, lambda start, stop: kernels.kernel_gradient_rows(f, g, table, p[start // size], start, stop))
         return row_sum(partial.view(len(spans), -1)).view(shape)
     grad = features.new_zeros(shape)
-
-    def offsets(first: int, last: int) -> None:
-        for k in range(first, last):
+    if features.device.type != "cpu":
+        for k in range(volume):
             if k == kernel_map.identity:
                 grad[k] = outer_sum(features, grad_out)
             elif kernel_map.in_maps[k].numel():
                 rows_in = features.index_select(0, kernel_map.in_maps[k])
                 grad[k] = outer_sum(rows_in, grad_out.index_select(0, kernel_map.out_maps[k]))
+        return grad
+    sources, targets, bounds = kernel_map.pair_arrays()
+    f, g = features.detach().numpy(), grad_out.detach().numpy()
 
-    if features.device.type == "cpu":
-        run_blocks(blocks(volume, 1), offsets)
-    else:
-        offsets(0, volume)
+    def offsets(first: int, last: int) -> None:
+        for k in range(first, last):
+            start, stop = int(bounds[k]), int(bounds[k + 1])
+            if k == kernel_map.identity:
+                torch.mm(features.t(), grad_out, out=grad[k])
+            elif start < stop:
+                rows_in, rows_out, rows_in_np, rows_out_np = _scratch(stop - start, c_in, c_out, features.dtype, False)
+                kernels.gather_rows(f, sources, start, stop, rows_in_np)
+                kernels.gather_rows(g, targets, start, stop, rows_out_np)
+                torch.mm(rows_in.t(), rows_out, out=grad[k])
+
+    run_blocks(blocks(volume, 1), offsets)
     return grad
 
 
@@ -138,10 +149,11 @@ _thread_scratch = threading.local()
 _SCRATCH_VIEWS = 64  # chunk shapes whose views a thread keeps (a layer has a full chunk and a remainder per offset)
 
 
-def _scratch(rows: int, c_in: int, c_out: int, dtype: torch.dtype):
+def _scratch(rows: int, c_in: int, c_out: int, dtype: torch.dtype, keep: bool = True):
     """This thread's buffers for a chunk's gathered rows and their product, as torch and NumPy views, reused
     from chunk to chunk: a fresh pair of half-megabyte tensors per chunk cost 12-17 % of a 32 -> 32 layer on 20k
-    KITTI voxels (allocation and first touch), and making the four views again for each chunk another 7 %."""
+    KITTI voxels (allocation and first touch), and making the four views again for each chunk another 7 %.
+    ``keep``: remember the views for the next chunk of this shape (not for one-off shapes)."""
     key = (rows, c_in, c_out, dtype, torch.is_inference_mode_enabled())  # views made in inference mode stay there
     views = getattr(_thread_scratch, "views", None)
     if views is not None and key in views:
@@ -155,8 +167,10 @@ def _scratch(rows: int, c_in: int, c_out: int, dtype: torch.dtype):
         views = _thread_scratch.views = {}
     gathered = buffers[: rows * c_in].view(rows, c_in)
     values = buffers[rows * c_in : rows * (c_in + c_out)].view(rows, c_out)
-    views[key] = gathered, values, gathered.numpy(), values.numpy()
-    return views[key]
+    result = gathered, values, gathered.numpy(), values.numpy()
+    if keep:
+        views[key] = result
+    return result
 
 
 class SparseConvolutionFunction(torch.autograd.Function):
