@@ -14,3 +14,12 @@ def test_data() -> Path:
     if not path.is_dir():
         pytest.skip(f"LOOPCLOSURE_TEST_DATA={root} is not a folder")
     return path
+
+
+@pytest.fixture
+def engine_workers_uncapped(monkeypatch):
+    """The sparse engine takes as many workers as torch has threads, however busy the machine is, so a test of
+    bit identity across thread counts runs its parallel path even beside other work."""
+    from loopclosure.sparse import parallel
+
+    monkeypatch.setattr(parallel._cpu_share, "free_cpus", lambda: 1024)

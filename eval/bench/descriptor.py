@@ -21,7 +21,10 @@ it is steadier than the wall time, which waits for the CPU.
 ``gmac_full_23k``) per second of its forward, over the dense GEMM rate measured in the same run at the same
 thread count (2048^3 products, ``dense_gemm_gflops``). ``fixed_cost_share_full``: the full network's 4k-point
 forward over its 23k-point forward, beside ``mac_share_4k_full``, the same ratio of their multiply-adds (the
-coarse levels saturate, so much of the 4k time is arithmetic, not overhead). ``ratio_2t_vs_1t_busy_{full,shipped}``:
+coarse levels saturate, so much of the 4k time is arithmetic, not overhead), and ``overhead_share_full``, the
+part of the 4k forward that its multiply-adds do not account for at the 23k forward's rate, over the 23k forward
+(``fixed_cost_share_full`` cannot go below ``mac_share_4k_full`` for any engine).
+``ratio_2t_vs_1t_busy_{full,shipped}``:
 ms per scan at 2 threads over 1 thread while another process keeps a core busy, in an interpreter without any
 ``OMP_*`` / ``MKL_*`` variable.
 
@@ -317,6 +320,9 @@ def run(quick: bool, threads: int) -> tuple[dict, list, str]:
         figures["fixed_cost_share_full"] = figures["ms_4k_full_network"] / figures["ms_23k_full_network"]
         # The deep levels hold about as many voxels for 4k points as for 23k: this share of the time is arithmetic.
         figures["mac_share_4k_full"] = network_macs(full, full.voxelize([scans["4k"]])) / macs
+        figures["overhead_share_full"] = (
+            figures["ms_4k_full_network"] - figures["mac_share_4k_full"] * figures["ms_23k_full_network"]
+        ) / figures["ms_23k_full_network"]
         bar.advance(task)
         for model in ("full", "shipped"):
             figures.update(threads_beside_busy(model, 3 if quick else 7))
@@ -353,6 +359,14 @@ def main(argv: list[str] | None = None) -> None:
         f"peak memory of a full-width forward on 23k points: {figures['peak_mb_23k_full']:.0f} MB (CPU RSS growth, "
         f"{figures['peak_mb_23k_full_with_model']:.0f} MB with the weights); "
         f"paper anchor: < {PAPER_ANCHOR_MS_23K:.0f} ms for 23k points on an RTX 3090"
+    )
+    print(
+        f"full network, {args.threads} thread(s): {figures['gmac_full_23k']:.1f} GMAC on 23k points at "
+        f"{figures['flop_efficiency_full_23k']:.3f} of the dense GEMM rate "
+        f"({figures['dense_gemm_gflops']:.0f} GFLOP/s); "
+        f"4k / 23k time {figures['fixed_cost_share_full']:.3f} for {figures['mac_share_4k_full']:.3f} of the "
+        f"multiply-adds, overhead {figures['overhead_share_full']:.3f}; 2 / 1 threads beside a busy process "
+        f"{figures['ratio_2t_vs_1t_busy_full']:.3f} (full), {figures['ratio_2t_vs_1t_busy_shipped']:.3f} (shipped)"
     )
     save_benchmark(args.json, figures, machine_info(args.threads))
 

@@ -7,14 +7,18 @@ whose sizes depend only on its shape, each block is one single-threaded BLAS cal
 out between worker threads. The bits are those of the blocks, whatever the number of workers.
 
 Inside ``engine_threads()`` torch runs with one intra-op thread and the engine's workers are as many as the
-caller's ``torch.get_num_threads()`` was on entry. Workers wait on a lock, not in OpenMP's spin loop, so a
-second thread costs nothing when another process holds the other core.
+caller's ``torch.get_num_threads()`` was on entry, but never more than the CPUs that other processes leave
+free (``free_cpus``: on Linux, the busy time of this process's CPUs in ``/proc/stat`` over the last quarter
+second, less this process's own): a worker sharing its core with a busy process holds every other worker up
+at the end of each layer, so beside one busy process on two cores the full network took 1.08-1.12x its
+single-threaded time with two workers. Workers wait on a lock, not in OpenMP's spin loop.
 """
 
 from __future__ import annotations
 
 import os
 import threading
+import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -32,14 +36,62 @@ _CPUS = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os
 _lock = threading.Lock()
 _local = threading.local()
 _open_scopes = 0
-_caller_threads = 1
+_torch_threads = 1  # torch's intra-op threads when the outermost scope opened, given back when it closes
+_scope_workers = 1  # the engine's workers in the open scopes
 _pool: ThreadPoolExecutor | None = None
+_SHARE_INTERVAL_S = 0.25  # a measurement of the other processes' CPU use stands this long
+
+
+class _CpuShare:
+    """How many of this process's CPUs the other processes leave free, from the busy time ``/proc/stat`` counts
+    on them less this process's own CPU time, over the interval since the last measurement."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic, own_time: Callable[[], float] = time.process_time):
+        self._clock, self._own_time = clock, own_time
+        self._cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        self._tick_s = 1.0 / os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 0.01
+        self._last: tuple[float, float, float] | None = None  # (wall, own CPU, busy CPU seconds)
+        self._free = len(self._cpus) or _CPUS
+
+    def _busy_seconds(self) -> float | None:
+        try:
+            with open("/proc/stat") as stat:
+                lines = stat.read().splitlines()
+        except OSError:
+            return None
+        wanted = {f"cpu{k}" for k in self._cpus}
+        ticks = 0
+        for line in lines:
+            fields = line.split()
+            if fields and fields[0] in wanted:  # user nice system idle iowait irq softirq steal ...
+                values = [int(v) for v in fields[1:9]]
+                ticks += sum(values) - values[3] - values[4]
+        return ticks * self._tick_s
+
+    def free_cpus(self) -> int:
+        now = self._clock()
+        if self._last is not None and now - self._last[0] < _SHARE_INTERVAL_S:
+            return self._free
+        busy = self._busy_seconds()
+        if busy is None:
+            return self._free
+        own = self._own_time()
+        if self._last is not None:
+            wall, own_before, busy_before = self._last
+            others = max(0.0, (busy - busy_before) - (own - own_before)) / (now - wall)
+            self._free = max(1, round(len(self._cpus) - others))
+        self._last = (now, own, busy)
+        return self._free
+
+
+_cpu_share = _CpuShare()
 
 
 @contextmanager
 def engine_threads() -> Iterator[None]:
-    """Run torch with one intra-op thread; the engine's workers take the caller's thread count. Re-entrant."""
-    global _open_scopes, _caller_threads
+    """Run torch with one intra-op thread; the engine's workers take the caller's thread count, capped at the
+    CPUs the other processes leave free (``_CpuShare``). Re-entrant."""
+    global _open_scopes, _torch_threads, _scope_workers
     if getattr(_local, "depth", 0):
         _local.depth += 1
         try:
@@ -49,8 +101,9 @@ def engine_threads() -> Iterator[None]:
         return
     with _lock:
         if _open_scopes == 0:
-            _caller_threads = torch.get_num_threads()
-            if _caller_threads != 1:
+            _torch_threads = torch.get_num_threads()
+            _scope_workers = min(_torch_threads, _cpu_share.free_cpus()) if _torch_threads > 1 else 1
+            if _torch_threads != 1:
                 torch.set_num_threads(1)
         _open_scopes += 1
     _local.depth = 1
@@ -60,16 +113,16 @@ def engine_threads() -> Iterator[None]:
         _local.depth = 0
         with _lock:
             _open_scopes -= 1
-            if _open_scopes == 0 and _caller_threads != 1:
-                torch.set_num_threads(_caller_threads)
+            if _open_scopes == 0 and _torch_threads != 1:
+                torch.set_num_threads(_torch_threads)
 
 
 def workers() -> int:
-    """Threads the engine may use now: the caller's thread count inside a scope, else torch's; 1 inside a task
-    (tasks do not fan out again: a worker waiting on the pool it belongs to would wait forever)."""
+    """Threads the engine may use now: the scope's workers inside a scope, else torch's thread count; 1 inside
+    a task (tasks do not fan out again: a worker waiting on the pool it belongs to would wait forever)."""
     if getattr(_local, "in_task", False):
         return 1
-    return _caller_threads if getattr(_local, "depth", 0) else torch.get_num_threads()
+    return _scope_workers if getattr(_local, "depth", 0) else torch.get_num_threads()
 
 
 def block_rows(rows: int, macs_per_row: int) -> int:

@@ -66,7 +66,7 @@ def test_descriptor_shape_and_determinism_across_runs(compact):
     assert compact.model.training is False
 
 
-def test_descriptor_is_identical_for_one_and_two_threads(compact):
+def test_descriptor_is_identical_for_one_and_two_threads(compact, engine_workers_uncapped):
     points, intensity = small_scan(3)
     threads = torch.get_num_threads()
     try:

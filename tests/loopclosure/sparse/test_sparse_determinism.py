@@ -1,5 +1,10 @@
 """Bit identity run to run and across thread counts; CPU vs CUDA when a GPU is present."""
 
+import os
+import subprocess
+import sys
+import time
+
 import pytest
 import torch
 from _sparse_helpers import random_sites
@@ -46,7 +51,7 @@ def _run(threads: int, device: str = "cpu"):
         torch.set_num_threads(previous)
 
 
-def test_network_bit_identical_across_runs_and_thread_counts():
+def test_network_bit_identical_across_runs_and_thread_counts(engine_workers_uncapped):
     one = _run(1)
     again = _run(1)
     two = _run(2)
@@ -73,7 +78,7 @@ def test_network_bit_identical_across_runs_and_thread_counts():
         (40000, 64, 256),  # several row blocks, shared between the workers
     ],
 )
-def test_products_and_row_sums_do_not_depend_on_threads(rows, c_in, c_out):
+def test_products_and_row_sums_do_not_depend_on_threads(rows, c_in, c_out, engine_workers_uncapped):
     g = torch.Generator().manual_seed(rows)
     a, b = torch.randn(rows, c_in, generator=g), torch.randn(rows, c_out, generator=g)
     w = torch.randn(c_in, c_out, generator=g)
@@ -101,7 +106,7 @@ def test_cuda_matches_cpu_and_is_bit_identical_run_to_run():
         assert torch.allclose(a, b.cpu(), rtol=1e-4, atol=1e-5)
 
 
-def test_engine_scope_restores_the_callers_threads_and_uses_them_as_workers():
+def test_engine_scope_restores_the_callers_threads_and_uses_them_as_workers(engine_workers_uncapped):
     previous = torch.get_num_threads()
     torch.set_num_threads(3)
     try:
@@ -117,3 +122,54 @@ def test_engine_scope_restores_the_callers_threads_and_uses_them_as_workers():
         assert torch.get_num_threads() == 3
     finally:
         torch.set_num_threads(previous)
+
+
+def test_engine_workers_are_capped_at_the_cpus_other_processes_leave_free(monkeypatch):
+    monkeypatch.setattr(ME.parallel._cpu_share, "free_cpus", lambda: 1)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        with ME.engine_threads():
+            assert torch.get_num_threads() == 1 and ME.parallel.workers() == 1
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(previous)
+
+
+@pytest.mark.skipif(
+    len(os.sched_getaffinity(0)) < 2 or not os.path.exists("/proc/stat"), reason="needs two CPUs and /proc/stat"
+)
+def test_free_cpus_sees_a_busy_process_and_not_this_one():
+    share = ME.parallel._CpuShare()
+    cpus = len(os.sched_getaffinity(0))
+    share.free_cpus()  # the first call only takes the baseline
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.2)  # the interpreter starting
+        share.free_cpus()
+        end = time.monotonic() + 0.6
+        while time.monotonic() < end:  # this process busy too: its own time must not count
+            pass
+        beside_busy = share.free_cpus()
+    finally:
+        busy.kill()
+        busy.wait()
+    assert beside_busy <= cpus - 1
+    assert beside_busy >= 1
+
+
+def test_free_cpus_subtracts_this_process_and_holds_each_measurement_for_a_while():
+    readings = iter([(0.0, 0.0, 100.0), (1.0, 0.9, 102.0), (1.1, 1.0, 102.1), (2.0, 1.5, 102.6)])
+    current = {}
+
+    def advance():
+        current["wall"], current["own"], current["busy"] = next(readings)
+        return current["wall"]
+
+    share = ME.parallel._CpuShare(clock=advance, own_time=lambda: current["own"])
+    share._cpus = [0, 1]
+    share._busy_seconds = lambda: current["busy"]
+    assert share.free_cpus() == 2  # the baseline: nothing measured yet
+    assert share.free_cpus() == 1  # 2.0 CPU-s busy in 1 s, 0.9 of them this process's: 1.1 CPUs taken
+    assert share.free_cpus() == 1  # 0.1 s later: the last measurement stands
+    assert share.free_cpus() == 2  # 0.6 CPU-s busy since the second reading, all of them this process's
