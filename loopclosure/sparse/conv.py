@@ -18,14 +18,15 @@ from __future__ import annotations
 import math
 import threading
 
+import numpy as np
 import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from loopclosure.sparse import kernels
+from loopclosure.sparse import blas, kernels
 from loopclosure.sparse.coordinates import KernelMap, as_tuple
 from loopclosure.sparse.deterministic import linear, mm, outer_sum, row_sum, scale_shift
-from loopclosure.sparse.parallel import block_rows, blocks, engine_threads, run_blocks
+from loopclosure.sparse.parallel import ROW_ALIGN, block_rows, blocks, engine_threads, run_blocks
 from loopclosure.sparse.tensor import SparseTensor
 from odometry.base.errors import ConfigError, DataError
 
@@ -110,39 +111,89 @@ def _row_blocks(kernel_map: KernelMap, macs_per_pair: int) -> list[tuple[int, in
 
 def gather_mm_scatter(source: torch.Tensor, kernel: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
     """The per-offset form: ``out[t] += source[s] @ W[k]`` over the pairs (s, t) of every offset k, the identity
-    offset first, then the others in offset order. On CPU each offset's pairs are cut into chunks (sizes set by
-    the shape) shared between the engine's workers: within an offset every target row appears once, so the
-    chunks never add onto the same row."""
+    offset first, then the others in offset order.
+
+    On CPU the output rows are cut into tasks (``convolution_pieces``; sizes set by the shapes, never by the
+    thread count) that share no row, so the engine's workers run them at once, one parallel region per layer;
+    a task is one compiled call that gathers, multiplies (torch's own BLAS, ``blas``) and scatters each of its
+    pieces in turn. On CUDA, and where torch's BLAS cannot be called from compiled code, each piece or offset
+    goes through ``torch.mm``.
+    """
     identity = kernel_map.identity
-    slices = kernel.unbind(0)  # one call instead of a select per offset
-    # The identity offset covers every row, so starting from its product saves a zero fill and one pass.
-    if identity is not None:
-        out = mm(source, slices[identity])
-    else:
-        out = source.new_zeros(kernel_map.n_out, kernel.shape[2])
     if source.device.type != "cpu":
+        slices = kernel.unbind(0)  # one call instead of a select per offset
+        # The identity offset covers every row, so starting from its product saves a zero fill and one pass.
+        out = (
+            mm(source, slices[identity])
+            if identity is not None
+            else source.new_zeros(kernel_map.n_out, kernel.shape[2])
+        )
         for k, w in enumerate(slices):
             sources, targets = kernel_map.in_maps[k], kernel_map.out_maps[k]
             if k != identity and sources.numel():
                 out.index_add_(0, targets, mm(source.index_select(0, sources), w))
         return out
-    sources, targets, bounds = kernel_map.pair_arrays()
-    features, out_rows = source.detach().contiguous().numpy(), out.numpy()
     c_in, c_out = kernel.shape[1], kernel.shape[2]
-    for k, w in enumerate(slices):
-        first, last = int(bounds[k]), int(bounds[k + 1])
-        if k == identity or first == last:
-            continue
+    piece_rows = block_rows(kernel_map.n_out, c_in * c_out)
+    pieces, task_starts = kernel_map.convolution_pieces(_task_rows(kernel_map, piece_rows), piece_rows)
+    sources, targets, _ = kernel_map.pair_arrays()
+    features, weights = source.detach().contiguous(), kernel.detach().contiguous()  # the backward's is transposed
+    out = (
+        features.new_empty(kernel_map.n_out, c_out)
+        if identity is not None
+        else features.new_zeros(kernel_map.n_out, c_out)
+    )
+    f, w, o = features.numpy(), weights.numpy(), out.numpy()
+    gemm = blas.GEMM.get(features.dtype)
+    centre = -1 if identity is None else identity
 
-        def product(start: int, stop: int, w=w) -> None:
-            gathered, values, gathered_rows, value_rows = _scratch(stop - start, c_in, c_out, source.dtype)
-            kernels.gather_rows(features, sources, start, stop, gathered_rows)
-            torch.mm(gathered, w, out=values)
-            kernels.scatter_add_rows(out_rows, targets, start, stop, value_rows)
+    def run_tasks(first_task: int, last_task: int) -> None:
+        gathered, values, gathered_rows, value_rows = _scratch(piece_rows, c_in, c_out, features.dtype)
+        first, last = int(task_starts[first_task]), int(task_starts[last_task])
+        if gemm is not None:
+            scratch = (gathered_rows, value_rows) + _gemm_arguments(gathered_rows.dtype)
+            kernels.convolve_pieces(gemm, f, w, sources, targets, pieces, first, last, centre, o, scratch)
+            return
+        for k, start, stop in pieces[first:last].tolist():
+            if k == centre:
+                torch.mm(features[start:stop], weights[k], out=out[start:stop])
+                continue
+            rows = stop - start
+            kernels.gather_rows(f, sources, start, stop, gathered_rows[:rows])
+            torch.mm(gathered[:rows], weights[k], out=values[:rows])
+            kernels.scatter_add_rows(o, targets, start, stop, value_rows[:rows])
 
-        chunk = block_rows(last - first, c_in * c_out)
-        run_blocks([(start, min(start + chunk, last)) for start in range(first, last, chunk)], product)
+    run_blocks(blocks(len(task_starts) - 1, 1), run_tasks)
     return out
+
+
+# A layer is cut into at least this many tasks, so that two workers share it; more, smaller tasks cut every
+# offset's product into pieces BLAS runs slower (full network, 23k points, 1 / 2 threads: 1 task 651 / 511 ms,
+# 2 tasks 662 / 450, 4 tasks 682 / 468, 8 tasks 753 / 502).
+MIN_TASKS = 2
+
+
+def _task_rows(kernel_map: KernelMap, piece_rows: int) -> int:
+    """Output rows per task: about one piece of ``piece_rows`` pairs per offset, and at least `MIN_TASKS`
+    tasks per layer; a function of the map's sizes only."""
+    counts = np.diff(kernel_map.pair_arrays()[2])
+    others = [int(c) for k, c in enumerate(counts) if k != kernel_map.identity]
+    reach = sum(others) / max(1, kernel_map.n_out * len(others))  # the share of rows an offset reaches
+    rows = int(min(piece_rows / max(reach, 1e-3), -(-kernel_map.n_out // MIN_TASKS)))
+    return max(ROW_ALIGN, -(-rows // ROW_ALIGN) * ROW_ALIGN)
+
+
+_gemm_local = threading.local()
+
+
+def _gemm_arguments(dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
+    """This thread's by-reference argument buffers of ``blas.gemm_rows`` for ``dtype``."""
+    cache = getattr(_gemm_local, "arguments", None)
+    if cache is None:
+        cache = _gemm_local.arguments = {}
+    if dtype not in cache:
+        cache[dtype] = (np.empty(7, dtype=np.int32), np.empty(2, dtype=dtype))
+    return cache[dtype]
 
 
 _thread_scratch = threading.local()

@@ -68,6 +68,7 @@ class KernelMap:
         self._neighbors = neighbors
         self._in_maps, self._out_maps = in_maps, out_maps
         self._pair_arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._pieces: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._transposed: KernelMap | None = None
 
     @property
@@ -99,6 +100,15 @@ class KernelMap:
                 np.cumsum([len(m) for m in sources], out=bounds[1:])
                 self._pair_arrays = (np.concatenate(sources), np.concatenate(targets), bounds)
         return self._pair_arrays
+
+    def convolution_pieces(self, task_rows: int, piece_rows: int) -> tuple[np.ndarray, np.ndarray]:
+        """The CPU convolution's tasks and pieces (``kernels.convolution_pieces``), built once per size."""
+        key = (task_rows, piece_rows)
+        if key not in self._pieces:
+            _, targets, bounds = self.pair_arrays()
+            identity = -1 if self.identity is None else self.identity
+            self._pieces[key] = kernels.convolution_pieces(targets, bounds, identity, self.n_out, task_rows, piece_rows)
+        return self._pieces[key]
 
     def _pairs(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         if self._in_maps is None:

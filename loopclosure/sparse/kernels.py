@@ -15,6 +15,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from loopclosure.sparse.blas import gemm_rows
+
 _JIT = dict(cache=True, nogil=True)
 _JIT_FLOAT = dict(cache=True, nogil=True, fastmath={"contract"})
 
@@ -124,6 +126,82 @@ def scatter_add_rows(out, rows, start, stop, values):
         source = values[p - start]
         for c in range(target.shape[0]):
             target[c] += source[c]
+
+
+@numba.njit(**_JIT)
+def convolution_pieces(targets, bounds, identity, n_out, task_rows, piece_rows):
+    """Cut a per-offset convolution into tasks of ``task_rows`` output rows, each a list of pieces of at most
+    ``piece_rows`` pairs: (pieces (P, 3) int64 rows (offset, first, end), task_starts (T + 1,)).
+
+    Task t takes the output rows [t * task_rows, (t + 1) * task_rows): first the identity offset's rows (first
+    and end are then output rows: the product goes straight onto them), then each other offset's pairs whose
+    targets lie in the task's rows, offsets ascending. ``targets`` ascend within each offset, so those pairs
+    are one run; the tasks share no output row, so they can run at once without a barrier between offsets.
+    """
+    volume = bounds.shape[0] - 1
+    n_tasks = (n_out + task_rows - 1) // task_rows
+    splits = np.empty((volume, n_tasks + 1), dtype=np.int64)
+    for k in range(volume):
+        position = bounds[k]
+        splits[k, 0] = position
+        for t in range(1, n_tasks):
+            while position < bounds[k + 1] and targets[position] < t * task_rows:
+                position += 1
+            splits[k, t] = position
+        splits[k, n_tasks] = bounds[k + 1]
+    count = 0
+    for t in range(n_tasks):
+        rows = min(n_out, (t + 1) * task_rows) - t * task_rows
+        if identity >= 0:
+            count += (rows + piece_rows - 1) // piece_rows
+        for k in range(volume):
+            if k != identity:
+                count += (splits[k, t + 1] - splits[k, t] + piece_rows - 1) // piece_rows
+    pieces = np.empty((count, 3), dtype=np.int64)
+    task_starts = np.empty(n_tasks + 1, dtype=np.int64)
+    p = 0
+    for t in range(n_tasks):
+        task_starts[t] = p
+        if identity >= 0:
+            end = min(n_out, (t + 1) * task_rows)
+            for start in range(t * task_rows, end, piece_rows):
+                pieces[p, 0], pieces[p, 1], pieces[p, 2] = identity, start, min(start + piece_rows, end)
+                p += 1
+        for k in range(volume):
+            if k == identity:
+                continue
+            for start in range(splits[k, t], splits[k, t + 1], piece_rows):
+                pieces[p, 0], pieces[p, 1], pieces[p, 2] = k, start, min(start + piece_rows, splits[k, t + 1])
+                p += 1
+    task_starts[n_tasks] = p
+    return pieces, task_starts
+
+
+@numba.njit(**_JIT)
+def convolve_pieces(gemm, features, kernel, sources, targets, pieces, first, last, identity, out, scratch):
+    """The pieces [first, last) of ``convolution_pieces``: an identity piece multiplies its rows of
+    ``features`` by ``kernel[identity]`` straight into the same rows of ``out``; any other gathers its pairs'
+    source rows, multiplies them by the offset's slice and adds the products onto the target rows in pair
+    order. ``scratch``: this thread's (gathered, products, sizes, scalars) buffers (``gemm_rows``)."""
+    gathered, values, sizes, scalars = scratch
+    c_in = features.shape[1]
+    c_out = out.shape[1]
+    for p in range(first, last):
+        k, start, stop = pieces[p, 0], pieces[p, 1], pieces[p, 2]
+        if k == identity:
+            gemm_rows(gemm, features[start:], kernel[k], out[start:], stop - start, sizes, scalars)
+            continue
+        for r in range(stop - start):
+            source = features[sources[start + r]]
+            row = gathered[r]
+            for c in range(c_in):
+                row[c] = source[c]
+        gemm_rows(gemm, gathered, kernel[k], values, stop - start, sizes, scalars)
+        for r in range(stop - start):
+            target = out[targets[start + r]]
+            product = values[r]
+            for c in range(c_out):
+                target[c] += product[c]
 
 
 @numba.njit(**_JIT_FLOAT)

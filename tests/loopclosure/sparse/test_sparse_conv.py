@@ -10,14 +10,19 @@ from loopclosure import sparse as ME
 GRID, BATCH = 6, 3
 
 
-@pytest.fixture(autouse=True, params=["compiled rows", "blas products"])
+@pytest.fixture(autouse=True, params=["compiled rows", "blas products", "torch.mm pieces"])
 def cpu_path(request, monkeypatch):
-    """Every test runs on both CPU paths: the compiled row kernel (narrow layers) and the blocked BLAS one."""
+    """Every test runs on each CPU path: the compiled row kernel (narrow layers), the per-offset products with
+    torch's BLAS called from the compiled tasks, and the same pieces through ``torch.mm`` (where that BLAS
+    cannot be called from compiled code)."""
+    import loopclosure.sparse.blas as blas
     import loopclosure.sparse.conv as conv
 
-    if request.param == "blas products":
+    if request.param != "compiled rows":
         monkeypatch.setattr(conv, "DIRECT_MACS_PER_PAIR", 0)
         monkeypatch.setattr(conv, "DIRECT_MACS", 0)
+    if request.param == "torch.mm pieces":
+        monkeypatch.setattr(blas, "GEMM", {})
     return request.param
 
 
