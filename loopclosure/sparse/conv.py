@@ -197,14 +197,14 @@ def _gemm_arguments(dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
 
 
 _thread_scratch = threading.local()
-_SCRATCH_VIEWS = 64  # chunk shapes whose views a thread keeps (a layer has a full chunk and a remainder per offset)
+_SCRATCH_VIEWS = 64  # piece shapes whose views a thread keeps (one per layer shape of the network)
 
 
 def _scratch(rows: int, c_in: int, c_out: int, dtype: torch.dtype, keep: bool = True):
-    """This thread's buffers for a chunk's gathered rows and their product, as torch and NumPy views, reused
-    from chunk to chunk: a fresh pair of half-megabyte tensors per chunk cost 12-17 % of a 32 -> 32 layer on 20k
-    KITTI voxels (allocation and first touch), and making the four views again for each chunk another 7 %.
-    ``keep``: remember the views for the next chunk of this shape (not for one-off shapes)."""
+    """This thread's buffers for a piece's gathered rows and their product, as torch and NumPy views, reused
+    from piece to piece: a fresh pair of half-megabyte tensors per piece cost 12-17 % of a 32 -> 32 layer on
+    20k KITTI voxels (allocation and first touch), and making the four views again for each piece another 7 %.
+    ``keep``: remember the views for the next piece of this shape (not for one-off shapes)."""
     key = (rows, c_in, c_out, dtype, torch.is_inference_mode_enabled())  # views made in inference mode stay there
     views = getattr(_thread_scratch, "views", None)
     if views is not None and key in views:
