@@ -1,6 +1,6 @@
 """Simulator benchmark: seconds per scan per sensor, wall time of the default demo sequence, and the
-realism checks: plain KISS-ICP (default config, max range of the sensor) should drift on simulated drives
-as it does on real data, and never diverge.
+realism checks: plain KISS-ICP (default config) should drift on simulated drives as it does on real data,
+and never diverge.
 
     python -m eval.bench.sim [--quick] [--json PATH] [--data DIR] [--routes 00,08] [--frames N] [--start K]
                              [--plot PNG]
@@ -11,11 +11,12 @@ as it does on real data, and never diverge.
   80 frames under 1 m (``kiss_icp_error_80_m_RR``) and a segment error between 0.3 % and 1.5 %
   (``kiss_icp_segment_error_pct_RR``; real KITTI: 0.49 % on average), with the worst 100 m segment as the
   sign of a divergence (``kiss_icp_worst_100m_pct_RR``). The scans are rendered deskewed and read as
-  KISS-ICP's KITTI reader reads KITTI's odometry scans, which gave the 0.49 %: without per-point times and
-  with its vertical correction (``KITTI_VERTICAL_CORRECTION_DEG``, which takes out most of the simulated
-  HDL-64E's 0.22 deg elevation bias as it does KITTI's; without it the bent ground adds a height drift the
-  real figures do not have). ``DIR`` defaults to ``$LOOPCLOSURE_TEST_DATA``; without it the routes are
-  skipped.
+  KISS-ICP's KITTI reader reads KITTI's odometry scans, which gave the 0.49 %: without per-point times,
+  with its default 100 m range, and with its vertical correction (``KITTI_VERTICAL_CORRECTION_DEG``, which
+  takes out most of the simulated HDL-64E's 0.22 deg elevation bias as it does KITTI's; without it the bent
+  ground adds a height drift the real figures do not have). The routes keep the returns KITTI's recordings
+  keep (up to 80 m, `odometry.sim.sensors.RECORDED_MAX_RETURN_M`). ``DIR`` defaults to
+  ``$LOOPCLOSURE_TEST_DATA``; without it the routes are skipped.
 - The same estimate scored as KITTI scores real odometry, against the trajectory file itself
   (``kiss_icp_segment_error_vs_file_pct_RR``), and the file against the simulator's ground truth
   (``ground_truth_height_error_pct_RR``). The simulator drives a road consistent with the file's
@@ -71,9 +72,10 @@ def seconds_per_scan(sensor: str, frames: int) -> tuple[float, int]:
 def kiss_icp_run(
     uri: str, frames: int | None, label: str, kitti_correction: bool = False, poses_file: Path | None = None
 ) -> dict:
-    """Generate the frames and run KISS-ICP (default config, max range of the sensor) on them; its errors
-    against the ground truth. ``kitti_correction`` raises each scan as KISS-ICP's KITTI reader does. With the
-    ``poses_file`` a ``sim:trajectory`` URI drives along, also its errors against that file's own poses.
+    """Generate the frames and run KISS-ICP (default config) on them; its errors against the ground truth.
+    ``kitti_correction`` reads each scan as KISS-ICP reads KITTI's: raised by its vertical correction, with the
+    default config's 100 m range (and 1 m voxels), which gave its 0.49 %; otherwise the range is the sensor's.
+    With the ``poses_file`` a ``sim:trajectory`` URI drives along, also its errors against that file's own poses.
 
     The first frame builds the world, so ``generate_s`` and ``world_s`` include the build when nothing
     rendered this world before in the process (`main` runs the town first; each route is a world of its own).
@@ -84,8 +86,9 @@ def kiss_icp_run(
     start = time.perf_counter()
     seq = open_sequence(uri if frames is None else f"{uri}{'&' if '?' in uri else '?'}frames={frames}")
     config = load_config(None)
-    config.data.max_range = seq.sensor.max_range
-    config.data.min_range = seq.sensor.min_range
+    if not kitti_correction:
+        config.data.max_range = seq.sensor.max_range
+        config.data.min_range = seq.sensor.min_range
     config.mapping.voxel_size = config.data.max_range / 100.0
     odometry = KissICP(config)
     estimates, icp_s, first_frame_s = [], 0.0, 0.0

@@ -116,7 +116,7 @@ def render_sweep(
         distance + rng.normal(0.0, sensor.range_noise_m, len(distance)) + np.tile(sensor.range_offsets_m, columns)
     )
     keep = hit & np.isfinite(distance)
-    keep &= (measured >= profile.min_range) & (measured <= profile.max_range)
+    keep &= (measured >= profile.min_range) & (measured <= sensor.max_return_m)
     if dropouts:
         safe_dist = np.where(keep, distance, 1.0)
         keep &= rng.random(len(keep)) < detection_probability(materials, cos_inc, safe_dist)

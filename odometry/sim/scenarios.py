@@ -30,10 +30,11 @@ from functools import partial
 import numpy as np
 
 from odometry.base.errors import ConfigError
+from odometry.base.sensors import get_sensor
 from odometry.sim.agents import AgentBoxes, town_agents
 from odometry.sim.layout import CAMPUS, TOWN, TownLayout, TownStyle
 from odometry.sim.routes import Route, drive_through
-from odometry.sim.sensors import SimSensor, make_sim_sensor
+from odometry.sim.sensors import RECORDED_MAX_RETURN_M, SimSensor, make_sim_sensor
 from odometry.sim.town import build_town
 from odometry.sim.world import World, WorldVariant
 
@@ -146,6 +147,9 @@ def parse_options(scenario: str, options: dict[str, str]) -> SimOptions:
 
 
 def build_sensor(opts: SimOptions) -> SimSensor:
+    """The scenario's sensor; ``sim:trajectory`` replays a recording, so it keeps the returns that recording
+    kept (`RECORDED_MAX_RETURN_M`)."""
+    recorded = RECORDED_MAX_RETURN_M.get(get_sensor(opts.sensor).name) if opts.scenario == "trajectory" else None
     return make_sim_sensor(
         opts.sensor,
         columns=opts.columns,
@@ -154,6 +158,7 @@ def build_sensor(opts: SimOptions) -> SimSensor:
         range_offset_m=0.01 if opts.calib else 0.0,
         elevation_bias_deg=None if opts.calib else 0.0,
         range_noise_m=opts.noise,
+        max_return_m=recorded,
     )
 
 

@@ -36,6 +36,12 @@ RANGE_NOISE_M: dict[str, float] = {"vlp16": 0.03, "hdl32": 0.02, "hdl64": 0.02, 
 #: KITTI reader does by 0.205 deg, and so does ``kitti:`` here). The others get a smaller default.
 ELEVATION_BIAS_DEG: dict[str, float] = {"vlp16": 0.1, "hdl32": 0.1, "hdl64": 0.22, "os1_128": 0.1}
 
+#: The farthest return in the recordings that ``sim:trajectory`` replays, where it is nearer than the data
+#: sheet's range. KITTI's HDL-64E: every shared real scan (00 and 05, frames 0-9) ends at 79.4-80.4 m, with
+#: 0.6-0.9 % of its points beyond 60 m, where the data sheet's 120 m gave the simulated streets 1.7-2.5 %
+#: (and 0.5-0.8 % beyond 80 m): far points hold a scan's heading, so KISS-ICP drifted less than on KITTI.
+RECORDED_MAX_RETURN_M: dict[str, float] = {"hdl64": 80.0}
+
 #: Mounting height of the sensor above the road (KITTI's HDL-64E sits 1.73 m up).
 MOUNT_HEIGHT_M = 1.73
 
@@ -64,6 +70,8 @@ class SimSensor:
             computes points from the nominal angle, so this bends the scan like an imperfect calibration.
         range_offsets_m: (B,) per-beam range bias left by the factory calibration.
         range_noise_m: one-sigma range noise.
+        max_return_m: the farthest return the recording keeps (``profile.max_range`` when it keeps all the
+            data sheet allows; see `RECORDED_MAX_RETURN_M`).
     """
 
     profile: SensorProfile
@@ -72,6 +80,7 @@ class SimSensor:
     elevation_errors_deg: np.ndarray
     range_offsets_m: np.ndarray
     range_noise_m: float
+    max_return_m: float
 
     @property
     def name(self) -> str:
@@ -135,6 +144,7 @@ def make_sim_sensor(
     range_offset_m: float = 0.01,
     elevation_bias_deg: float | None = None,
     range_noise_m: float | None = None,
+    max_return_m: float | None = None,
 ) -> SimSensor:
     """Build a simulated sensor by name.
 
@@ -147,6 +157,7 @@ def make_sim_sensor(
         elevation_bias_deg: error shared by all beams (the real beams point higher than the nominal ones);
             None takes `ELEVATION_BIAS_DEG` of the sensor, 0 for an ideal sensor.
         range_noise_m: one-sigma range noise; None takes the data-sheet value.
+        max_return_m: drop returns beyond this range (None: the profile's maximum range).
     """
     profile = get_sensor(name)
     if profile.name not in SIM_SENSORS:
@@ -168,4 +179,5 @@ def make_sim_sensor(
         elevation_errors_deg=rng.normal(0.0, elevation_error_deg, len(elevations)) + bias,
         range_offsets_m=rng.normal(0.0, range_offset_m, len(elevations)),
         range_noise_m=noise,
+        max_return_m=profile.max_range if max_return_m is None else min(float(max_return_m), profile.max_range),
     )

@@ -51,8 +51,9 @@ CORRIDOR_M = 90.0
 #: Road built before and after the rendered window.
 LEAD_M = 120.0
 #: Version of the street worlds (`Plan.world_version`): 2 has turbid foliage, gardens and fewer parked cars;
-#: 3 has moving traffic (`route_agents`).
-STREETS_VERSION = "streets3"
+#: 3 has moving traffic (`route_agents`); 4 keeps the returns KITTI's recordings keep (up to 80 m, not the
+#: data sheet's 120 m: `RECORDED_MAX_RETURN_M`).
+STREETS_VERSION = "streets4"
 #: Traffic along a recorded route (``agents=1``): cars in the oncoming lane per kilometre of road (KITTI's
 #: residential drives meet one every few hundred metres) and people per kilometre of sidewalk.
 ONCOMING_CARS_PER_KM = 5.0

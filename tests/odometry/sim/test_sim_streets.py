@@ -117,6 +117,26 @@ def test_along_street_information_matches_real_kitti():
     assert 0.6 < np.mean(simulated) / np.mean(real) < 1.6
 
 
+def test_street_scans_keep_only_the_returns_kittis_recordings_keep(street, tmp_path):
+    # A deskewed scan is expressed at the sweep's end, up to one sweep's travel (~1 m) from where it was taken.
+    assert max(np.linalg.norm(street[k].points, axis=1).max() for k in (30, 120)) < 80.0 + 1.5
+    other = open_sequence(f"sim:trajectory?poses={_write_drive(tmp_path / 'v.tum', _s_curve(50, 1.0))}&sensor=vlp16")
+    assert other.sim_sensor.max_return_m == other.sim_sensor.profile.max_range  # only KITTI's unit is cut
+
+
+@pytest.mark.skipif(not os.environ.get("LOOPCLOSURE_TEST_DATA"), reason="needs LOOPCLOSURE_TEST_DATA (real KITTI)")
+def test_far_returns_are_about_as_rare_as_in_real_kitti():
+    root = Path(os.environ["LOOPCLOSURE_TEST_DATA"])
+    real = []
+    for name in ("00", "05"):
+        seq = open_sequence(f"kitti:{root / 'kitti' / 'sequences' / name}")
+        real += [np.mean(np.linalg.norm(seq[k].points, axis=1) > 60.0) for k in (0, 9)]
+    sim = open_sequence(f"sim:trajectory?poses={root / 'kitti_gt_poses' / '00.txt'}&sensor=hdl64&frames=60&deskewed=1")
+    simulated = [np.mean(np.linalg.norm(sim[k].points, axis=1) > 60.0) for k in (0, 30, 59)]
+    # Real: 0.6-0.9 % of the points beyond 60 m; with the data sheet's 120 m the streets had 1.7-2.5 %.
+    assert 0.5 < np.mean(simulated) / np.mean(real) < 1.8
+
+
 def test_kiss_icp_picks_up_the_motion_of_a_street_entered_at_speed(street):
     # The route starts at 10 m/s, as a recording does; KISS-ICP starts from rest. The corridor of flat
     # facades this simulator built before held it still: 62 m behind after these 60 frames.
