@@ -259,17 +259,22 @@ class VoxelBatcher:
             config = _with_shuffle(config, int(rng.integers(2**31)))
         augment = self.augmenter is not None and rng is not None and self.augmenter.config.enabled
         frame = int(self.scans.frame[i])
-        if augment and self.augmenter.config.space == "cartesian":
-            points = points.astype(np.float64)
-            augmented = self._augment(points, intensity, rng, transform)
-            try:
-                prepared = prepare_points(*augmented, sensor, config, frame=frame)
-            except EmptyScanError:
-                # The erased block (up to a third of the cloud's extent) held every point in range, the sensor's
-                # surroundings included: this element keeps the batch's transform and loses its own ones.
-                prepared = prepare_points(points @ transform, intensity, sensor, config, frame=frame)
-        else:
-            prepared = prepare_points(points, intensity, sensor, config, frame=frame)
+        try:
+            if augment and self.augmenter.config.space == "cartesian":
+                points = points.astype(np.float64)
+                augmented = self._augment(points, intensity, rng, transform)
+                try:
+                    prepared = prepare_points(*augmented, sensor, config, frame=frame)
+                except EmptyScanError:
+                    # The erased block (up to a third of the cloud's extent) held every point in range, the
+                    # sensor's surroundings included: this element keeps the batch's transform, not its own ones.
+                    prepared = prepare_points(points @ transform, intensity, sensor, config, frame=frame)
+            else:
+                prepared = prepare_points(points, intensity, sensor, config, frame=frame)
+        except EmptyScanError as error:  # name the sequence too: a training set holds many
+            sequence = self.scans.sequences[int(self.scans.source[i])]
+            where = getattr(sequence, "uri", "") or getattr(sequence, "name", "a training sequence")
+            raise EmptyScanError(error.reason, path=where, frame=frame) from error
         if augment and self.augmenter.config.space == "spherical":
             prepared.coordinates, prepared.features = self._augment(
                 prepared.coordinates, prepared.features, rng, transform

@@ -1,4 +1,7 @@
+from types import SimpleNamespace
+
 import numpy as np
+import pytest
 
 from loopclosure.training.augment import AugmentConfig, Augmenter
 
@@ -73,6 +76,7 @@ class _OneScan:
 
     def __init__(self, points, sensor):
         self.points, self._sensor, self.frame = points, sensor, np.array([7])
+        self.sequences, self.source = [SimpleNamespace(uri="sim:campus?seed=9&session=1")], np.array([0])
 
     def scan(self, i):
         return self.points, np.full(len(self.points), 0.5, dtype=np.float32)
@@ -100,3 +104,18 @@ def test_an_erased_block_holding_every_point_in_range_leaves_the_element_unaugme
     expected = plain.voxels(0)
     assert len(voxels.coordinates) == len(expected.coordinates) > 0
     np.testing.assert_array_equal(np.asarray(voxels.coordinates), np.asarray(expected.coordinates))
+
+
+def test_a_training_scan_without_points_in_range_is_named_by_sequence_and_frame():
+    from loopclosure.preprocess import PreprocessConfig
+    from loopclosure.training.data import VoxelBatcher
+    from odometry.base.errors import EmptyScanError
+    from odometry.base.sensors import get_sensor
+
+    angle = np.random.default_rng(0).uniform(0, 2 * np.pi, 300)
+    far = np.column_stack([100 * np.cos(angle), 100 * np.sin(angle), np.zeros(300)])
+    batcher = VoxelBatcher(
+        _OneScan(far, get_sensor("hdl64")), PreprocessConfig(max_range=60.0), Augmenter(AugmentConfig())
+    )
+    with pytest.raises(EmptyScanError, match=r"sim:campus\?seed=9&session=1: frame 7: no point left within the range"):
+        batcher.batch([0], seed=[1, 2, 3])
