@@ -9,7 +9,7 @@ three other seasons, each with other traffic and sensor noise; the same-directio
 databases of the other LiDARs (cross_sensor). Per world, LiDAR and condition 30 queries, chosen from the poses
 so that every true neighbour (within 10 m) agrees on the condition. Default worlds: the held-out seeds
 201-203, which only report; ``--split val`` takes the validation seeds 301-303, the ones for choosing between
-training runs. Training uses seeds 101-106.
+training runs. Training uses seeds 101-112 (the shipped config 101-106).
 
 MinkUNeXt-SI ranks by Euclidean distance; Scan Context by its ring key (10 candidates) re-ranked with its
 column-shift distance. Recall is pooled over queries; the bracketed ranges are 95 % Wilson score intervals
