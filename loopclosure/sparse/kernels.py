@@ -184,24 +184,14 @@ def convolve_pieces(gemm, features, kernel, sources, targets, pieces, first, las
     source rows, multiplies them by the offset's slice and adds the products onto the target rows in pair
     order. ``scratch``: this thread's (gathered, products, sizes, scalars) buffers (``gemm_rows``)."""
     gathered, values, sizes, scalars = scratch
-    c_in = features.shape[1]
-    c_out = out.shape[1]
     for p in range(first, last):
         k, start, stop = pieces[p, 0], pieces[p, 1], pieces[p, 2]
         if k == identity:
             gemm_rows(gemm, features[start:], kernel[k], out[start:], stop - start, sizes, scalars)
             continue
-        for r in range(stop - start):
-            source = features[sources[start + r]]
-            row = gathered[r]
-            for c in range(c_in):
-                row[c] = source[c]
+        gather_rows(features, sources, start, stop, gathered)
         gemm_rows(gemm, gathered, kernel[k], values, stop - start, sizes, scalars)
-        for r in range(stop - start):
-            target = out[targets[start + r]]
-            product = values[r]
-            for c in range(c_out):
-                target[c] += product[c]
+        scatter_add_rows(out, targets, start, stop, values)
 
 
 @numba.njit(**_JIT_FLOAT)

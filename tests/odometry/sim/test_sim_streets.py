@@ -105,15 +105,23 @@ def test_a_scan_is_held_along_the_street_as_real_scans_are(street):
     assert 0.6 < np.mean(along) / np.mean(across) < 1.6
 
 
-@pytest.mark.skipif(not os.environ.get("LOOPCLOSURE_TEST_DATA"), reason="needs LOOPCLOSURE_TEST_DATA (real KITTI)")
-def test_along_street_information_matches_real_kitti():
-    root = Path(os.environ["LOOPCLOSURE_TEST_DATA"])
+@pytest.fixture(scope="module")
+def kitti_and_street_scans():
+    """Real KITTI scans (00 and 05, frames 0 and 9) and the simulated street of route 00 (frames 0, 30, 59)."""
+    root = os.environ.get("LOOPCLOSURE_TEST_DATA")
+    if not root:
+        pytest.skip("needs LOOPCLOSURE_TEST_DATA (real KITTI)")
+    root = Path(root)
     real = []
     for name in ("00", "05"):
         seq = open_sequence(f"kitti:{root / 'kitti' / 'sequences' / name}")
-        real += [_registration_information(seq[k].points.astype(np.float64))[0] for k in (0, 9)]
+        real += [seq[k].points.astype(np.float64) for k in (0, 9)]
     sim = open_sequence(f"sim:trajectory?poses={root / 'kitti_gt_poses' / '00.txt'}&sensor=hdl64&frames=60&deskewed=1")
-    simulated = [_registration_information(sim[k].points)[0] for k in (0, 30, 59)]
+    return real, [sim[k].points for k in (0, 30, 59)]
+
+
+def test_along_street_information_matches_real_kitti(kitti_and_street_scans):
+    real, simulated = ([_registration_information(p)[0] for p in scans] for scans in kitti_and_street_scans)
     assert 0.6 < np.mean(simulated) / np.mean(real) < 1.6
 
 
@@ -124,15 +132,8 @@ def test_street_scans_keep_only_the_returns_kittis_recordings_keep(street, tmp_p
     assert other.sim_sensor.max_return_m == other.sim_sensor.profile.max_range  # only KITTI's unit is cut
 
 
-@pytest.mark.skipif(not os.environ.get("LOOPCLOSURE_TEST_DATA"), reason="needs LOOPCLOSURE_TEST_DATA (real KITTI)")
-def test_far_returns_are_about_as_rare_as_in_real_kitti():
-    root = Path(os.environ["LOOPCLOSURE_TEST_DATA"])
-    real = []
-    for name in ("00", "05"):
-        seq = open_sequence(f"kitti:{root / 'kitti' / 'sequences' / name}")
-        real += [np.mean(np.linalg.norm(seq[k].points, axis=1) > 60.0) for k in (0, 9)]
-    sim = open_sequence(f"sim:trajectory?poses={root / 'kitti_gt_poses' / '00.txt'}&sensor=hdl64&frames=60&deskewed=1")
-    simulated = [np.mean(np.linalg.norm(sim[k].points, axis=1) > 60.0) for k in (0, 30, 59)]
+def test_far_returns_are_about_as_rare_as_in_real_kitti(kitti_and_street_scans):
+    real, simulated = ([np.mean(np.linalg.norm(p, axis=1) > 60.0) for p in scans] for scans in kitti_and_street_scans)
     # Real: 0.6-0.9 % of the points beyond 60 m; with the data sheet's 120 m the streets had 1.7-2.5 %.
     assert 0.5 < np.mean(simulated) / np.mean(real) < 1.8
 
