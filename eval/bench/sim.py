@@ -15,7 +15,7 @@ and never diverge.
   with its default 100 m range, and with its vertical correction (``KITTI_VERTICAL_CORRECTION_DEG``, which
   takes out most of the simulated HDL-64E's 0.22 deg elevation bias as it does KITTI's; without it the bent
   ground adds a height drift the real figures do not have). The routes keep the returns KITTI's recordings
-  keep (up to 80 m, `odometry.sim.sensors.RECORDED_MAX_RETURN_M`). ``DIR`` defaults to
+  keep (up to 80 m, `odometry.sim.sensors.RECORDED_UNITS`). ``DIR`` defaults to
   ``$LOOPCLOSURE_TEST_DATA``; without it the routes are skipped.
 - The same estimate scored as KITTI scores real odometry, against the trajectory file itself
   (``kiss_icp_segment_error_vs_file_pct_RR``), and the file against the simulator's ground truth

@@ -24,7 +24,7 @@ calibration errors), ``agents`` (0|1: pedestrians and moving cars).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from functools import partial
 
 import numpy as np
@@ -34,7 +34,7 @@ from odometry.base.sensors import get_sensor
 from odometry.sim.agents import AgentBoxes, town_agents
 from odometry.sim.layout import CAMPUS, TOWN, TownLayout, TownStyle
 from odometry.sim.routes import Route, drive_through
-from odometry.sim.sensors import RECORDED_MAX_RETURN_M, SimSensor, make_sim_sensor
+from odometry.sim.sensors import RECORDED_UNITS, SimSensor, make_sim_sensor
 from odometry.sim.town import build_town
 from odometry.sim.world import World, WorldVariant
 
@@ -147,18 +147,14 @@ def parse_options(scenario: str, options: dict[str, str]) -> SimOptions:
 
 
 def build_sensor(opts: SimOptions) -> SimSensor:
-    """The scenario's sensor; ``sim:trajectory`` replays a recording, so it keeps the returns that recording
-    kept (`RECORDED_MAX_RETURN_M`)."""
-    recorded = RECORDED_MAX_RETURN_M.get(get_sensor(opts.sensor).name) if opts.scenario == "trajectory" else None
+    """The scenario's sensor; ``sim:trajectory`` replays a recording, so its unit is that recording's: the
+    returns it kept and the calibration errors measured on its scans (`RECORDED_UNITS`)."""
+    recorded = RECORDED_UNITS.get(get_sensor(opts.sensor).name) if opts.scenario == "trajectory" else None
+    unit = {} if recorded is None else asdict(recorded)
+    if not opts.calib:
+        unit = {**unit, "elevation_error_deg": 0.0, "range_offset_m": 0.0, "elevation_bias_deg": 0.0}
     return make_sim_sensor(
-        opts.sensor,
-        columns=opts.columns,
-        calibration_seed=opts.seed,
-        elevation_error_deg=0.04 if opts.calib else 0.0,
-        range_offset_m=0.01 if opts.calib else 0.0,
-        elevation_bias_deg=None if opts.calib else 0.0,
-        range_noise_m=opts.noise,
-        max_return_m=recorded,
+        opts.sensor, columns=opts.columns, calibration_seed=opts.seed, range_noise_m=opts.noise, **unit
     )
 
 

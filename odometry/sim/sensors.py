@@ -36,11 +36,32 @@ RANGE_NOISE_M: dict[str, float] = {"vlp16": 0.03, "hdl32": 0.02, "hdl64": 0.02, 
 #: KITTI reader does by 0.205 deg, and so does ``kitti:`` here). The others get a smaller default.
 ELEVATION_BIAS_DEG: dict[str, float] = {"vlp16": 0.1, "hdl32": 0.1, "hdl64": 0.22, "os1_128": 0.1}
 
-#: The farthest return in the recordings that ``sim:trajectory`` replays, where it is nearer than the data
-#: sheet's range. KITTI's HDL-64E: every shared real scan (00 and 05, frames 0-9) ends at 79.4-80.4 m, with
-#: 0.6-0.9 % of its points beyond 60 m, where the data sheet's 120 m gave the simulated streets 1.7-2.5 %
-#: (and 0.5-0.8 % beyond 80 m): far points hold a scan's heading, so KISS-ICP drifted less than on KITTI.
-RECORDED_MAX_RETURN_M: dict[str, float] = {"hdl64": 80.0}
+
+@dataclass(frozen=True)
+class RecordedUnit:
+    """The sensor unit of a recording that ``sim:trajectory`` replays, where it differs from a new one.
+
+    Attributes:
+        max_return_m: the farthest return the recording keeps, where nearer than the data sheet's range.
+        elevation_error_deg: one-sigma per-beam elevation error of that unit's calibration.
+        range_offset_m: one-sigma per-beam range offset of that unit's calibration.
+    """
+
+    max_return_m: float
+    elevation_error_deg: float
+    range_offset_m: float
+
+
+#: KITTI's HDL-64E, measured on the shared real scans (00 and 05, frames 0-9, two recording days):
+#: - every scan ends at 79.4-80.4 m, with 0.6-0.9 % of its points beyond 60 m, where the data sheet's 120 m
+#:   gave the simulated streets 1.7-2.5 % (and 0.5-0.8 % beyond 80 m): far points hold a scan's heading, so
+#:   KISS-ICP drifted less than on KITTI;
+#: - on the road 6-40 m around the car, each ring's median height against the scan's ground plane jumps
+#:   from one ring to the next by 1.5-1.7 cm (0.095-0.104 deg as an angle at the ring's range; the same rings
+#:   stand out on both days, so it is the unit's calibration), where a unit drawn with the defaults of
+#:   `make_sim_sensor` (0.04 deg, 1 cm) gives 1.1-1.2 cm and 0.046-0.048 deg; 0.08 deg and 3 cm give
+#:   1.4-1.7 cm and 0.065-0.072 deg (the rest of the real angle figure comes from the near rings).
+RECORDED_UNITS: dict[str, RecordedUnit] = {"hdl64": RecordedUnit(80.0, 0.08, 0.03)}
 
 #: Mounting height of the sensor above the road (KITTI's HDL-64E sits 1.73 m up).
 MOUNT_HEIGHT_M = 1.73
@@ -71,7 +92,7 @@ class SimSensor:
         range_offsets_m: (B,) per-beam range bias left by the factory calibration.
         range_noise_m: one-sigma range noise.
         max_return_m: the farthest return the recording keeps (``profile.max_range`` when it keeps all the
-            data sheet allows; see `RECORDED_MAX_RETURN_M`).
+            data sheet allows; see `RECORDED_UNITS`).
     """
 
     profile: SensorProfile

@@ -52,8 +52,9 @@ CORRIDOR_M = 90.0
 LEAD_M = 120.0
 #: Version of the street worlds (`Plan.world_version`): 2 has turbid foliage, gardens and fewer parked cars;
 #: 3 has moving traffic (`route_agents`); 4 keeps the returns KITTI's recordings keep (up to 80 m, not the
-#: data sheet's 120 m: `RECORDED_MAX_RETURN_M`).
-STREETS_VERSION = "streets4"
+#: data sheet's 120 m); 5 gives the HDL-64E the per-beam calibration errors measured on KITTI's scans (both in
+#: `RECORDED_UNITS`).
+STREETS_VERSION = "streets5"
 #: Traffic along a recorded route (``agents=1``): cars in the oncoming lane per kilometre of road (KITTI's
 #: residential drives meet one every few hundred metres) and people per kilometre of sidewalk.
 ONCOMING_CARS_PER_KM = 5.0

@@ -11,10 +11,12 @@ from kiss_icp.kiss_icp import KissICP
 from scipy.spatial import cKDTree
 
 from odometry.base.pose_files import write_tum_poses
+from odometry.base.sensors import get_sensor
 from odometry.datasets import open_sequence
 from odometry.sim.buildings import building
 from odometry.sim.materials import Material
 from odometry.sim.raycast import WorldScene
+from odometry.sim.sensors import beam_elevations_deg
 from odometry.sim.sequence import scene_for
 from odometry.sim.world import MeshBuilder
 
@@ -106,18 +108,29 @@ def test_a_scan_is_held_along_the_street_as_real_scans_are(street):
 
 
 @pytest.fixture(scope="module")
-def kitti_and_street_scans():
-    """Real KITTI scans (00 and 05, frames 0 and 9) and the simulated street of route 00 (frames 0, 30, 59)."""
+def kitti_scans():
+    """Real KITTI scans: 00 and 05, frames 0 and 9."""
     root = os.environ.get("LOOPCLOSURE_TEST_DATA")
     if not root:
         pytest.skip("needs LOOPCLOSURE_TEST_DATA (real KITTI)")
-    root = Path(root)
     real = []
     for name in ("00", "05"):
-        seq = open_sequence(f"kitti:{root / 'kitti' / 'sequences' / name}")
+        seq = open_sequence(f"kitti:{Path(root) / 'kitti' / 'sequences' / name}")
         real += [seq[k].points.astype(np.float64) for k in (0, 9)]
-    sim = open_sequence(f"sim:trajectory?poses={root / 'kitti_gt_poses' / '00.txt'}&sensor=hdl64&frames=60&deskewed=1")
-    return real, [sim[k].points for k in (0, 30, 59)]
+    return real
+
+
+@pytest.fixture(scope="module")
+def street_00(kitti_scans):
+    """The simulated street of KITTI route 00, first 60 frames (rendered when asked for)."""
+    poses = Path(os.environ["LOOPCLOSURE_TEST_DATA"]) / "kitti_gt_poses" / "00.txt"
+    return open_sequence(f"sim:trajectory?poses={poses}&sensor=hdl64&frames=60&deskewed=1")
+
+
+@pytest.fixture(scope="module")
+def kitti_and_street_scans(kitti_scans, street_00):
+    """The real scans and frames 0, 30 and 59 of the simulated street."""
+    return kitti_scans, [street_00[k].points for k in (0, 30, 59)]
 
 
 def test_along_street_information_matches_real_kitti(kitti_and_street_scans):
@@ -220,3 +233,37 @@ def test_traffic_comes_the_other_way_and_people_keep_to_the_sidewalks(street):
         body = (world[:, 2] > where[2] + 0.4) & (world[:, 2] < where[2] + 1.3)  # above the road, below the roof
         counts.append(int((body & (np.linalg.norm(world[:, :2] - where[:2], axis=1) < 1.5)).sum()))
     assert counts[0] > 30 and counts[1] < 5
+
+
+def _ring_height_steps(points: np.ndarray) -> float:
+    """How much each HDL-64E ring's road height jumps from one ring to the next (metres, per ring).
+
+    The road 6-40 m around the car is fitted with a plane; each point goes to the beam whose nominal
+    elevation is nearest; the median height residual of each ring that has enough road under it is that
+    ring's offset, and the spread of successive differences / sqrt(2) what one ring adds on its own (the
+    slow variation across the rings, from the road's shape, cancels out).
+    """
+    nominal = beam_elevations_deg(get_sensor("hdl64"))
+    road = (np.abs(points[:, 1]) < 4) & (np.abs(points[:, 0]) > 4) & (np.abs(points[:, 0]) < 30) & (points[:, 2] < -1)
+    design = np.column_stack([np.ones(road.sum()), points[road, :2]])
+    inliers = np.ones(road.sum(), bool)
+    for _ in range(10):
+        plane, *_ = np.linalg.lstsq(design[inliers], points[road, 2][inliers], rcond=None)
+        inliers = np.abs(points[road, 2] - design @ plane) < 0.08
+    r = np.linalg.norm(points[:, :2], axis=1)
+    residual = points[:, 2] - (plane[0] + points[:, :2] @ plane[1:])
+    near = (np.abs(points[:, 1]) < 6) & (r > 6) & (r < 40) & (np.abs(residual) < 0.15) & (points[:, 2] < -1)
+    elevation = np.degrees(np.arctan2(points[near, 2], r[near]))
+    ring = np.abs(elevation[:, None] - nominal[None]).argmin(axis=1)
+    on_beam = np.abs(elevation - nominal[ring]) < 0.12
+    members = [on_beam & (ring == b) for b in range(len(nominal))]
+    offsets = [np.median(residual[near][m]) for m in members if m.sum() >= 50]
+    return float(np.std(np.diff(offsets)) / np.sqrt(2))
+
+
+def test_per_beam_calibration_errors_are_as_large_as_kittis_unit(kitti_scans, street_00):
+    real = np.median([_ring_height_steps(p) for p in kitti_scans])
+    simulated = np.median([_ring_height_steps(street_00[k].points) for k in range(0, 60, 6)])
+    # Real KITTI: 1.5-1.7 cm; with the simulator's default unit (0.04 deg, 1 cm per beam) the street gave
+    # 0.57 of that, with KITTI's (`RECORDED_UNITS`) 1.09.
+    assert 0.8 < simulated / real < 1.3
