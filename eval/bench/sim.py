@@ -138,7 +138,7 @@ def kiss_icp_run(
 def recorded_poses(seq, poses_file: Path) -> np.ndarray:
     """The trajectory file's own poses (heights as recorded) at the frames of a ``sim:trajectory`` sequence,
     relative to the first frame: what the simulated ground truth would be without its road fit."""
-    stamps, poses = load_poses(str(poses_file), seq.options.format, seq.options.frame)
+    stamps, poses = load_poses(str(poses_file), seq.options.format, seq.options.frame, seq.options.mount)
     recorded = interpolate_poses(stamps - stamps[seq.options.start], poses, seq.stamps)
     return np.linalg.inv(recorded[0]) @ recorded
 

@@ -14,7 +14,9 @@
     and body motion, the traffic and people, the sensor noise and the GPS errors are drawn anew.
 - ``sim:trajectory?poses=FILE``: streets generated along a recorded KITTI or TUM trajectory; ``format``
   (auto|kitti|tum) says which, ``frame`` (auto|cam|zup) whether its poses are KITTI's camera frame (auto: a
-  KITTI file is, a TUM file is z-up); ``start=K`` skips its first K poses.
+  KITTI file is, a TUM file is z-up); ``mount`` (kitti|none|FILE: a KITTI ``calib.txt``) where the LiDAR sits
+  on the camera whose poses a camera-frame file holds (`odometry.sim.trajectory`); ``start=K`` skips its
+  first K poses.
 
 Options common to all: ``seed`` (int), ``sensor`` (vlp16|hdl32|hdl64|os1_128), ``columns``, ``frames``
 (truncate), ``length_m``, ``deskewed`` (0|1), ``noise`` (range sigma, metres), ``calib`` (0|1: per-beam
@@ -51,7 +53,7 @@ _COMMON = {"seed", "sensor", "columns", "frames", "length_m", "deskewed", "noise
 _ALLOWED = {
     "town": _COMMON,
     "campus": _COMMON | {"sessions", "session", "route", "reverse", "lane_m", "drive"},
-    "trajectory": _COMMON | {"poses", "format", "frame", "start"},
+    "trajectory": _COMMON | {"poses", "format", "frame", "mount", "start"},
 }
 #: Every option of some scenario (`parse_options` then checks those of the scenario named).
 OPTIONS = frozenset().union(*_ALLOWED.values())
@@ -80,6 +82,7 @@ class SimOptions:
     poses: str | None = None
     format: str = "auto"
     frame: str = "auto"
+    mount: str = "kitti"
     start: int = 0
 
 
@@ -127,7 +130,7 @@ def parse_options(scenario: str, options: dict[str, str]) -> SimOptions:
     for key in ("deskewed", "calib", "agents", "reverse"):
         if get(key) is not None:
             values[key] = _as_bool(key, get(key))
-    for key in ("sensor", "poses", "format", "frame"):
+    for key in ("sensor", "poses", "format", "frame", "mount"):
         if get(key) is not None:
             values[key] = get(key)
     opts = SimOptions(**values)

@@ -1,10 +1,14 @@
 """``sim:trajectory?poses=FILE``: streets generated along a recorded trajectory.
 
 The file is a KITTI pose file (12 values per line, 10 Hz) or a TUM trajectory (``stamp tx ty tz qx qy qz
-qw``). KITTI ground truth is in the cam0 frame (x right, y down, z forward); with ``frame=auto`` (the default)
-KITTI files are turned into a z-up vehicle frame (x forward, y left) by ``V = C @ P @ inv(C)`` with
-``C`` the cam -> vehicle rotation, so the first pose stays the identity; TUM files are taken as z-up already
-(``frame=cam`` or ``frame=zup`` overrides). The poses are used as the sensor poses.
+qw``). KITTI ground truth holds the poses of camera 0 (x right, y down, z forward); the simulated LiDAR sits
+where KITTI's does on that rig: ``mount=kitti`` (the default for camera-frame files) places it with KITTI's
+velodyne -> cam0 transform ``Tr`` (`KITTI_TR`, sequence 00's: the velodyne looks 0.4 deg higher than the
+camera, is rolled 0.46 deg against it and sits 0.29 m behind it), ``mount=FILE`` with the ``Tr`` of a KITTI
+``calib.txt``, and the LiDAR poses are ``inv(Tr) @ P @ Tr`` (x forward, y left, z up; the first the identity),
+as KITTI's development kit defines them; ``mount=none`` uses the camera's own poses turned into vehicle axes
+(``C @ P @ inv(C)``, ``C`` the cam -> vehicle rotation). TUM files are taken as z-up LiDAR poses already
+(``frame=cam`` or ``frame=zup`` overrides the guess; ``mount`` applies to camera-frame poses only).
 
 Ground truth: the file's horizontal path and orientations, with each height replaced by the road surface
 under it plus `MOUNT_HEIGHT_M` (`odometry.sim.ground` says how that surface is fitted to the file's heights
@@ -30,7 +34,9 @@ from scipy.spatial import cKDTree
 from odometry.base.errors import ConfigError, DataError, FileFormatError
 from odometry.base.pose_files import read_trajectory
 from odometry.base.sensors import get_sensor
+from odometry.datasets.kitti import cam0_to_lidar_poses, read_calib_tr
 from odometry.sim.agents import AgentBoxes
+from odometry.sim.export import KITTI_TR
 from odometry.sim.ground import GridTerrain, RoadFit, fit_road, path_samples
 from odometry.sim.layout import TOWN
 from odometry.sim.lots import lay_out, side_streets
@@ -53,7 +59,7 @@ LEAD_M = 120.0
 #: Version of the street worlds (`Plan.world_version`): 2 has turbid foliage, gardens and fewer parked cars;
 #: 3 has moving traffic (`route_agents`); 4 keeps the returns KITTI's recordings keep (up to 80 m, not the
 #: data sheet's 120 m); 5 gives the HDL-64E the per-beam calibration errors measured on KITTI's scans (both in
-#: `RECORDED_UNITS`).
+#: `RECORDED_UNITS`) and mounts it as KITTI's velodyne (``mount=kitti``), not as its camera.
 STREETS_VERSION = "streets5"
 #: Traffic along a recorded route (``agents=1``): cars in the oncoming lane per kilometre of road (KITTI's
 #: residential drives meet one every few hundred metres) and people per kilometre of sidewalk.
@@ -61,9 +67,11 @@ ONCOMING_CARS_PER_KM = 5.0
 PEDESTRIANS_PER_KM = 10.0
 
 
-def load_poses(path: str, fmt: str = "auto", frame: str = "auto") -> tuple[np.ndarray, np.ndarray]:
-    """(stamps, z-up poses) from a KITTI or TUM file; `DataError` for a missing or malformed file (the reader
-    checks that stamps increase and rotations are rotations)."""
+def load_poses(
+    path: str, fmt: str = "auto", frame: str = "auto", mount: str = "kitti"
+) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps, z-up LiDAR poses) from a KITTI or TUM file (``mount``: see the module docstring); `DataError`
+    for a missing or malformed file (the reader checks that stamps increase and rotations are rotations)."""
     if not Path(path).is_file():
         raise FileFormatError("trajectory file does not exist or is not readable", path=path)
     if fmt not in {"auto", "kitti", "tum"}:
@@ -77,7 +85,10 @@ def load_poses(path: str, fmt: str = "auto", frame: str = "auto") -> tuple[np.nd
     if len(poses) < 2:
         raise DataError("a trajectory needs at least two poses", path=path)
     if frame == "cam" or (frame == "auto" and kitti):
-        poses = CAM_TO_VEHICLE @ poses @ np.linalg.inv(CAM_TO_VEHICLE)
+        if mount == "none":
+            poses = CAM_TO_VEHICLE @ poses @ np.linalg.inv(CAM_TO_VEHICLE)
+        else:
+            poses = cam0_to_lidar_poses(poses, KITTI_TR if mount == "kitti" else read_calib_tr(Path(mount)))
     return stamps - stamps[0], poses
 
 
@@ -241,7 +252,7 @@ def route_agents(main: Polyline, terrain, rng: np.random.Generator) -> AgentBoxe
 
 
 def plan_trajectory(opts: SimOptions) -> Plan:
-    stamps, poses = load_poses(opts.poses, opts.format, opts.frame)
+    stamps, poses = load_poses(opts.poses, opts.format, opts.frame, opts.mount)
     if not 0 <= opts.start < len(poses) - 1:
         raise ConfigError(f"start={opts.start}: the trajectory has {len(poses)} poses")
     fit = _fit(stamps, poses)
@@ -251,7 +262,9 @@ def plan_trajectory(opts: SimOptions) -> Plan:
     end = route.duration if opts.frames is None else min(route.duration, (opts.frames + 1) * sweep)
     main = _main_street(stamps, fit.poses, (offset, offset + end))
     path = Path(opts.poses).resolve()
-    key = ("trajectory", str(path), path.stat().st_mtime_ns, opts.frame, opts.format, opts.seed, opts.start, end)
+    files = [path] + ([Path(opts.mount).resolve()] if opts.mount not in {"kitti", "none"} else [])
+    file_key = tuple((str(f), f.stat().st_mtime_ns) for f in files)
+    key = ("trajectory", file_key, opts.frame, opts.format, opts.mount, opts.seed, opts.start, end)
     return Plan(
         f"sim-trajectory-{path.stem}-{opts.seed}",
         route,

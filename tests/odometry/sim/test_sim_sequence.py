@@ -1,12 +1,15 @@
 """Scenarios as sequences: determinism, per-point times, motion distortion, revisits, sessions, trajectories,
 and the errors bad URIs get."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from odometry.base.errors import ConfigError, DataError
 from odometry.base.geometry import transform_points
-from odometry.base.pose_files import write_tum_poses
+from odometry.base.pose_files import read_kitti_poses, write_tum_poses
 from odometry.datasets import open_sequence
 from odometry.sim import open_sessions
 from odometry.sim.plots import revisit_pairs
@@ -108,8 +111,8 @@ def _kitti_line(pose):
     return " ".join(f"{v:.9f}" for v in pose[:3].ravel())
 
 
-def test_trajectory_from_kitti_cam0_poses_is_turned_z_up(tmp_path):
-    # KITTI cam0: z forward, y down. A 40 m straight drive along cam z with a gentle left turn.
+def _kitti_cam0_drive(path: Path) -> Path:
+    """KITTI cam0 poses (z forward, y down): a 40 m straight drive along cam z with a gentle left turn."""
     lines = []
     for k in range(60):
         yaw = 0.004 * k  # left turn: rotation about -y_cam (y points down)
@@ -118,9 +121,13 @@ def test_trajectory_from_kitti_cam0_poses_is_turned_z_up(tmp_path):
         pose[:3, :3] = [[c, 0, -s], [0, 1, 0], [s, 0, c]]
         pose[:3, 3] = [-0.3 * k * np.sin(yaw / 2), 0.0, 0.7 * k]
         lines.append(_kitti_line(pose))
-    path = tmp_path / "00.txt"
     path.write_text("\n".join(lines) + "\n")
-    seq = open_sequence(f"sim:trajectory?poses={path}&sensor=vlp16&frames=20")
+    return path
+
+
+def test_trajectory_from_kitti_cam0_poses_is_turned_z_up(tmp_path):
+    path = _kitti_cam0_drive(tmp_path / "00.txt")
+    seq = open_sequence(f"sim:trajectory?poses={path}&sensor=vlp16&frames=20&mount=none")
     gt = seq.gt_poses
     assert len(seq) == 20
     step = gt[-1, :3, 3] - gt[0, :3, 3]
@@ -130,6 +137,35 @@ def test_trajectory_from_kitti_cam0_poses_is_turned_z_up(tmp_path):
     frame = seq[10]
     ground = frame.points[np.abs(frame.points[:, 0]) < 10]
     assert np.percentile(ground[:, 2], 5) == pytest.approx(-1.73, abs=0.2)  # the road is under the sensor
+
+
+def test_the_lidar_sits_where_kittis_velodyne_does(tmp_path):
+    from odometry.datasets.kitti import cam0_to_lidar_poses
+    from odometry.sim.export import KITTI_TR, calib_text
+    from odometry.sim.trajectory import load_poses
+
+    path = _kitti_cam0_drive(tmp_path / "00.txt")
+    cam = read_kitti_poses(path)
+    # The default is KITTI's own rig: LiDAR poses inv(Tr) @ P @ Tr, as KITTI's development kit defines them.
+    _, lidar = load_poses(str(path))
+    np.testing.assert_allclose(lidar, np.linalg.inv(KITTI_TR) @ cam @ KITTI_TR, atol=1e-12)
+    # A calibration file's Tr: here one whose velodyne looks 2 deg further down than the camera.
+    tilt = np.eye(4)
+    tilt[:3, :3] = Rotation.from_euler("x", -2.0, degrees=True).as_matrix()  # about cam x (right): nose down
+    calib = tmp_path / "calib.txt"
+    calib.write_text(calib_text(tilt @ KITTI_TR))
+    _, tilted = load_poses(str(path), mount=str(calib))
+    np.testing.assert_allclose(tilted, cam0_to_lidar_poses(cam, tilt @ KITTI_TR), atol=1e-12)
+    # The simulated road is level and the sensor looks down at it by the mount's 2 deg more (plus KITTI's own
+    # small tilt), so the road ahead of it rises in the scan.
+    seq = open_sequence(f"sim:trajectory?poses={path}&sensor=hdl64&frames=12&mount={calib}&deskewed=1")
+    points = seq[10].points
+    road = points[(np.abs(points[:, 1]) < 2) & (np.abs(points[:, 0]) > 5) & (np.abs(points[:, 0]) < 20)]
+    road = road[road[:, 2] < -1.0]
+    slope = np.polyfit(road[:, 0], road[:, 2], 1)[0]
+    assert np.degrees(np.arctan(slope)) == pytest.approx(2.0 - 0.41, abs=0.15)
+    with pytest.raises(DataError, match="nope.txt"):
+        open_sequence(f"sim:trajectory?poses={path}&mount={tmp_path / 'nope.txt'}")
 
 
 def test_trajectory_from_tum(tmp_path):
