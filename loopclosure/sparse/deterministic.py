@@ -3,8 +3,8 @@
 On CPU every BLAS call runs single-threaded on a row block whose size depends only on the product's shape
 (``parallel``), so no thread count or CPU dispatch can split a reduction differently; the blocks are shared
 between the engine's workers. Long sums over rows (the gradients of a kernel and of a bias, batch-norm
-statistics) add per-block partial sums in block order with ``torch.segment_reduce``, which reduces each
-segment serially. The tests check 1 vs 2 and more threads.
+statistics) add per-block partial sums in block order with ``segment_sums``, which adds the rows of each
+segment one after the other. The tests check 1 vs 2 and more threads.
 """
 
 from __future__ import annotations
@@ -26,11 +26,23 @@ def mm(a: torch.Tensor, w: torch.Tensor, out: torch.Tensor | None = None) -> tor
     return out
 
 
+def segment_sums(x: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """(S, C) sums of consecutive row segments of the (N, C) ``x`` (``lengths`` rows each, summing to N), every
+    segment's rows added one after the other (an empty segment gives 0).
+
+    On CPU ``index_add`` does that: it adds the rows in index order, each row's columns at once, with the
+    same bits as ``torch.segment_reduce`` (which it replaces, at a twentieth of its time: 0.5 against 13.6 ms
+    on 6,000 x 512). On other devices its atomic adds have no fixed order, so ``segment_reduce`` stays there.
+    """
+    if x.device.type != "cpu":
+        return torch.segment_reduce(x, "sum", lengths=lengths, initial=0.0)
+    segment = torch.repeat_interleave(torch.arange(len(lengths), device=x.device), lengths)
+    return x.new_zeros(len(lengths), *x.shape[1:]).index_add(0, segment, x)
+
+
 def row_sum(x: torch.Tensor) -> torch.Tensor:
     """Sum over the rows of a 2-D tensor, as (1, C), in a fixed order."""
-    if x.shape[0] == 0:
-        return x.new_zeros(1, x.shape[1])
-    return torch.segment_reduce(x, "sum", lengths=torch.tensor([x.shape[0]], device=x.device))
+    return segment_sums(x, torch.tensor([x.shape[0]], device=x.device))
 
 
 def outer_sum(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

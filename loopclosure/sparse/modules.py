@@ -9,7 +9,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from loopclosure.sparse.deterministic import linear, row_sum, scale_shift
+from loopclosure.sparse.deterministic import linear, row_sum, scale_shift, segment_sums
+from loopclosure.sparse.parallel import map_rows
 from loopclosure.sparse.tensor import SparseTensor
 from odometry.base.errors import ConfigError, DataError
 
@@ -39,7 +40,7 @@ class MinkowskiBatchNorm(nn.Module):
     def forward(self, x: SparseTensor) -> SparseTensor:
         bn = self.bn
         if not (bn.training or bn.running_mean is None):
-            return x.replace_feature(bn(x.F))
+            return x.replace_feature(map_rows(bn, x.F))
         n = x.F.shape[0]
         if n < 2:
             raise DataError(f"batch norm in training mode needs more than one voxel, got {n}")
@@ -70,8 +71,11 @@ class MinkowskiLayerNorm(nn.Module):
         self.bias = nn.Parameter(torch.zeros(num_features))
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        normalised = torch.nn.functional.layer_norm(x.F, (x.F.shape[1],), eps=self.eps)
-        return x.replace_feature(scale_shift(normalised, self.weight, self.bias))
+        return x.replace_feature(map_rows(self._normalise, x.F))
+
+    def _normalise(self, features: torch.Tensor) -> torch.Tensor:
+        normalised = torch.nn.functional.layer_norm(features, (features.shape[1],), eps=self.eps)
+        return scale_shift(normalised, self.weight, self.bias)
 
 
 class MinkowskiReLU(nn.Module):
@@ -83,7 +87,7 @@ class MinkowskiGELU(nn.Module):
     """GELU in its exact erf form (``torch.nn.GELU()``'s default)."""
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        return x.replace_feature(torch.nn.functional.gelu(x.F))
+        return x.replace_feature(map_rows(torch.nn.functional.gelu, x.F))
 
 
 class MinkowskiLinear(nn.Module):
@@ -127,10 +131,10 @@ def global_pool(x: SparseTensor, mode: str = "avg", p: torch.Tensor | float = 3.
     if mode == "gem":
         # exp(p log x) rather than pow: a third of pow's time with a tensor exponent (within 4e-6 relative),
         # and its backward is elementwise products instead of a second pow.
-        features = torch.exp(features.clamp(min=eps).log() * p)
+        features = map_rows(lambda rows: torch.exp(rows.clamp(min=eps).log() * p), features)
     if mode == "max":
         return torch.segment_reduce(features, "max", lengths=lengths)
-    sums = torch.segment_reduce(features, "sum", lengths=lengths, initial=0.0)
+    sums = segment_sums(features, lengths)
     if mode == "sum":
         return sums
     mean = sums / lengths.clamp(min=1).unsqueeze(1).to(sums.dtype)

@@ -158,6 +158,26 @@ def run_blocks(spans: list[tuple[int, int]], work: Callable[[int, int], None]) -
                 future.result()
 
 
+#: Elements of a block of a row-wise map (``map_rows``): ~1 MB of float32, a tenth of a millisecond of work.
+MAP_BLOCK_ELEMENTS = 1 << 18
+
+
+def map_rows(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """``fn(x)`` for a ``fn`` that works on each row of ``x`` on its own (elementwise, layer norm), with the rows
+    shared out between the engine's workers; ``fn`` must keep the row count. The bits are those of one call,
+    since no row's result depends on the others. Under autograd (a ``x`` that needs a gradient) it is one call.
+    """
+    rows = x.shape[0]
+    width = x[0].numel() if rows else 1
+    size = max(ROW_ALIGN, -(-(MAP_BLOCK_ELEMENTS // max(width, 1)) // ROW_ALIGN) * ROW_ALIGN)
+    if rows <= size or workers() <= 1 or (x.requires_grad and torch.is_grad_enabled()) or x.device.type != "cpu":
+        return fn(x)
+    probe = fn(x[:1])  # one row, for the result's width and dtype
+    out = probe.new_empty((rows, *probe.shape[1:]))
+    run_blocks(blocks(rows, size), lambda start, stop: out[start:stop].copy_(fn(x[start:stop])))
+    return out
+
+
 class _SpanQueue:
     def __init__(self, spans: list[tuple[int, int]]):
         self._spans = iter(spans)

@@ -10,7 +10,7 @@ import torch
 from _sparse_helpers import random_sites
 
 from loopclosure import sparse as ME
-from loopclosure.sparse.deterministic import mm, outer_sum, row_sum
+from loopclosure.sparse.deterministic import mm, outer_sum, row_sum, segment_sums
 
 
 class _Net(torch.nn.Module):
@@ -94,6 +94,50 @@ def test_products_and_row_sums_do_not_depend_on_threads(rows, c_in, c_out, engin
         for x, y in zip(results[0], other, strict=True):
             assert torch.equal(x, y)
     assert torch.allclose(results[0][1].double(), a.t().double() @ b.double(), rtol=1e-4, atol=1e-3)
+
+
+def test_segment_sums_add_each_segments_rows_in_order():
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(7000, 96, generator=g)
+    lengths = torch.tensor([2500, 0, 4499, 1])
+    sums = segment_sums(x, lengths)
+    # The same bits as torch's serial segment_reduce, and a float64 sum within float32 rounding.
+    assert torch.equal(sums, torch.segment_reduce(x, "sum", lengths=lengths, initial=0.0))
+    bounds = [0, *torch.cumsum(lengths, 0).tolist()]
+    exact = torch.stack([x[a:b].double().sum(0) for a, b in zip(bounds[:-1], bounds[1:], strict=True)])
+    assert torch.allclose(sums.double(), exact, atol=1e-3) and not sums[1].any()
+    source = x[:50].clone().requires_grad_()
+    segment_sums(source, torch.tensor([20, 30])).square().sum().backward()
+    expected = 2 * torch.cat([source[:20].sum(0).expand(20, -1), source[20:].sum(0).expand(30, -1)])
+    assert torch.allclose(source.grad, expected.detach(), atol=1e-5)
+
+
+@pytest.mark.parametrize("rows", [1, 37, 4099])
+def test_row_wise_modules_give_one_calls_bits_with_their_rows_shared_out(rows, monkeypatch, engine_workers_uncapped):
+    monkeypatch.setattr(ME.parallel, "MAP_BLOCK_ELEMENTS", 64 * 64)  # 64-row blocks: many of them
+    g = torch.Generator().manual_seed(rows)
+    x = ME.SparseTensor(torch.randn(rows, 64, generator=g), random_sites(20, 1, 1.0, seed=rows)[:rows])
+    norm, gelu, bn = ME.MinkowskiLayerNorm(64), ME.MinkowskiGELU(), ME.MinkowskiBatchNorm(64).eval()
+    with torch.no_grad():
+        norm.weight.normal_(generator=g), norm.bias.normal_(generator=g), bn.bn.running_var.uniform_(0.5, 2.0)
+    reference = [
+        torch.nn.functional.layer_norm(x.F, (64,), norm.weight, norm.bias, eps=norm.eps),
+        torch.nn.functional.gelu(x.F),
+        bn.bn(x.F),
+    ]
+    previous = torch.get_num_threads()
+    for threads in (1, 2, 3):
+        torch.set_num_threads(threads)
+        try:
+            with torch.inference_mode(), ME.engine_threads():
+                results = [norm(x).F, gelu(x).F, bn(x).F]
+        finally:
+            torch.set_num_threads(previous)
+        for got, want in zip(results, reference, strict=True):
+            assert torch.allclose(got, want, atol=1e-5)
+        if threads == 1:
+            first = results
+        assert all(torch.equal(a, b) for a, b in zip(results, first, strict=True))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
