@@ -88,8 +88,14 @@ def load_poses(
         if mount == "none":
             poses = CAM_TO_VEHICLE @ poses @ np.linalg.inv(CAM_TO_VEHICLE)
         else:
-            poses = cam0_to_lidar_poses(poses, KITTI_TR if mount == "kitti" else read_calib_tr(Path(mount)))
+            calib = mount_file(mount)
+            poses = cam0_to_lidar_poses(poses, KITTI_TR if calib is None else read_calib_tr(calib))
     return stamps - stamps[0], poses
+
+
+def mount_file(mount: str) -> Path | None:
+    """The calibration file a ``mount`` option names; None for the built-in ``kitti`` and ``none``."""
+    return None if mount in {"kitti", "none"} else Path(mount)
 
 
 def _extend(s: np.ndarray, xy: np.ndarray, start: float, end: float, spacing: float = 1.0):
@@ -262,7 +268,7 @@ def plan_trajectory(opts: SimOptions) -> Plan:
     end = route.duration if opts.frames is None else min(route.duration, (opts.frames + 1) * sweep)
     main = _main_street(stamps, fit.poses, (offset, offset + end))
     path = Path(opts.poses).resolve()
-    files = [path] + ([Path(opts.mount).resolve()] if opts.mount not in {"kitti", "none"} else [])
+    files = [path] + [f.resolve() for f in [mount_file(opts.mount)] if f is not None and f.is_file()]
     file_key = tuple((str(f), f.stat().st_mtime_ns) for f in files)
     key = ("trajectory", file_key, opts.frame, opts.format, opts.mount, opts.seed, opts.start, end)
     return Plan(

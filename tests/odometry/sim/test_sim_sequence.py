@@ -156,8 +156,8 @@ def test_the_lidar_sits_where_kittis_velodyne_does(tmp_path):
     calib.write_text(calib_text(tilt @ KITTI_TR))
     _, tilted = load_poses(str(path), mount=str(calib))
     np.testing.assert_allclose(tilted, cam0_to_lidar_poses(cam, tilt @ KITTI_TR), atol=1e-12)
-    # The simulated road is level and the sensor looks down at it by the mount's 2 deg more (plus KITTI's own
-    # small tilt), so the road ahead of it rises in the scan.
+    # The simulated road is level and the sensor looks down at it by the file's 2 deg, less the 0.41 deg by which
+    # KITTI's velodyne looks up from the camera, so the road ahead of it rises in the scan.
     seq = open_sequence(f"sim:trajectory?poses={path}&sensor=hdl64&frames=12&mount={calib}&deskewed=1")
     points = seq[10].points
     road = points[(np.abs(points[:, 1]) < 2) & (np.abs(points[:, 0]) > 5) & (np.abs(points[:, 0]) < 20)]

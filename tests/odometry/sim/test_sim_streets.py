@@ -238,10 +238,10 @@ def test_traffic_comes_the_other_way_and_people_keep_to_the_sidewalks(street):
 def _ring_height_steps(points: np.ndarray) -> float:
     """How much each HDL-64E ring's road height jumps from one ring to the next (metres, per ring).
 
-    The road 6-40 m around the car is fitted with a plane; each point goes to the beam whose nominal
-    elevation is nearest; the median height residual of each ring that has enough road under it is that
-    ring's offset, and the spread of successive differences / sqrt(2) what one ring adds on its own (the
-    slow variation across the rings, from the road's shape, cancels out).
+    A plane is fitted to the road 4-30 m ahead of and behind the car; each road point 6-40 m from it goes to
+    the beam whose nominal elevation is nearest; the median height residual of each ring that has enough
+    road under it is that ring's offset, and the spread of successive differences / sqrt(2) what one ring
+    adds on its own (the slow variation across the rings, from the road's shape, cancels out).
     """
     nominal = beam_elevations_deg(get_sensor("hdl64"))
     road = (np.abs(points[:, 1]) < 4) & (np.abs(points[:, 0]) > 4) & (np.abs(points[:, 0]) < 30) & (points[:, 2] < -1)
