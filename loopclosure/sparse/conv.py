@@ -26,7 +26,7 @@ from torch.autograd.function import once_differentiable
 from loopclosure.sparse import blas, kernels
 from loopclosure.sparse.coordinates import KernelMap, as_tuple
 from loopclosure.sparse.deterministic import linear, mm, outer_sum, row_sum, scale_shift
-from loopclosure.sparse.parallel import ROW_ALIGN, block_rows, blocks, engine_threads, run_blocks
+from loopclosure.sparse.parallel import block_rows, blocks, engine_threads, run_blocks
 from loopclosure.sparse.tensor import SparseTensor
 from odometry.base.errors import ConfigError, DataError
 
@@ -113,11 +113,11 @@ def gather_mm_scatter(source: torch.Tensor, kernel: torch.Tensor, kernel_map: Ke
     """The per-offset form: ``out[t] += source[s] @ W[k]`` over the pairs (s, t) of every offset k, the identity
     offset first, then the others in offset order.
 
-    On CPU the output rows are cut into tasks (``convolution_pieces``; sizes set by the shapes, never by the
-    thread count) that share no row, so the engine's workers run them at once, one parallel region per layer;
-    a task is one compiled call that gathers, multiplies (torch's own BLAS, ``blas``) and scatters each of its
-    pieces in turn. On CUDA, and where torch's BLAS cannot be called from compiled code, each piece or offset
-    goes through ``torch.mm``.
+    On CPU the output rows are cut into tasks of about equal work (``convolution_pieces``; set by the map,
+    never by the thread count) that share no row, so the engine's workers run them at once, one parallel region
+    per layer; a task is one compiled call that gathers, multiplies (torch's own BLAS, ``blas``) and scatters
+    each of its pieces in turn. On CUDA, and where torch's BLAS cannot be called from compiled code, each piece
+    or offset goes through ``torch.mm``.
     """
     identity = kernel_map.identity
     if source.device.type != "cpu":
@@ -135,7 +135,7 @@ def gather_mm_scatter(source: torch.Tensor, kernel: torch.Tensor, kernel_map: Ke
         return out
     c_in, c_out = kernel.shape[1], kernel.shape[2]
     piece_rows = block_rows(kernel_map.n_out, c_in * c_out)
-    pieces, task_starts = kernel_map.convolution_pieces(_task_rows(kernel_map, piece_rows), piece_rows)
+    pieces, task_starts = kernel_map.convolution_pieces(_task_count(kernel_map, piece_rows), piece_rows)
     sources, targets, _ = kernel_map.pair_arrays()
     features, weights = source.detach().contiguous(), kernel.detach().contiguous()  # the backward's is transposed
     out = (
@@ -167,20 +167,20 @@ def gather_mm_scatter(source: torch.Tensor, kernel: torch.Tensor, kernel_map: Ke
     return out
 
 
-# A layer is cut into at least this many tasks, so that two workers share it; more, smaller tasks cut every
-# offset's product into pieces BLAS runs slower (full network, 23k points, 1 / 2 threads: 1 task 651 / 511 ms,
-# 2 tasks 662 / 450, 4 tasks 682 / 468, 8 tasks 753 / 502).
-MIN_TASKS = 2
+# A layer is cut into a multiple of this many tasks of about equal work, so that two workers share it evenly;
+# more, smaller tasks cut every offset's product into pieces BLAS runs slower (full network, 23k points, 1 / 2
+# threads, tasks of equal rows: 1 task 651 / 511 ms, 2 tasks 662 / 450, 4 tasks 682 / 468, 8 tasks 753 / 502).
+TASK_MULTIPLE = 2
 
 
-def _task_rows(kernel_map: KernelMap, piece_rows: int) -> int:
-    """Output rows per task: about one piece of ``piece_rows`` pairs per offset, and at least `MIN_TASKS`
-    tasks per layer; a function of the map's sizes only."""
+def _task_count(kernel_map: KernelMap, piece_rows: int) -> int:
+    """Tasks of a layer: about one piece of ``piece_rows`` pairs per offset each, rounded up to a multiple of
+    `TASK_MULTIPLE`; a function of the map's sizes only."""
     counts = np.diff(kernel_map.pair_arrays()[2])
     others = [int(c) for k, c in enumerate(counts) if k != kernel_map.identity]
     reach = sum(others) / max(1, kernel_map.n_out * len(others))  # the share of rows an offset reaches
-    rows = int(min(piece_rows / max(reach, 1e-3), -(-kernel_map.n_out // MIN_TASKS)))
-    return max(ROW_ALIGN, -(-rows // ROW_ALIGN) * ROW_ALIGN)
+    tasks = -(-kernel_map.n_out // max(1, int(piece_rows / max(reach, 1e-3))))
+    return max(TASK_MULTIPLE, -(-tasks // TASK_MULTIPLE) * TASK_MULTIPLE)
 
 
 _gemm_local = threading.local()

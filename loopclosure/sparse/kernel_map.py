@@ -101,13 +101,15 @@ class KernelMap:
                 self._pair_arrays = (np.concatenate(sources), np.concatenate(targets), bounds)
         return self._pair_arrays
 
-    def convolution_pieces(self, task_rows: int, piece_rows: int) -> tuple[np.ndarray, np.ndarray]:
-        """The CPU convolution's tasks and pieces (``kernels.convolution_pieces``), built once per size."""
-        key = (task_rows, piece_rows)
+    def convolution_pieces(self, tasks: int, piece_rows: int) -> tuple[np.ndarray, np.ndarray]:
+        """The CPU convolution's ``tasks`` tasks of about equal work (``kernels.balanced_task_bounds``) and their
+        pieces (``kernels.convolution_pieces``), built once per size."""
+        key = (tasks, piece_rows)
         if key not in self._pieces:
             _, targets, bounds = self.pair_arrays()
             identity = -1 if self.identity is None else self.identity
-            self._pieces[key] = kernels.convolution_pieces(targets, bounds, identity, self.n_out, task_rows, piece_rows)
+            rows = kernels.balanced_task_bounds(targets, bounds, identity, self.n_out, tasks, parallel.ROW_ALIGN)
+            self._pieces[key] = kernels.convolution_pieces(targets, bounds, identity, self.n_out, rows, piece_rows)
         return self._pieces[key]
 
     def _pairs(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:

@@ -129,29 +129,59 @@ def scatter_add_rows(out, rows, start, stop, values):
 
 
 @numba.njit(**_JIT)
-def convolution_pieces(targets, bounds, identity, n_out, task_rows, piece_rows):
-    """Cut a per-offset convolution into tasks of ``task_rows`` output rows, each a list of pieces of at most
-    ``piece_rows`` pairs: (pieces (P, 3) int64 rows (offset, first, end), task_starts (T + 1,)).
+def balanced_task_bounds(targets, bounds, identity, n_out, tasks, align):
+    """Row bounds (tasks + 1,) of ``tasks`` runs of output rows that carry about equal shares of a convolution's
+    pairs (the identity offset counts one per row), each bound a multiple of ``align`` but the last.
 
-    Task t takes the output rows [t * task_rows, (t + 1) * task_rows): first the identity offset's rows (first
-    and end are then output rows: the product goes straight onto them), then each other offset's pairs whose
-    targets lie in the task's rows, offsets ascending. ``targets`` ascend within each offset, so those pairs
-    are one run; the tasks share no output row, so they can run at once without a barrier between offsets.
+    Rows differ in how many neighbours they have (the ground is denser than a facade's top), so runs of equal
+    rows left one worker idle at the end of a layer: 0.88 of two workers' time on the full network."""
+    work = np.zeros(n_out + 1, dtype=np.int64)
+    for k in range(bounds.shape[0] - 1):
+        if k != identity:
+            for p in range(bounds[k], bounds[k + 1]):
+                work[targets[p] + 1] += 1
+    if identity >= 0:
+        for i in range(n_out):
+            work[i + 1] += 1
+    for i in range(n_out):
+        work[i + 1] += work[i]
+    out = np.empty(tasks + 1, dtype=np.int64)
+    out[0] = 0
+    row = 0
+    for t in range(1, tasks):
+        share = (work[n_out] * t + tasks - 1) // tasks
+        while row < n_out and work[row] < share:
+            row += 1
+        out[t] = min(max((row + align // 2) // align * align, out[t - 1]), n_out)
+    out[tasks] = n_out
+    return out
+
+
+@numba.njit(**_JIT)
+def convolution_pieces(targets, bounds, identity, n_out, task_bounds, piece_rows):
+    """Cut a per-offset convolution into tasks, task t the output rows [task_bounds[t], task_bounds[t + 1]), each
+    a list of pieces of at most ``piece_rows`` pairs: (pieces (P, 3) int64 rows (offset, first, end),
+    task_starts (T + 1,)).
+
+    A task takes first the identity offset's rows (first and end are then output rows: the product goes straight
+    onto them), then each other offset's pairs whose targets lie in the task's rows, offsets ascending.
+    ``targets`` ascend within each offset, so those pairs are one run; the tasks share no output row, so they
+    can run at once without a barrier between offsets.
     """
     volume = bounds.shape[0] - 1
-    n_tasks = (n_out + task_rows - 1) // task_rows
+    n_tasks = task_bounds.shape[0] - 1
     splits = np.empty((volume, n_tasks + 1), dtype=np.int64)
     for k in range(volume):
         position = bounds[k]
         splits[k, 0] = position
         for t in range(1, n_tasks):
-            while position < bounds[k + 1] and targets[position] < t * task_rows:
+            while position < bounds[k + 1] and targets[position] < task_bounds[t]:
                 position += 1
             splits[k, t] = position
         splits[k, n_tasks] = bounds[k + 1]
     count = 0
     for t in range(n_tasks):
-        rows = min(n_out, (t + 1) * task_rows) - t * task_rows
+        rows = task_bounds[t + 1] - task_bounds[t]
         if identity >= 0:
             count += (rows + piece_rows - 1) // piece_rows
         for k in range(volume):
@@ -163,8 +193,8 @@ def convolution_pieces(targets, bounds, identity, n_out, task_rows, piece_rows):
     for t in range(n_tasks):
         task_starts[t] = p
         if identity >= 0:
-            end = min(n_out, (t + 1) * task_rows)
-            for start in range(t * task_rows, end, piece_rows):
+            end = task_bounds[t + 1]
+            for start in range(task_bounds[t], end, piece_rows):
                 pieces[p, 0], pieces[p, 1], pieces[p, 2] = identity, start, min(start + piece_rows, end)
                 p += 1
         for k in range(volume):

@@ -126,9 +126,19 @@ def workers() -> int:
 
 
 def block_rows(rows: int, macs_per_row: int) -> int:
-    """Rows per block of a product with ``macs_per_row`` multiply-adds per row; a function of the shape only."""
-    wanted = max(MIN_BLOCK_ROWS, BLOCK_MACS // max(macs_per_row, 1))
-    return max(min(-(-wanted // ROW_ALIGN) * ROW_ALIGN, -(-rows // ROW_ALIGN) * ROW_ALIGN), ROW_ALIGN)
+    """Rows per block of a product with ``macs_per_row`` multiply-adds per row, about `BLOCK_MACS` each; a
+    function of the shape only."""
+    return _even_split(rows, max(MIN_BLOCK_ROWS, BLOCK_MACS // max(macs_per_row, 1)))
+
+
+def _even_split(rows: int, wanted: int) -> int:
+    """Rows per block for blocks of about ``wanted`` rows, an even number of them of about equal size (nine
+    blocks of which the last was small left one of two workers idle for a tenth of the 1x1 products' time),
+    each a multiple of `ROW_ALIGN` rows but the last."""
+    count = -(-rows // wanted)
+    count += count % 2 if count > 1 else 0
+    size = -(-rows // max(count, 1))
+    return max(-(-size // ROW_ALIGN) * ROW_ALIGN, ROW_ALIGN)
 
 
 def blocks(rows: int, size: int) -> list[tuple[int, int]]:
@@ -169,7 +179,7 @@ def map_rows(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> tor
     """
     rows = x.shape[0]
     width = x[0].numel() if rows else 1
-    size = max(ROW_ALIGN, -(-(MAP_BLOCK_ELEMENTS // max(width, 1)) // ROW_ALIGN) * ROW_ALIGN)
+    size = _even_split(rows, max(ROW_ALIGN, MAP_BLOCK_ELEMENTS // max(width, 1)))
     if rows <= size or workers() <= 1 or (x.requires_grad and torch.is_grad_enabled()) or x.device.type != "cpu":
         return fn(x)
     probe = fn(x[:1])  # one row, for the result's width and dtype

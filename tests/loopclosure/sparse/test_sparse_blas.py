@@ -36,15 +36,16 @@ def test_convolution_pieces_cover_every_pair_once_and_tasks_share_no_output_row(
     manager = x.coordinate_manager
     kernel_map = manager.kernel_map(x.coordinate_key, x.coordinate_key, (3, 3, 3), (1, 1, 1))
     sources, targets, bounds = kernel_map.pair_arrays()
-    task_rows, piece_rows = 40, 16  # tasks end inside a piece's stride
+    task_bounds = np.array([0, 40, 80, 85, kernel_map.n_out])  # tasks end inside a piece's stride
+    piece_rows = 16
     pieces, task_starts = kernels.convolution_pieces(
-        targets, bounds, kernel_map.identity, kernel_map.n_out, task_rows, piece_rows
+        targets, bounds, kernel_map.identity, kernel_map.n_out, task_bounds, piece_rows
     )
-    assert len(task_starts) - 1 == -(-kernel_map.n_out // task_rows)
+    assert len(task_starts) - 1 == len(task_bounds) - 1
     covered = np.zeros(len(sources), dtype=int)
     centre_rows = np.zeros(kernel_map.n_out, dtype=int)
     for t in range(len(task_starts) - 1):
-        rows = range(t * task_rows, min(kernel_map.n_out, (t + 1) * task_rows))
+        rows = range(task_bounds[t], task_bounds[t + 1])
         offsets = []
         for k, start, stop in pieces[task_starts[t] : task_starts[t + 1]]:
             assert 0 < stop - start <= piece_rows
@@ -62,6 +63,31 @@ def test_convolution_pieces_cover_every_pair_once_and_tasks_share_no_output_row(
     identity_pairs = slice(bounds[kernel_map.identity], bounds[kernel_map.identity + 1])
     covered[identity_pairs] += 1  # the identity offset goes by rows, not by its pairs
     assert (covered == 1).all() and (centre_rows == 1).all()
+
+
+@pytest.mark.parametrize("tasks", [2, 3, 8])
+def test_balanced_task_bounds_share_the_pairs_evenly_on_aligned_rows(tasks):
+    from loopclosure.sparse import kernels
+
+    # Dense rows first, then nearly isolated ones: equal runs of rows would give the first task most of the pairs.
+    sparse_part = random_sites(60, 1, 0.01, seed=3)
+    sparse_part[:, 1] += 100
+    coordinates = torch.cat([random_sites(12, 1, 0.9, seed=2), sparse_part])
+    x = ME.SparseTensor(torch.zeros(len(coordinates), 1), coordinates)
+    kernel_map = x.coordinate_manager.kernel_map(x.coordinate_key, x.coordinate_key, (3, 3, 3), (1, 1, 1))
+    _, targets, bounds = kernel_map.pair_arrays()
+    align = 16
+    rows = kernels.balanced_task_bounds(targets, bounds, kernel_map.identity, kernel_map.n_out, tasks, align)
+    assert rows[0] == 0 and rows[-1] == kernel_map.n_out and len(rows) == tasks + 1
+    assert (np.diff(rows) >= 0).all() and (rows[:-1] % align == 0).all()
+    pairs = [targets[bounds[k] : bounds[k + 1]] for k in range(len(bounds) - 1) if k != kernel_map.identity]
+    work_per_row = np.bincount(np.concatenate(pairs), minlength=kernel_map.n_out) + 1  # the identity: one per row
+    cumulative = np.concatenate([[0], np.cumsum(work_per_row)])
+    work = cumulative[rows[1:]] - cumulative[rows[:-1]]
+    equal_rows = np.linspace(0, kernel_map.n_out, tasks + 1).astype(int)
+    assert (cumulative[equal_rows[1:]] - cumulative[equal_rows[:-1]]).max() > 1.3 * work.sum() / tasks  # the case
+    worst_run = np.convolve(work_per_row, np.ones(align, dtype=int), "valid").max()  # one alignment step's work
+    assert np.abs(work - work.sum() / tasks).max() <= worst_run
 
 
 def test_compiled_tasks_give_the_bits_of_the_same_pieces_through_torch_mm(monkeypatch):
