@@ -3,10 +3,11 @@
 Our format is a ``torch.save`` dict ``{"format": "loopclosure-descriptor", "format_version": 1,
 "header": {...}, "state_dict": {...}}`` where the header names the architecture and its config, the
 preprocessing config, the sensors the weights were trained for, the training data and the library version.
-A bare ``state_dict`` (the authors' ``torch.save(model.state_dict())``, optionally with DataParallel's
-``module.`` prefix or nested under ``"model"`` / ``"state_dict"``) loads too: its architecture is read off the
-kernel shapes and it is given the authors' own preprocessing (``PreprocessConfig.authors()``, their KITTI / USyd
-``.bin`` path), for unknown sensors.
+A training state of ``loopclosure train`` (``last.pt``: the model beside the run's config) loads with the run's
+own model config, preprocessing and sensors. A bare ``state_dict`` (the authors' ``torch.save(model.state_dict())``,
+optionally with DataParallel's ``module.`` prefix or nested under ``"model"`` / ``"state_dict"``) loads too: its
+architecture is read off the kernel shapes and it is given the authors' own preprocessing
+(``PreprocessConfig.authors()``, their KITTI / USyd ``.bin`` path), for unknown sensors.
 Every failure (unreadable file, other architecture, wrong keys or shapes) is a WeightsError naming the file.
 
 Files are read with ``torch.load(weights_only=True)`` (`read_torch_file`): tensors, dicts, lists, numbers and
@@ -154,6 +155,11 @@ def load_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "
         raise WeightsError(f"expected a dict of tensors, found {type(payload).__name__}", path=path)
     if payload.get("format") == FORMAT:
         header, state_dict = _read_ours(payload, path)
+    elif is_training_state(payload):
+        from loopclosure.training.export import descriptor_header
+
+        header = checked_header(descriptor_header(payload, path), path)
+        state_dict = _find_state_dict(payload, path)
     else:
         state_dict = strip_prefix(_find_state_dict(payload, path))
         header = CheckpointHeader(
@@ -171,6 +177,12 @@ def load_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "
     model = MinkUNeXt(header.model, initialize=False)
     load_strict(model, state_dict, path)
     return Checkpoint(model.to(device).eval(), header, path)
+
+
+def is_training_state(payload: dict) -> bool:
+    """A ``loopclosure train`` checkpoint (``last.pt``): the model beside the run's config, whose preprocessing
+    it was trained with (given the authors' instead, as a bare state_dict is, its descriptors are wrong)."""
+    return isinstance(payload.get("model"), dict) and isinstance(payload.get("config"), dict) and "epoch" in payload
 
 
 def check_weights(state_dict: dict, path: Path) -> None:

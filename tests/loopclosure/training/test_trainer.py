@@ -368,3 +368,28 @@ def test_loader_processes_end_when_the_training_process_is_killed(tmp_path):
         trainer.kill()
         trainer.wait()
     assert wait_until_gone(loaders, timeout_s=30.0) == []
+
+
+def test_a_training_state_loads_as_the_descriptor_it_trains(tmp_path):
+    """``last.pt`` given as weights gets the run's preprocessing and sensors, not the authors' (a bare state_dict's)."""
+    from loopclosure.descriptor import load_descriptor
+    from loopclosure.models.minkunext import MinkUNeXt
+    from loopclosure.preprocess import PreprocessConfig
+    from loopclosure.training.export import export_weights
+
+    config = small_config(
+        tmp_path, model={"width": 0.125, "out_channels": 16, "decoder_stages": 1, "keep_unused": False}
+    )
+    config.data.train = ["sim:campus?seed=5&sessions=2&session=0&sensor=hdl32"]
+    model = MinkUNeXt(config.model, seed=1)
+    state = {"epoch": 1, "model": model.state_dict(), "optimizer": {}, "config": config.model_dump(mode="json")}
+    torch.save(state, tmp_path / "last.pt")
+    export_weights(tmp_path / "last.pt", tmp_path / "w.pt")
+    from_state, exported = load_descriptor(tmp_path / "last.pt"), load_descriptor(tmp_path / "w.pt")
+    assert from_state.preprocess == exported.preprocess == config.preprocessing(shuffle=False)
+    assert from_state.preprocess != PreprocessConfig.authors()
+    assert from_state.trained_sensors == exported.trained_sensors == ("hdl32",)
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-30, 30, (5000, 3)) * [1, 1, 0.1]
+    intensity = rng.uniform(0, 1, 5000)
+    assert np.array_equal(from_state.describe(points, intensity, "hdl32"), exported.describe(points, intensity, "hdl32"))
