@@ -3,11 +3,11 @@
 Our format is a ``torch.save`` dict ``{"format": "loopclosure-descriptor", "format_version": 1,
 "header": {...}, "state_dict": {...}}`` where the header names the architecture and its config, the
 preprocessing config, the sensors the weights were trained for, the training data and the library version.
-A training state of ``loopclosure train`` (``last.pt``: the model beside the run's config) loads with the run's
-own model config, preprocessing and sensors. A bare ``state_dict`` (the authors' ``torch.save(model.state_dict())``,
-optionally with DataParallel's ``module.`` prefix or nested under ``"model"`` / ``"state_dict"``) loads too: its
-architecture is read off the kernel shapes and it is given the authors' own preprocessing
-(``PreprocessConfig.authors()``, their KITTI / USyd ``.bin`` path), for unknown sensors.
+A training state of ``loopclosure train`` (``last.pt``) loads with the header its trainer stored beside the
+model: the run's own model config, preprocessing and sensors. A bare ``state_dict`` (the authors'
+``torch.save(model.state_dict())``, optionally with DataParallel's ``module.`` prefix or nested under ``"model"`` /
+``"state_dict"``) loads too: its architecture is read off the kernel shapes and it is given the authors' own
+preprocessing (``PreprocessConfig.authors()``, their KITTI / USyd ``.bin`` path), for unknown sensors.
 Every failure (unreadable file, other architecture, wrong keys or shapes) is a WeightsError naming the file.
 
 Files are read with ``torch.load(weights_only=True)`` (`read_torch_file`): tensors, dicts, lists, numbers and
@@ -156,10 +156,7 @@ def load_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "
     if payload.get("format") == FORMAT:
         header, state_dict = _read_ours(payload, path)
     elif is_training_state(payload):
-        from loopclosure.training.export import descriptor_header
-
-        header = checked_header(descriptor_header(payload, path), path)
-        state_dict = _find_state_dict(payload, path)
+        header, state_dict = _read_training_state(payload, path)
     else:
         state_dict = strip_prefix(_find_state_dict(payload, path))
         header = CheckpointHeader(
@@ -180,9 +177,26 @@ def load_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "
 
 
 def is_training_state(payload: dict) -> bool:
-    """A ``loopclosure train`` checkpoint (``last.pt``): the model beside the run's config, whose preprocessing
-    it was trained with (given the authors' instead, as a bare state_dict is, its descriptors are wrong)."""
+    """A ``loopclosure train`` checkpoint (``last.pt``): the model beside the run's config."""
     return isinstance(payload.get("model"), dict) and isinstance(payload.get("config"), dict) and "epoch" in payload
+
+
+def _read_training_state(payload: dict, path: Path) -> tuple[CheckpointHeader, dict]:
+    """The model of a training state with the header the trainer stored beside it (the run's model config,
+    preprocessing and sensors). Read as a bare state_dict it would get the authors' preprocessing, and descriptors
+    computed on other voxels than the network was trained on."""
+    if "header" not in payload:
+        raise WeightsError(
+            "a training state without a descriptor header (written by an older trainer): export its weights with "
+            "loopclosure.training.export.export_weights(STATE, OUT), which reads the run's config",
+            path=path,
+        )
+    header = checked_header(payload["header"], path)
+    try:
+        PreprocessConfig.from_dict(header.preprocess_config)
+    except (TypeError, ValueError) as exc:
+        raise WeightsError(f"training state header holds an invalid preprocessing config ({exc})", path=path) from exc
+    return header, _find_state_dict(payload, path)
 
 
 def check_weights(state_dict: dict, path: Path) -> None:

@@ -110,6 +110,24 @@ class TrainConfig(YamlConfig):
         each scan's seed)."""
         return replace(self.preprocess, shuffle_seed=0 if (shuffle and self.shuffle_points) else None)
 
+    def sensors(self) -> list[str]:
+        """The LiDAR models the training URIs name (``sensor=``)."""
+        from odometry.datasets import parse_uri
+
+        return sorted({parse_uri(uri).option("sensor") for uri in self.data.train} - {None})
+
+    def descriptor_header(self, epochs_done: int) -> dict:
+        """The descriptor checkpoint header fields (``loopclosure.models.checkpoint``) of this run's model after
+        ``epochs_done`` epochs: its model config, preprocessing and sensors. Training states carry it, so that a
+        ``last.pt`` loads as the descriptor it trains."""
+        sequences = f"{len(self.data.train)} sequences ({', '.join(self.data.train[:2])}, ...)"
+        return {
+            "model_config": self.model.to_dict(),
+            "preprocess_config": self.preprocessing(shuffle=False).to_dict(),
+            "sensors": self.sensors(),
+            "training_data": f"{sequences}; {epochs_done} of {self.epochs} epochs, batch {self.batch_size}",
+        }
+
     @field_validator("preprocess")
     @classmethod
     def _no_fixed_shuffle(cls, value: PreprocessConfig) -> PreprocessConfig:

@@ -76,39 +76,11 @@ def export_weights(state_path: str | Path, out: str | Path, config: TrainConfig 
     from loopclosure.models.minkunext import MinkUNeXt
 
     state = read_torch_file(state_path, "cpu", "training checkpoint")
-    config, text = training_state_header(state, state_path, config)
-    try:
-        model = MinkUNeXt(config.model)
-        model.load_state_dict(state["model"])
-    except (OSError, KeyError, RuntimeError, ValueError, TypeError) as err:
-        raise WeightsError(f"not a training checkpoint of this trainer: {err!r}", path=state_path) from err
-    save_checkpoint(out, model, config.preprocessing(shuffle=False), state_sensors(config), text)
-
-
-def training_state_header(state: dict, path: str | Path, config: TrainConfig | None = None) -> tuple[TrainConfig, str]:
-    """The run's config (the state's own unless given) and the header's training text of a training state."""
     try:
         config = config or TrainConfig.model_validate(state["config"])
-        epochs = f"{int(state['epoch'])} of {config.epochs} epochs"
-    except (KeyError, ValueError, TypeError) as err:
-        raise WeightsError(f"not a training checkpoint of this trainer: {err!r}", path=path) from err
-    sequences = f"{len(config.data.train)} sequences ({', '.join(config.data.train[:2])}, ...)"
-    return config, f"{sequences}; {epochs}, batch {config.batch_size}"
-
-
-def state_sensors(config: TrainConfig) -> list[str]:
-    from odometry.datasets import parse_uri
-
-    return sorted({parse_uri(uri).option("sensor") for uri in config.data.train} - {None})
-
-
-def descriptor_header(state: dict, path: str | Path) -> dict:
-    """The descriptor checkpoint header (``CheckpointHeader`` fields) of a training state: the run's model,
-    its preprocessing and its sensors, so that its ``last.pt`` loads as the descriptor it trains."""
-    config, text = training_state_header(state, path)
-    return {
-        "model_config": config.model.to_dict(),
-        "preprocess_config": config.preprocessing(shuffle=False).to_dict(),
-        "sensors": state_sensors(config),
-        "training_data": text,
-    }
+        model = MinkUNeXt(config.model)
+        model.load_state_dict(state["model"])
+        header = config.descriptor_header(int(state["epoch"]))
+    except (OSError, KeyError, RuntimeError, ValueError, TypeError) as err:
+        raise WeightsError(f"not a training checkpoint of this trainer: {err!r}", path=state_path) from err
+    save_checkpoint(out, model, config.preprocessing(shuffle=False), header["sensors"], header["training_data"])

@@ -454,6 +454,7 @@ class Trainer:
             "progress": asdict(self.progress),
             "rng": rng_states(),
             "config": self.config.model_dump(mode="json"),
+            "header": self.config.descriptor_header(self.epoch),
         }
 
     def save_state(self, path: Path) -> None:

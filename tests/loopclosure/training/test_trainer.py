@@ -261,7 +261,8 @@ def test_training_state_reads_back_with_weights_only_and_restores_the_generators
     trainer = Trainer(small_config(tmp_path), model=toy(), sequences=sessions(), quiet=True)
     trainer.run(max_epochs=1)
     state = torch.load(tmp_path / "run" / "last.pt", weights_only=True)  # plain data only: no object is built
-    assert set(state) == {"epoch", "model", "optimizer", "scheduler", "sampler", "rng", "progress", "config"}
+    assert set(state) == {"epoch", "model", "optimizer", "scheduler", "sampler", "rng", "progress", "config", "header"}
+    assert state["header"] == trainer.config.descriptor_header(1)  # what loads last.pt as a descriptor
     # The saved generator states continue exactly as the live ones would have.
     np.random.seed(11)  # noqa: NPY002
     random.seed(12)
@@ -376,6 +377,7 @@ def test_a_training_state_loads_as_the_descriptor_it_trains(tmp_path):
     from loopclosure.models.minkunext import MinkUNeXt
     from loopclosure.preprocess import PreprocessConfig
     from loopclosure.training.export import export_weights
+    from odometry.base.errors import WeightsError
 
     config = small_config(
         tmp_path, model={"width": 0.125, "out_channels": 16, "decoder_stages": 1, "keep_unused": False}
@@ -383,8 +385,12 @@ def test_a_training_state_loads_as_the_descriptor_it_trains(tmp_path):
     config.data.train = ["sim:campus?seed=5&sessions=2&session=0&sensor=hdl32"]
     model = MinkUNeXt(config.model, seed=1)
     state = {"epoch": 1, "model": model.state_dict(), "optimizer": {}, "config": config.model_dump(mode="json")}
-    torch.save(state, tmp_path / "last.pt")
-    export_weights(tmp_path / "last.pt", tmp_path / "w.pt")
+    torch.save(state, tmp_path / "old.pt")  # an older trainer's state: no header beside the model
+    with pytest.raises(WeightsError, match="export_weights") as info:
+        load_descriptor(tmp_path / "old.pt")
+    assert info.value.path == str(tmp_path / "old.pt")
+    torch.save({**state, "header": config.descriptor_header(1)}, tmp_path / "last.pt")  # as `Trainer.state` writes
+    export_weights(tmp_path / "old.pt", tmp_path / "w.pt")
     from_state, exported = load_descriptor(tmp_path / "last.pt"), load_descriptor(tmp_path / "w.pt")
     assert from_state.preprocess == exported.preprocess == config.preprocessing(shuffle=False)
     assert from_state.preprocess != PreprocessConfig.authors()
@@ -392,4 +398,5 @@ def test_a_training_state_loads_as_the_descriptor_it_trains(tmp_path):
     rng = np.random.default_rng(3)
     points = rng.uniform(-30, 30, (5000, 3)) * [1, 1, 0.1]
     intensity = rng.uniform(0, 1, 5000)
-    assert np.array_equal(from_state.describe(points, intensity, "hdl32"), exported.describe(points, intensity, "hdl32"))
+    described = [d.describe(points, intensity, "hdl32") for d in (from_state, exported)]
+    assert np.array_equal(*described)
