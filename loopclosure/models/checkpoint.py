@@ -176,9 +176,13 @@ def load_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "
     return Checkpoint(model.to(device).eval(), header, path)
 
 
+#: What every state of ``loopclosure train`` holds (`Trainer.state`): a file without one of them is not ours.
+TRAINING_STATE_KEYS = frozenset({"epoch", "model", "optimizer", "sampler", "rng", "config"})
+
+
 def is_training_state(payload: dict) -> bool:
-    """A ``loopclosure train`` checkpoint (``last.pt``): the model beside the run's config."""
-    return isinstance(payload.get("model"), dict) and isinstance(payload.get("config"), dict) and "epoch" in payload
+    """A ``loopclosure train`` checkpoint (``last.pt``): the model beside the run's config and its own state."""
+    return TRAINING_STATE_KEYS <= payload.keys() and isinstance(payload["model"], dict)
 
 
 def _read_training_state(payload: dict, path: Path) -> tuple[CheckpointHeader, dict]:
@@ -191,12 +195,7 @@ def _read_training_state(payload: dict, path: Path) -> tuple[CheckpointHeader, d
             "loopclosure.training.export.export_weights(STATE, OUT), which reads the run's config",
             path=path,
         )
-    header = checked_header(payload["header"], path)
-    try:
-        PreprocessConfig.from_dict(header.preprocess_config)
-    except (TypeError, ValueError) as exc:
-        raise WeightsError(f"training state header holds an invalid preprocessing config ({exc})", path=path) from exc
-    return header, _find_state_dict(payload, path)
+    return _parsed(checked_header(payload["header"], path), path), _find_state_dict(payload, path)
 
 
 def check_weights(state_dict: dict, path: Path) -> None:
@@ -242,12 +241,17 @@ def _read_ours(payload: dict, path: Path) -> tuple[CheckpointHeader, dict]:
             f"checkpoint is for architecture {header.architecture!r}, this loader builds {ARCHITECTURE!r}",
             path=path,
         )
-    try:  # parse both configs now so that a bad header fails here, naming the file
+    return _parsed(header, path), payload["state_dict"]
+
+
+def _parsed(header: CheckpointHeader, path: Path) -> CheckpointHeader:
+    """``header`` once both its configs parse, so that a bad header fails here, naming the file."""
+    try:
         MinkUNeXtConfig.from_dict(header.model_config)
         PreprocessConfig.from_dict(header.preprocess_config)
     except (TypeError, ValueError) as exc:
         raise WeightsError(f"checkpoint header holds an invalid config ({exc})", path=path) from exc
-    return header, payload["state_dict"]
+    return header
 
 
 def checked_header(values, path: Path) -> CheckpointHeader:

@@ -256,12 +256,14 @@ class _TouchMarker:
 def test_training_state_reads_back_with_weights_only_and_restores_the_generators(tmp_path):
     import random
 
+    from loopclosure.models.checkpoint import is_training_state
     from loopclosure.training.trainer import rng_states, set_rng_states
 
     trainer = Trainer(small_config(tmp_path), model=toy(), sequences=sessions(), quiet=True)
     trainer.run(max_epochs=1)
     state = torch.load(tmp_path / "run" / "last.pt", weights_only=True)  # plain data only: no object is built
     assert set(state) == {"epoch", "model", "optimizer", "scheduler", "sampler", "rng", "progress", "config", "header"}
+    assert is_training_state(state)
     assert state["header"] == trainer.config.descriptor_header(1)  # what loads last.pt as a descriptor
     # The saved generator states continue exactly as the live ones would have.
     np.random.seed(11)  # noqa: NPY002
@@ -384,7 +386,8 @@ def test_a_training_state_loads_as_the_descriptor_it_trains(tmp_path):
     )
     config.data.train = ["sim:campus?seed=5&sessions=2&session=0&sensor=hdl32"]
     model = MinkUNeXt(config.model, seed=1)
-    state = {"epoch": 1, "model": model.state_dict(), "optimizer": {}, "config": config.model_dump(mode="json")}
+    state = {"epoch": 1, "model": model.state_dict(), "config": config.model_dump(mode="json")}
+    state.update(optimizer={}, sampler={}, rng={})
     torch.save(state, tmp_path / "old.pt")  # an older trainer's state: no header beside the model
     with pytest.raises(WeightsError, match="export_weights") as info:
         load_descriptor(tmp_path / "old.pt")
