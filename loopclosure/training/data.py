@@ -344,6 +344,7 @@ _worker_batcher: VoxelBatcher | None = None
 
 def _set_worker_batcher(batcher: VoxelBatcher, line: Lifeline) -> None:
     tie_to_parent(line, pool_worker=True)
+    torch.set_num_threads(1)  # the workers are the loader's parallelism; torch's pool would only spin beside them
     global _worker_batcher
     _worker_batcher = batcher
 

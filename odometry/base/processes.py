@@ -1,9 +1,10 @@
 """Processes and signals of a long run: children that end with their parent, and SIGTERM / SIGHUP that stop a
 run the way Ctrl-C does.
 
-A child process (the odometry process, the read-ahead workers, the cache renderers) calls `tie_to_parent` first
-with the `Lifeline` its parent made for it. From then on it ends when its parent ends, however the parent ends
-(SIGKILL and the out-of-memory killer included): on Linux the kernel kills it (``PR_SET_PDEATHSIG``); where that
+A child process (the odometry process, the read-ahead workers, the cache renderers, the training loaders) calls
+`tie_to_parent` first with the `Lifeline` its parent made for it (which also runs its numpy BLAS on one thread,
+`one_blas_thread`). From then on it ends when its parent ends, however the parent ends (SIGKILL and the
+out-of-memory killer included): on Linux the kernel kills it (``PR_SET_PDEATHSIG``); where that
 is not available a thread of the child watches a pipe whose only writer is the parent and ends the child at
 end-of-file (the kernel closes the writer when the parent dies). A child ignores SIGINT, SIGTERM and SIGHUP,
 which reach the whole process group from a terminal or a service manager: its parent handles them and tells it
@@ -153,6 +154,20 @@ def tie_to_parent(line: Lifeline, pool_worker: bool = False) -> None:
         threading.Thread(target=_end_at_end_of_file, args=(line.reader,), name="lifeline", daemon=True).start()
     if os.getppid() != line.parent_pid:  # the parent died before the tie was made
         os._exit(ORPHAN_EXIT_CODE)
+    one_blas_thread()
+
+
+def one_blas_thread() -> None:
+    """Run numpy's BLAS on one thread in this process (a child: one unit of work beside its parent and siblings).
+
+    OpenBLAS otherwise starts a thread per CPU for a product with enough rows, such as the training
+    augmentation's (N, 3) @ (3, 3), and keeps them spinning between products: a training loader took 26.9 ms of
+    CPU per scan for 13.9 ms of wall time (13.1 ms of CPU on one thread, for the same wall time and the same bits),
+    and the spinning thread took its core from the training step beside it.
+    """
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1, user_api="blas")
 
 
 def _kernel_parent_death_signal() -> bool:

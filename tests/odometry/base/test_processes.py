@@ -3,6 +3,7 @@ available), and the stop signals of a run (SIGTERM / SIGHUP as Ctrl-C, deferred 
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -179,6 +180,40 @@ def test_a_pool_of_tied_workers_ends_when_the_pool_is_terminated(tmp_path):
     done = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["6", "6", "6"]
+
+
+# numpy's BLAS threads in the parent, and in a tied pool worker after its first product.
+BLAS_THREADS = """
+import json, multiprocessing
+import numpy as np
+from threadpoolctl import threadpool_info
+from odometry.base import processes
+
+def blas_threads(_=None):
+    np.ones((200_000, 3)) @ np.eye(3)  # rows enough for OpenBLAS to fan out
+    return sorted({pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"})
+
+if __name__ == "__main__":
+    before = blas_threads()
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(1, processes.tie_to_parent, (processes.lifeline(context), True)) as pool:
+        print(json.dumps({"child": pool.apply(blas_threads), "before": before, "after": blas_threads()}))
+"""
+
+
+def test_tied_children_run_numpy_blas_on_one_thread_and_the_parent_keeps_its_own(tmp_path):
+    # Two OpenBLAS threads in each training loader doubled its CPU time for the same wall time and bits.
+    script = tmp_path / "blas.py"
+    script.write_text(BLAS_THREADS)
+    env = {key: value for key, value in os.environ.items() if not key.endswith("_NUM_THREADS")}
+    env["PYTHONPATH"] = str(ROOT)
+    done = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    threads = json.loads(done.stdout)
+    if threads["before"] == [1]:
+        pytest.skip("numpy's BLAS runs one thread here anyway: nothing to tell the cap from")
+    assert threads["child"] == [1]
+    assert threads["after"] == threads["before"], "the child's cap reached the parent"
 
 
 _RSS_KEPT_AFTER_FREE = """
