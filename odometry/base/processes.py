@@ -139,7 +139,7 @@ def lifeline(context=None) -> Lifeline:
 
 def tie_to_parent(line: Lifeline, pool_worker: bool = False) -> None:
     """Called first in a child: end when the parent ends, however it ends; leave Ctrl-C, SIGTERM and SIGHUP to
-    the parent (see the module docstring).
+    the parent (see the module docstring); numpy's BLAS on one thread (`one_blas_thread`).
 
     ``pool_worker``: a worker of a ``multiprocessing`` pool keeps SIGTERM's default action, because the pool
     ends its workers with SIGTERM (``Pool.terminate`` holds the task queue's lock until they are gone, so a
