@@ -49,6 +49,9 @@ class DataConfig(YamlConfig):
         "~/.cache/loopclosure/train", description="cache of the read/rendered scans (None: no cache)"
     )
     cache_workers: int = Field(1, ge=1, description="processes that render / read scans into the cache")
+    cache_reserve_gb: float = Field(
+        5.0, ge=0, description="free space (GB) caching leaves on the cache's disk: it refuses to start otherwise"
+    )
     loader_workers: int = Field(
         0, ge=0, description="processes that augment and voxelise the next batches while a step trains (0: inline)"
     )

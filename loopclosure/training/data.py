@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -19,7 +20,7 @@ import torch
 from loopclosure.preprocess import PreprocessConfig, Voxels, prepare_points
 from loopclosure.training.augment import Augmenter
 from loopclosure.training.tuples import sequence_positions
-from odometry.base.errors import DataError, EmptyScanError
+from odometry.base.errors import DataError, EmptyScanError, OutputFolderError
 from odometry.base.files import atomic_write
 from odometry.base.processes import Lifeline, lifeline, tie_to_parent
 from odometry.base.sensors import SensorProfile
@@ -110,11 +111,17 @@ class ScanSet:
             raise DataError("not every scan of the set is cached: fill the cache first")
         return CachedScans(paths, [self.sensor(i) for i in range(len(self))], self.frame.copy())
 
-    def fill_cache(self, progress: Callable[[int], None] | None = None, workers: int = 1) -> None:
+    def fill_cache(
+        self, progress: Callable[[int], None] | None = None, workers: int = 1, reserve_bytes: int = 0
+    ) -> None:
         """Read (render) every element not cached yet; ``progress(n)`` after every n elements.
 
         With ``workers`` > 1 and sequences that carry a ``uri``, whole sequences go to worker processes that
         reopen them (a simulator builds its world once per sequence), so rendering uses every core.
+
+        Nothing is read when the missing scans (`estimated_cache_bytes`) would leave less than
+        ``reserve_bytes`` free on the cache's disk: an `OutputFolderError` says so before the disk fills up, since a
+        full disk takes down every other program writing to it, not only this one.
         """
         missing: dict[int, list[int]] = {}
         for i in range(len(self)):
@@ -123,6 +130,8 @@ class ScanSet:
                 missing.setdefault(int(self.source[i]), []).append(i)
             elif progress is not None:
                 progress(1)
+        if self.cache_dir is not None and missing:
+            self._check_free_space([i for elements in missing.values() for i in elements], reserve_bytes)
         reopenable = all(getattr(self.sequences[k], "uri", None) for k in missing)
         if workers <= 1 or len(missing) <= 1 or not reopenable:
             for elements in missing.values():
@@ -143,6 +152,46 @@ class ScanSet:
             for done in pool.imap_unordered(_cache_sequence_frames, jobs):
                 if progress is not None:
                     progress(done)
+
+    def estimated_cache_bytes(self, elements: Sequence[int]) -> int:
+        """Disk space the cached scans of ``elements`` take: per sensor, the mean size of the files of that
+        sensor already cached (up to `SIZE_SAMPLE` of them), else a file of every ray returning."""
+        sizes: dict[str, list[int]] = {}
+        for i in range(len(self)):
+            sample = sizes.setdefault(self.sensor(i).name, [])
+            path = self.cache_path(i)
+            if len(sample) < SIZE_SAMPLE and path is not None and path.exists():
+                sample.append(path.stat().st_size)
+        total = 0.0
+        for i in elements:
+            sensor = self.sensor(i)
+            sample = sizes.get(sensor.name)
+            total += np.mean(sample) if sample else NPZ_HEADER_BYTES + BYTES_PER_POINT * sensor.beams * sensor.columns
+        return int(total)
+
+    def _check_free_space(self, elements: list[int], reserve_bytes: int) -> None:
+        folder = self.cache_dir
+        while not folder.exists() and folder != folder.parent:
+            folder = folder.parent
+        free = shutil.disk_usage(folder).free
+        needed = self.estimated_cache_bytes(elements)
+        if needed + reserve_bytes > free:
+            gb = 1024**3
+            raise OutputFolderError(
+                f"caching {len(elements)} more scans takes about {needed / gb:.1f} GB, and the disk has "
+                f"{free / gb:.1f} GB free, of which {reserve_bytes / gb:.1f} GB are to stay free: free some space "
+                "(folders of older renderings of the same worlds may be left there), point data.cache_dir to a "
+                "larger disk, or lower data.cache_reserve_gb",
+                path=self.cache_dir,
+            )
+
+
+#: Cached files per sensor whose sizes `ScanSet.estimated_cache_bytes` averages.
+SIZE_SAMPLE = 64
+#: A cached point: float32 x, y, z and intensity.
+BYTES_PER_POINT = 16
+#: What an ``.npz`` of two arrays adds to them (zip and npy headers).
+NPZ_HEADER_BYTES = 512
 
 
 def _cache_sequence_frames(job: tuple[str, list[int], list[Path]]) -> int:

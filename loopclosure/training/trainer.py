@@ -264,7 +264,11 @@ class Trainer:
                     continue
                 with progress_bar(transient=self.quiet) as bar:
                     task = bar.add_task(f"caching {name} scans", total=len(scans), unit="scans")
-                    scans.fill_cache(lambda n, task=task: bar.advance(task, n), self.config.data.cache_workers)
+                    scans.fill_cache(
+                        lambda n, task=task: bar.advance(task, n),
+                        self.config.data.cache_workers,
+                        int(self.config.data.cache_reserve_gb * 1024**3),
+                    )
         if self.dist.enabled:
             torch.distributed.barrier()
 

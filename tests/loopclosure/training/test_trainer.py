@@ -241,6 +241,27 @@ def test_cache_filled_by_worker_processes_equals_the_serial_one(tmp_path):
         assert np.array_equal(a["points"], b["points"]) and np.array_equal(a["intensity"], b["intensity"])
 
 
+def test_caching_refuses_to_start_when_the_scans_would_not_leave_the_reserve_free(tmp_path):
+    import shutil
+
+    from loopclosure.training.data import scan_set
+    from odometry.base.errors import OutputFolderError
+    from odometry.datasets import open_sequence
+
+    scans = scan_set([open_sequence("sim:town?frames=4&sensor=vlp16")], 0.0, tmp_path / "cache")
+    first_guess = scans.estimated_cache_bytes(range(4))
+    with pytest.raises(OutputFolderError, match="caching 4 more scans takes about") as refused:
+        scans.fill_cache(reserve_bytes=shutil.disk_usage(tmp_path).free)
+    assert refused.value.path == str(tmp_path / "cache")
+    assert not (tmp_path / "cache").exists()  # nothing rendered, nothing written
+
+    scans.fill_cache()
+    written = sum(scans.cache_path(i).stat().st_size for i in range(4))
+    # Before any file, every ray returning bounds the size; once cached, their mean size is the estimate.
+    assert written < first_guess
+    assert scans.estimated_cache_bytes(range(4)) == pytest.approx(written, rel=1e-6)
+
+
 class _TouchMarker:
     """Unpickling this runs ``touch marker``: what a crafted checkpoint does to a loader that builds objects."""
 
