@@ -95,6 +95,15 @@ def dense_gemm_rate(threads: int, size: int = 2048, repeats: int = 7) -> GemmRat
     efficiency figures that cannot exceed 1 by a badly shaped reference. The fastest of ``repeats`` runs (after a
     warm-up), not their median: a median taken in the first second of a process once came out at 45 GFLOP/s on a
     machine whose products ran at 64 a minute later, and put an efficiency at 1.02."""
+    return timed_beside_dense_gemm({}, threads, size, repeats)[1]
+
+
+def timed_beside_dense_gemm(
+    fns: dict[str, Callable[[], object]], threads: int, size: int = 2048, repeats: int = 7
+) -> tuple[dict[str, float], GemmRate]:
+    """The fastest of ``repeats`` wall times of each of ``fns`` and the dense GEMM rate (`dense_gemm_rate`), all
+    timed in turns at ``threads`` threads: on a machine whose speed changes from second to second (two runs a
+    minute apart here gave the dense rate 95 and 134 GFLOP/s), a ratio of the two is taken at the same moments."""
     import torch
 
     previous = torch.get_num_threads()
@@ -102,11 +111,12 @@ def dense_gemm_rate(threads: int, size: int = 2048, repeats: int = 7) -> GemmRat
     try:
         g = torch.Generator().manual_seed(0)
         a, b = torch.randn(size, size, generator=g), torch.randn(size, size, generator=g)
-        best = interleaved_times({"mm": lambda: a @ b}, repeats, statistic=min)["mm"]
+        best = interleaved_times({"mm": lambda: a @ b, **fns}, repeats, statistic=min)
     finally:
         torch.set_num_threads(previous)
     flops = 2.0 * size**3 / 1e9
-    return GemmRate(flops / best.wall_s, flops / best.cpu_s)
+    dense = best.pop("mm")
+    return {name: timing.wall_s for name, timing in best.items()}, GemmRate(flops / dense.wall_s, flops / dense.cpu_s)
 
 
 def print_table(title: str, headers: Sequence[str], rows: Sequence[Sequence[object]], compact: bool = False) -> None:

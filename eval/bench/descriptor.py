@@ -18,8 +18,9 @@ it is steadier than the wall time, which waits for the CPU.
 
 ``ms_120k_shipped``: the installed default weights with their own preprocessing on the whole scan, all stages.
 ``flop_efficiency_full_23k``: the full network's multiply-adds on the 23k scan (counted from its kernel maps,
-``gmac_full_23k``) per second of its forward, over the dense GEMM rate measured in the same run at the same
-thread count (2048^3 products, ``dense_gemm_gflops``). ``fixed_cost_share_full``: the full network's 4k-point
+``gmac_full_23k``) per second of its forward, over the dense GEMM rate at the same thread count (2048^3 products,
+``dense_gemm_gflops``): the fastest of 7 forwards (``ms_23k_full_network_fastest``) over the fastest of 7 products,
+timed in turns, so that both see the machine at the same moments. ``fixed_cost_share_full``: the full network's 4k-point
 forward over its 23k-point forward, beside ``mac_share_4k_full``, the same ratio of their multiply-adds (the
 coarse levels saturate, so much of the 4k time is arithmetic, not overhead), and ``overhead_share_full``, the
 part of the 4k forward that its multiply-adds do not account for at the 23k forward's rate, over the 23k forward
@@ -48,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from eval.bench.common import dense_gemm_rate, machine_info, median_time, print_table, save_benchmark
+from eval.bench.common import machine_info, median_time, print_table, save_benchmark, timed_beside_dense_gemm
 from loopclosure.descriptor import MinkUNeXtDescriptor, load_descriptor
 from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
 from loopclosure.preprocess import prepare_points
@@ -310,13 +311,14 @@ def run(quick: bool, threads: int) -> tuple[dict, list, str]:
             + [ms(shipped_ms)]
         )
         full = models[("full", "cpu")]
-        macs = network_macs(full, full.voxelize([scans["23k"]]))
-        dense = dense_gemm_rate(threads)
+        voxels = full.voxelize([scans["23k"]])
+        macs = network_macs(full, voxels)
+        forward = {"forward": lambda: full.embed(voxels)}
+        best, dense = timed_beside_dense_gemm(forward, threads, repeats=3 if quick else 7)
         figures["gmac_full_23k"] = macs / 1e9
         figures["dense_gemm_gflops"] = dense.wall_gflops
-        figures["flop_efficiency_full_23k"] = (
-            2.0 * macs / (figures["ms_23k_full_network"] / 1e3) / 1e9 / dense.wall_gflops
-        )
+        figures["ms_23k_full_network_fastest"] = best["forward"] * 1e3
+        figures["flop_efficiency_full_23k"] = 2.0 * macs / best["forward"] / 1e9 / dense.wall_gflops
         figures["fixed_cost_share_full"] = figures["ms_4k_full_network"] / figures["ms_23k_full_network"]
         # The deep levels hold about as many voxels for 4k points as for 23k: this share of the time is arithmetic.
         figures["mac_share_4k_full"] = network_macs(full, full.voxelize([scans["4k"]])) / macs
