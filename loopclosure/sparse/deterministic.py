@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from loopclosure.sparse.parallel import block_rows, blocks, row_blocks, run_blocks
+from loopclosure.sparse.parallel import block_rows, blocks, run_blocks
 
 
 def mm(a: torch.Tensor, w: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -115,50 +115,3 @@ def linear(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None = None) -
 def scale_shift(x: torch.Tensor, scale: torch.Tensor | None, shift: torch.Tensor | None) -> torch.Tensor:
     """``x * scale + shift`` on (N, C) rows; either may be None."""
     return ScaleShiftFunction.apply(x, scale, shift)
-
-
-class LayerNormFunction(torch.autograd.Function):
-    """Layer norm of each row over its channels, ``weight`` and ``bias`` per channel, with fixed-order parameter
-    gradients.
-
-    The forward is torch's own layer norm with the affine part fused (on CPU half the time of normalising and
-    then scaling: 2.7 against 5.3 ms on 6,524 x 512), its rows shared out between the engine's workers; the
-    input's gradient is torch's, row by row; the parameters' are `row_sum`s.
-    """
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float) -> torch.Tensor:
-        x = x.contiguous()
-        out, mean, rstd = x.new_empty(x.shape), x.new_empty(x.shape[0], 1), x.new_empty(x.shape[0], 1)
-        shape = (x.shape[1],)
-
-        def rows(start: int, stop: int) -> None:
-            span = slice(start, stop)
-            torch.ops.aten.native_layer_norm.out(
-                x[span], shape, weight, bias, eps, out0=out[span], out1=mean[span], out2=rstd[span]
-            )
-
-        run_blocks(row_blocks(x), rows)
-        ctx.save_for_backward(x, weight, bias, mean, rstd)
-        return out
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad: torch.Tensor):
-        x, weight, bias, mean, rstd = ctx.saved_tensors
-        grad = grad.contiguous()
-        grad_x = grad_w = grad_b = None
-        if ctx.needs_input_grad[0]:
-            grad_x = torch.ops.aten.native_layer_norm_backward(
-                grad, x, (x.shape[1],), mean, rstd, weight, bias, [True, False, False]
-            )[0]
-        if ctx.needs_input_grad[1]:
-            grad_w = row_sum(grad * ((x - mean) * rstd)).view(weight.shape)
-        if ctx.needs_input_grad[2]:
-            grad_b = row_sum(grad).view(bias.shape)
-        return grad_x, grad_w, grad_b, None
-
-
-def layer_norm(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float) -> torch.Tensor:
-    """Layer norm of the (N, C) rows of ``x`` over C (`LayerNormFunction`)."""
-    return LayerNormFunction.apply(x, weight, bias, eps)

@@ -177,24 +177,15 @@ def map_rows(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> tor
     shared out between the engine's workers; ``fn`` must keep the row count. The bits are those of one call,
     since no row's result depends on the others. Under autograd (a ``x`` that needs a gradient) it is one call.
     """
-    spans = row_blocks(x)
-    if len(spans) <= 1 or (x.requires_grad and torch.is_grad_enabled()):
-        return fn(x)
-    probe = fn(x[:1])  # one row, for the result's width and dtype
-    out = probe.new_empty((x.shape[0], *probe.shape[1:]))
-    run_blocks(spans, lambda start, stop: out[start:stop].copy_(fn(x[start:stop])))
-    return out
-
-
-def row_blocks(x: torch.Tensor) -> list[tuple[int, int]]:
-    """The blocks of rows a row-wise map of ``x`` shares out (`MAP_BLOCK_ELEMENTS` each); one block for all
-    rows off the CPU or where the engine has one worker."""
     rows = x.shape[0]
     width = x[0].numel() if rows else 1
     size = _even_split(rows, max(ROW_ALIGN, MAP_BLOCK_ELEMENTS // max(width, 1)))
-    if rows <= size or workers() <= 1 or x.device.type != "cpu":
-        return [(0, rows)]
-    return blocks(rows, size)
+    if rows <= size or workers() <= 1 or (x.requires_grad and torch.is_grad_enabled()) or x.device.type != "cpu":
+        return fn(x)
+    probe = fn(x[:1])  # one row, for the result's width and dtype
+    out = probe.new_empty((rows, *probe.shape[1:]))
+    run_blocks(blocks(rows, size), lambda start, stop: out[start:stop].copy_(fn(x[start:stop])))
+    return out
 
 
 class _SpanQueue:
