@@ -12,14 +12,13 @@ either case. Without a folder, a run gets a new ``results/<date>_<time>`` (`new_
 from __future__ import annotations
 
 import os
-import shutil
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
 from loopclosure.slam.outputs import new_run_folder
 from odometry.base.errors import OutputFolderError
-from odometry.base.files import writing
+from odometry.base.files import check_room, writing
 
 #: Bytes per frame of a SLAM run's outputs, with some margin over what was measured (300 KITTI HDL-64E frames,
 #: 72 keyframes: map.lcmap 34 KB per frame, map.ply 10 KB, the four pose files and the graph 1 KB; the
@@ -104,16 +103,3 @@ def check_writable(folder: Path) -> None:
         fd, probe = tempfile.mkstemp(dir=folder, prefix=".write-test.", suffix=".tmp")
         os.close(fd)
         os.unlink(probe)
-
-
-def check_room(folder: Path, needed_bytes: int) -> None:
-    free = shutil.disk_usage(folder).free
-    if free < needed_bytes:
-        raise OutputFolderError(
-            f"the run's outputs need about {_megabytes(needed_bytes)} and the disk has {_megabytes(free)} free",
-            path=folder,
-        )
-
-
-def _megabytes(count: int) -> str:
-    return f"{count / 1e6:.1f} MB"

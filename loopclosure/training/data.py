@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -20,8 +19,8 @@ import torch
 from loopclosure.preprocess import PreprocessConfig, Voxels, prepare_points
 from loopclosure.training.augment import Augmenter
 from loopclosure.training.tuples import sequence_positions
-from odometry.base.errors import DataError, EmptyScanError, OutputFolderError
-from odometry.base.files import atomic_write
+from odometry.base.errors import DataError, EmptyScanError
+from odometry.base.files import atomic_write, check_room
 from odometry.base.processes import Lifeline, lifeline, tie_to_parent
 from odometry.base.sensors import SensorProfile
 
@@ -131,7 +130,15 @@ class ScanSet:
             elif progress is not None:
                 progress(1)
         if self.cache_dir is not None and missing:
-            self._check_free_space([i for elements in missing.values() for i in elements], reserve_bytes)
+            elements = [i for group in missing.values() for i in group]
+            check_room(
+                self.cache_dir,
+                self.estimated_cache_bytes(elements),
+                f"{len(elements)} more scans to cache",
+                reserve_bytes,
+                "free some space (folders of older renderings of the same worlds may be left there), point "
+                "data.cache_dir to a larger disk, or lower data.cache_reserve_gb",
+            )
         reopenable = all(getattr(self.sequences[k], "uri", None) for k in missing)
         if workers <= 1 or len(missing) <= 1 or not reopenable:
             for elements in missing.values():
@@ -168,22 +175,6 @@ class ScanSet:
             sample = sizes.get(sensor.name)
             total += np.mean(sample) if sample else NPZ_HEADER_BYTES + BYTES_PER_POINT * sensor.beams * sensor.columns
         return int(total)
-
-    def _check_free_space(self, elements: list[int], reserve_bytes: int) -> None:
-        folder = self.cache_dir
-        while not folder.exists() and folder != folder.parent:
-            folder = folder.parent
-        free = shutil.disk_usage(folder).free
-        needed = self.estimated_cache_bytes(elements)
-        if needed + reserve_bytes > free:
-            gb = 1024**3
-            raise OutputFolderError(
-                f"caching {len(elements)} more scans takes about {needed / gb:.1f} GB, and the disk has "
-                f"{free / gb:.1f} GB free, of which {reserve_bytes / gb:.1f} GB are to stay free: free some space "
-                "(folders of older renderings of the same worlds may be left there), point data.cache_dir to a "
-                "larger disk, or lower data.cache_reserve_gb",
-                path=self.cache_dir,
-            )
 
 
 #: Cached files per sensor whose sizes `ScanSet.estimated_cache_bytes` averages.

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -62,6 +63,33 @@ def writing(path: str | os.PathLike[str], what: str = "file") -> Iterator[None]:
         raise OutputFolderError(f"cannot write the {what}: a folder of that name is in the way", path=path) from None
     except OSError as err:
         raise OutputFolderError(f"cannot write the {what}: {err.strerror or err}", path=path) from None
+
+
+def check_room(
+    folder: str | os.PathLike[str],
+    needed_bytes: int,
+    what: str = "the run's outputs",
+    keep_free_bytes: int = 0,
+    advice: str = "",
+) -> None:
+    """Room for ``needed_bytes`` more of ``what`` on the disk of ``folder`` (or of its nearest existing parent),
+    with ``keep_free_bytes`` left free after them, checked before the work that writes them: else an
+    `OutputFolderError` naming ``folder``, the sizes and the ``advice``."""
+    probe = Path(folder)
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    if free >= needed_bytes + keep_free_bytes:
+        return
+    message = f"{what} need about {_size(needed_bytes)} and the disk has {_size(free)} free"
+    if keep_free_bytes:
+        message += f", of which {_size(keep_free_bytes)} are to stay free"
+    raise OutputFolderError(message + (f": {advice}" if advice else ""), path=folder)
+
+
+def _size(count: int) -> str:
+    """MB below a GB; GB of 2^30 bytes above (as ``df -h`` counts them, and the configs' sizes in GB)."""
+    return f"{count / 1e6:.1f} MB" if count < 2**30 else f"{count / 2**30:.1f} GB"
 
 
 def write_json(path: str | os.PathLike[str], data, sort_keys: bool = False, indent: int | None = 2) -> None:

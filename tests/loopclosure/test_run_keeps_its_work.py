@@ -68,7 +68,7 @@ def test_the_outputs_folder_is_checked_before_the_first_frame(tmp_path, prepare,
 
 def test_too_little_room_is_found_before_the_first_frame(tmp_path, monkeypatch):
     free = 3_000_000
-    monkeypatch.setattr(run_folder_module.shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10**9, 0, free))
+    monkeypatch.setattr(files_module.shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10**9, 0, free))
     sequence = StreetSequence(40)
     with pytest.raises(OutputFolderError, match="need about 4.7 MB and the disk has 3.0 MB free"):
         _run(sequence, tmp_path / "out")

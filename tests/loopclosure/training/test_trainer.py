@@ -250,7 +250,7 @@ def test_caching_refuses_to_start_when_the_scans_would_not_leave_the_reserve_fre
 
     scans = scan_set([open_sequence("sim:town?frames=4&sensor=vlp16")], 0.0, tmp_path / "cache")
     first_guess = scans.estimated_cache_bytes(range(4))
-    with pytest.raises(OutputFolderError, match="caching 4 more scans takes about") as refused:
+    with pytest.raises(OutputFolderError, match="4 more scans to cache need about") as refused:
         scans.fill_cache(reserve_bytes=shutil.disk_usage(tmp_path).free)
     assert refused.value.path == str(tmp_path / "cache")
     assert not (tmp_path / "cache").exists()  # nothing rendered, nothing written
