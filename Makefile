@@ -38,7 +38,7 @@ test: install lint
 bench: install
 	for topic in sparse descriptor sim slam recall; do $(BIN)/python -m eval.bench.$$topic --quick || exit 1; done
 
-# The background training campaign: nice 19, one thread, resumes from its checkpoint in ~/.cache/loopclosure.
+# The background training campaign: nice 19 (threads: the config's), resumes from its checkpoint in ~/.cache/loopclosure.
 campaign: install
 	mkdir -p ~/.cache/loopclosure/campaign
 	nice -n 19 $(BIN)/loopclosure train loopclosure/configs/campaign_sim_multisensor.yaml \
