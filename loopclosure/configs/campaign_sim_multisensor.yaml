@@ -8,8 +8,8 @@
 # 7: cross-sensor R@1 twice stage 6's). This run (v8) adds a third more: 64 training worlds (101-164), batch 128,
 # and fits one session: a fine-tune of the stage-7 weights at a lower rate (stage 7's first epochs at 5e-4 had
 # dropped the validation R@1 from 79.9 to 55.7 before it climbed to 89.3): lr 1e-4, x0.1 after epoch 1, 2 epochs,
-# two threads. Its cache takes about 50 GB (96 worlds would take 75 GB, more than the disk of the machines it ran
-# on had free beside the caches of the benchmarks); rendering it is the first hour, on both cores.
+# two threads. Its cache took 47 GB (96 worlds would take 75 GB, more than the disk of the machines it ran
+# on had free beside the caches of the benchmarks); rendering it took 34 min on both cores.
 # Run in the background:  make campaign   (nice 19; `touch OUT_DIR/PAUSE` holds it)
 # Then:  python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v8/final.pt
 seed: 46
