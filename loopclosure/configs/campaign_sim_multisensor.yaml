@@ -5,13 +5,13 @@
 # LiDAR models too; stages 3 and 4 doubled the batch to 64, then 128 (the truncated smooth-AP loss ranks each query
 # against the rest of its batch), each better than the one before on the validation worlds; stages 5, 6 and 7
 # doubled the places (twelve, 24, then 48 training worlds) and gained 6-12 points of R@1 on every LiDAR each (stage
-# 7: cross-sensor R@1 twice stage 6's). This run (v8) adds a third more: 64 training worlds (101-164), batch 128,
-# and fits one session: a fine-tune of the stage-7 weights at a lower rate (stage 7's first epochs at 5e-4 had
-# dropped the validation R@1 from 79.9 to 55.7 before it climbed to 89.3): lr 1e-4, x0.1 after epoch 1, 2 epochs,
-# two threads. Its cache took 47 GB (96 worlds would take 75 GB, more than the disk of the machines it ran
-# on had free beside the caches of the benchmarks); rendering it took 34 min on both cores.
+# 7: cross-sensor R@1 twice stage 6's). Stage 8 (v8) fine-tuned stage 7 on 64 training worlds (101-164) at lr 1e-4,
+# x0.1 after epoch 1, for 2 epochs (a cache of 47 GB, rendered in 34 min on both cores). This run (v9) keeps those
+# worlds and that schedule and fine-tunes stage 8 with batches drawn from two worlds each (worlds_per_batch): drawn
+# from all 64, nearly every negative a query met was another world's scan, where retrieval ranks a query against
+# the places of its own world.
 # Run in the background:  make campaign   (nice 19; `touch OUT_DIR/PAUSE` holds it)
-# Then:  python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v8/final.pt
+# Then:  python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v9/final.pt
 seed: 46
 epochs: 2
 batch_size: 128
@@ -20,7 +20,7 @@ val_chunk_size: 16
 val_every: 1
 device: auto
 threads: 2
-out_dir: ~/.cache/loopclosure/campaign/sim_multisensor_v8
+out_dir: ~/.cache/loopclosure/campaign/sim_multisensor_v9
 final_weights: null
 resume: true
 init_weights: default
@@ -541,6 +541,7 @@ data:
     - "sim:campus?seed=164&sessions=4&session=3&sensor=vlp16&length_m=400"
     - "sim:campus?seed=164&sessions=4&session=3&sensor=hdl64&length_m=400"
   val: []
+  worlds_per_batch: 2       # 32 pairs from each of two worlds: half of a query's negatives are its own world's
   min_spacing_m: 4.0
   take_every: 1
   positive_radius_m: 10.0

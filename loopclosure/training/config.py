@@ -43,6 +43,12 @@ class DataConfig(YamlConfig):
         "neither positives nor negatives), and validation pairs only sessions of one model: the per-sensor "
         "protocol of eval.bench.recall. False: the paper's single-sensor setting, every near scan a positive",
     )
+    worlds_per_batch: int = Field(
+        0,
+        ge=0,
+        description="draw each batch's pairs from this many worlds, in equal shares, so that the negatives a "
+        "query meets are places of its own world, as in retrieval (0: from all worlds at random, the paper's)",
+    )
     test_regions: list[TestRegionConfig] = Field(default_factory=list, description="held-out places")
     test_buffer_m: float = Field(10.0, ge=0, description="elements this close to a test region are dropped")
     cache_dir: str | None = Field(

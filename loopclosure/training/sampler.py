@@ -5,6 +5,11 @@ still unused (or any positive if all are used) and both leave the pool. Batches 
 ``batch_size``; the last partial batch is kept when it has at least two pairs. Elements without any
 positive are skipped. The batches of an epoch depend only on (seed, epoch), which is what makes a resumed
 run draw the same batches as an uninterrupted one.
+
+With ``worlds`` and ``worlds_per_batch``, each batch draws its pairs from a few worlds only (chosen with
+probability proportional to what is left of them, so they drain together). Over many worlds a batch drawn from
+all of them pits each query against other worlds' scans, told apart by their style; retrieval ranks a query
+against its own world's places, and grouped batches make those the negatives the loss sees.
 """
 
 from __future__ import annotations
@@ -50,17 +55,34 @@ class PositivePairBatchSampler:
         seed: base seed; epoch e uses ``numpy.random.default_rng([seed, e])``.
         multiple_of: every batch length is trimmed to a multiple of this (even) number, so that a global batch
             splits evenly over DDP ranks and chunks; pairs stay whole.
+        worlds: (M,) world index of every element (positives never cross worlds); None: one world.
+        worlds_per_batch: pairs of a batch come from this many worlds, in equal shares (0: from all of them).
     """
 
-    def __init__(self, tuples: TrainingTuples, batch_size: int, seed: int = 42, multiple_of: int = 2) -> None:
+    def __init__(
+        self,
+        tuples: TrainingTuples,
+        batch_size: int,
+        seed: int = 42,
+        multiple_of: int = 2,
+        worlds: np.ndarray | None = None,
+        worlds_per_batch: int = 0,
+    ) -> None:
         if batch_size < 4 or batch_size % 2:
             raise ConfigError(f"batch_size must be even and >= 4, got {batch_size}")
         if multiple_of < 2 or multiple_of % 2 or batch_size % multiple_of:
             raise ConfigError(f"multiple_of={multiple_of} must be even and divide batch_size={batch_size}")
+        if worlds_per_batch < 0 or worlds_per_batch > batch_size // 2:
+            raise ConfigError(f"worlds_per_batch must be 0..{batch_size // 2} (pairs per batch), got {worlds_per_batch}")
+        if worlds is not None and np.shape(worlds) != (len(tuples),):
+            raise ConfigError(f"worlds has shape {np.shape(worlds)}, expected ({len(tuples)},): one per element")
+        grouped = worlds is not None and worlds_per_batch > 0
+        self.worlds = np.asarray(worlds, dtype=np.int64) if grouped else np.zeros(len(tuples), dtype=np.int64)
         self.tuples = tuples
         self.batch_size = batch_size
         self.seed = seed
         self.multiple_of = multiple_of
+        self.worlds_per_batch = worlds_per_batch
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -74,15 +96,33 @@ class PositivePairBatchSampler:
 
     def batches(self) -> list[list[int]]:
         rng = np.random.default_rng([self.seed, self.epoch])
-        pool = _IndexPool(rng.permutation(len(self.tuples)))
+        order = rng.permutation(len(self.tuples))
+        pools = [_IndexPool(order[self.worlds[order] == w]) for w in np.unique(self.worlds)]
         batches: list[list[int]] = []
-        current: list[int] = []
         while True:
-            if len(current) >= self.batch_size or not len(pool):
-                self._flush(current, batches)
-                current = []
-                if not len(pool):
-                    return batches
+            active = [pool for pool in pools if len(pool)]
+            if not active:
+                return batches
+            current: list[int] = []
+            chosen = self._choose_worlds(active, rng)
+            shares = np.full(len(chosen), self.batch_size // 2 // len(chosen))
+            shares[: self.batch_size // 2 % len(chosen)] += 1
+            for pool, pairs in zip(chosen, shares, strict=True):
+                current += self._draw_pairs(pool, int(pairs), rng)
+            self._flush(current, batches)
+
+    def _choose_worlds(self, active: list[_IndexPool], rng: np.random.Generator) -> list[_IndexPool]:
+        count = self.worlds_per_batch or len(active)
+        if len(active) <= count:
+            return active
+        sizes = np.array([len(pool) for pool in active], dtype=np.float64)
+        picks = rng.choice(len(active), size=count, replace=False, p=sizes / sizes.sum())
+        return [active[int(i)] for i in picks]
+
+    def _draw_pairs(self, pool: _IndexPool, pairs: int, rng: np.random.Generator) -> list[int]:
+        """Up to ``pairs`` (anchor, positive) pairs from one world's pool, both leaving it."""
+        drawn: list[int] = []
+        while len(drawn) < 2 * pairs and len(pool):
             anchor = pool.choose(rng)
             pool.remove(anchor)
             positives = self.tuples.positives[anchor]
@@ -94,7 +134,8 @@ class PositivePairBatchSampler:
                 pool.remove(partner)
             else:
                 partner = int(positives[int(rng.integers(len(positives)))])
-            current += [anchor, partner]
+            drawn += [anchor, partner]
+        return drawn
 
     def _flush(self, current: list[int], batches: list[list[int]]) -> None:
         keep = len(current) - len(current) % self.multiple_of

@@ -198,7 +198,12 @@ class Trainer:
             self.train_set.sensor_labels() if config.data.positives_same_sensor else None,
         )
         self.sampler = PositivePairBatchSampler(
-            self.tuples, config.batch_size, seed=config.seed, multiple_of=2 * self.dist.world_size
+            self.tuples,
+            config.batch_size,
+            seed=config.seed,
+            multiple_of=2 * self.dist.world_size,
+            worlds=self.train_set.world(),
+            worlds_per_batch=config.data.worlds_per_batch,
         )
         augmenter = Augmenter(config.augment) if config.augment.enabled else None
         self.batcher = VoxelBatcher(self.train_set, config.preprocessing(shuffle=True), augmenter)

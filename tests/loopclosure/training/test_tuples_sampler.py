@@ -118,3 +118,43 @@ def test_sampler_multiple_of_trims_batches():
     xy = np.random.default_rng(4).uniform(0, 60, size=(101, 2))
     sampler = PositivePairBatchSampler(build_tuples(xy), batch_size=24, seed=0, multiple_of=8)
     assert all(len(b) % 8 == 0 for b in sampler.batches())
+
+
+def _three_worlds(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Three 200 m worlds of 300 places each, kept apart as ScanSet.place_positions keeps them."""
+    worlds = np.repeat(np.arange(3), 300)
+    xy = rng.uniform(0, 200, size=(900, 2))
+    xy[:, 0] += 10_000.0 * worlds
+    return xy, worlds
+
+
+def test_grouped_sampler_draws_each_batch_from_few_worlds_in_equal_shares():
+    xy, worlds = _three_worlds(np.random.default_rng(5))
+    tuples = build_tuples(xy, 10.0, 25.0)
+    sampler = PositivePairBatchSampler(tuples, batch_size=32, seed=1, worlds=worlds, worlds_per_batch=2)
+    batches = sampler.batches()
+    anchors = [a for batch in batches for a in batch[0::2]]
+    assert len(set(anchors)) == len(anchors)
+    # The epoch still sees every element that has a positive (as an anchor or as a partner), and no other.
+    assert {i for batch in batches for i in batch} == {i for i in range(len(xy)) if len(tuples.positives[i])}
+    full = [batch for batch in batches if len(batch) == 32]
+    assert len(full) > 0.8 * len(batches)
+    for batch in batches:
+        for a, b in zip(batch[0::2], batch[1::2], strict=True):
+            assert b in tuples.positives[a]
+        assert len(set(worlds[batch])) <= 2
+    for batch in full[: len(full) // 2]:  # before the worlds run dry, both worlds give 8 pairs
+        assert sorted(np.bincount(worlds[batch], minlength=3)) == [0, 16, 16]
+    assert PositivePairBatchSampler(tuples, 32, seed=1, worlds=worlds, worlds_per_batch=2).batches() == batches
+
+
+def test_ungrouped_sampler_ignores_the_worlds():
+    xy, worlds = _three_worlds(np.random.default_rng(6))
+    tuples = build_tuples(xy, 10.0, 25.0)
+    plain = PositivePairBatchSampler(tuples, batch_size=32, seed=2).batches()
+    assert PositivePairBatchSampler(tuples, 32, seed=2, worlds=worlds, worlds_per_batch=0).batches() == plain
+    assert max(len(set(worlds[batch])) for batch in plain) == 3
+    with pytest.raises(ConfigError, match="worlds has shape"):
+        PositivePairBatchSampler(tuples, 32, worlds=worlds[:-1], worlds_per_batch=2)
+    with pytest.raises(ConfigError, match="worlds_per_batch"):
+        PositivePairBatchSampler(tuples, 32, worlds=worlds, worlds_per_batch=17)
