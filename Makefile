@@ -42,7 +42,7 @@ bench: install
 campaign: install
 	mkdir -p ~/.cache/loopclosure/campaign
 	nice -n 19 $(BIN)/loopclosure train loopclosure/configs/campaign_sim_multisensor.yaml \
-		>> ~/.cache/loopclosure/campaign/sim_multisensor_v9.log 2>&1
+		>> ~/.cache/loopclosure/campaign/sim_multisensor_v10.log 2>&1
 
 # What a bare CUDA image (Python 3.12, torch, numba, scipy) lacks for `python -m eval.bench.gpu`, as wheels in
 # .whl/ (git-ignored) to carry to a GPU machine; the README's Training section has the command to run there.

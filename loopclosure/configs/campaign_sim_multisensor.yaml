@@ -6,12 +6,14 @@
 # against the rest of its batch), each better than the one before on the validation worlds; stages 5, 6 and 7
 # doubled the places (twelve, 24, then 48 training worlds) and gained 6-12 points of R@1 on every LiDAR each (stage
 # 7: cross-sensor R@1 twice stage 6's). Stage 8 (v8) fine-tuned stage 7 on 64 training worlds (101-164) at lr 1e-4,
-# x0.1 after epoch 1, for 2 epochs (a cache of 47 GB, rendered in 34 min on both cores). This run (v9) keeps those
-# worlds and that schedule and fine-tunes stage 8 with batches drawn from two worlds each (worlds_per_batch): drawn
-# from all 64, nearly every negative a query met was another world's scan, where retrieval ranks a query against
-# the places of its own world.
+# x0.1 after epoch 1, for 2 epochs (a cache of 47 GB, rendered in 34 min on both cores). A fine-tune of stage 8 with
+# batches drawn from two worlds each (v9, `worlds_per_batch: 2`: drawn from all 64, nearly every negative a query
+# met was another world's scan) was no better after its first epoch (validation: 6 cells better, 6 worse,
+# cross-sensor R@1 73.3 against 76.9) and was stopped. This run (v10) goes back to batches from all worlds and
+# adds a quarter more places: 80 training worlds (101-180, 56,588 scans, 58 GB of cache; the 16 new worlds took
+# 18 min to render beside v9's training), the same schedule.
 # Run in the background:  make campaign   (nice 19; `touch OUT_DIR/PAUSE` holds it)
-# Then:  python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v9/final.pt
+# Then:  python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v10/final.pt
 seed: 46
 epochs: 2
 batch_size: 128
@@ -20,7 +22,7 @@ val_chunk_size: 16
 val_every: 1
 device: auto
 threads: 2
-out_dir: ~/.cache/loopclosure/campaign/sim_multisensor_v9
+out_dir: ~/.cache/loopclosure/campaign/sim_multisensor_v10
 final_weights: null
 resume: true
 init_weights: default
@@ -540,8 +542,135 @@ data:
     - "sim:campus?seed=164&sessions=4&session=2&sensor=hdl32&length_m=400"
     - "sim:campus?seed=164&sessions=4&session=3&sensor=vlp16&length_m=400"
     - "sim:campus?seed=164&sessions=4&session=3&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=165&sessions=4&session=0&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=165&sessions=4&session=0&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=165&sessions=4&session=1&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=165&sessions=4&session=1&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=165&sessions=4&session=2&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=165&sessions=4&session=2&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=165&sessions=4&session=3&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=165&sessions=4&session=3&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=166&sessions=4&session=0&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=166&sessions=4&session=0&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=166&sessions=4&session=1&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=166&sessions=4&session=1&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=166&sessions=4&session=2&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=166&sessions=4&session=2&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=166&sessions=4&session=3&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=166&sessions=4&session=3&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=167&sessions=4&session=0&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=167&sessions=4&session=0&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=167&sessions=4&session=1&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=167&sessions=4&session=1&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=167&sessions=4&session=2&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=167&sessions=4&session=2&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=167&sessions=4&session=3&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=167&sessions=4&session=3&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=168&sessions=4&session=0&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=168&sessions=4&session=0&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=168&sessions=4&session=1&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=168&sessions=4&session=1&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=168&sessions=4&session=2&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=168&sessions=4&session=2&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=168&sessions=4&session=3&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=168&sessions=4&session=3&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=169&sessions=4&session=0&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=169&sessions=4&session=0&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=169&sessions=4&session=1&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=169&sessions=4&session=1&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=169&sessions=4&session=2&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=169&sessions=4&session=2&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=169&sessions=4&session=3&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=169&sessions=4&session=3&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=170&sessions=4&session=0&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=170&sessions=4&session=0&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=170&sessions=4&session=1&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=170&sessions=4&session=1&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=170&sessions=4&session=2&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=170&sessions=4&session=2&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=170&sessions=4&session=3&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=170&sessions=4&session=3&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=171&sessions=4&session=0&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=171&sessions=4&session=0&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=171&sessions=4&session=1&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=171&sessions=4&session=1&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=171&sessions=4&session=2&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=171&sessions=4&session=2&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=171&sessions=4&session=3&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=171&sessions=4&session=3&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=172&sessions=4&session=0&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=172&sessions=4&session=0&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=172&sessions=4&session=1&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=172&sessions=4&session=1&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=172&sessions=4&session=2&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=172&sessions=4&session=2&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=172&sessions=4&session=3&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=172&sessions=4&session=3&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=173&sessions=4&session=0&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=173&sessions=4&session=0&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=173&sessions=4&session=1&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=173&sessions=4&session=1&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=173&sessions=4&session=2&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=173&sessions=4&session=2&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=173&sessions=4&session=3&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=173&sessions=4&session=3&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=174&sessions=4&session=0&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=174&sessions=4&session=0&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=174&sessions=4&session=1&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=174&sessions=4&session=1&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=174&sessions=4&session=2&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=174&sessions=4&session=2&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=174&sessions=4&session=3&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=174&sessions=4&session=3&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=175&sessions=4&session=0&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=175&sessions=4&session=0&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=175&sessions=4&session=1&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=175&sessions=4&session=1&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=175&sessions=4&session=2&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=175&sessions=4&session=2&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=175&sessions=4&session=3&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=175&sessions=4&session=3&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=176&sessions=4&session=0&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=176&sessions=4&session=0&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=176&sessions=4&session=1&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=176&sessions=4&session=1&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=176&sessions=4&session=2&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=176&sessions=4&session=2&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=176&sessions=4&session=3&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=176&sessions=4&session=3&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=177&sessions=4&session=0&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=177&sessions=4&session=0&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=177&sessions=4&session=1&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=177&sessions=4&session=1&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=177&sessions=4&session=2&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=177&sessions=4&session=2&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=177&sessions=4&session=3&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=177&sessions=4&session=3&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=178&sessions=4&session=0&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=178&sessions=4&session=0&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=178&sessions=4&session=1&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=178&sessions=4&session=1&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=178&sessions=4&session=2&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=178&sessions=4&session=2&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=178&sessions=4&session=3&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=178&sessions=4&session=3&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=179&sessions=4&session=0&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=179&sessions=4&session=0&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=179&sessions=4&session=1&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=179&sessions=4&session=1&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=179&sessions=4&session=2&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=179&sessions=4&session=2&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=179&sessions=4&session=3&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=179&sessions=4&session=3&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=180&sessions=4&session=0&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=180&sessions=4&session=0&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=180&sessions=4&session=1&sensor=hdl64&length_m=400"
+    - "sim:campus?seed=180&sessions=4&session=1&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=180&sessions=4&session=2&sensor=os1_128&length_m=400"
+    - "sim:campus?seed=180&sessions=4&session=2&sensor=hdl32&length_m=400"
+    - "sim:campus?seed=180&sessions=4&session=3&sensor=vlp16&length_m=400"
+    - "sim:campus?seed=180&sessions=4&session=3&sensor=hdl64&length_m=400"
   val: []
-  worlds_per_batch: 2       # 32 pairs from each of two worlds: half of a query's negatives are its own world's
   min_spacing_m: 4.0
   take_every: 1
   positive_radius_m: 10.0
