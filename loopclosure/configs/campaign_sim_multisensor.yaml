@@ -11,7 +11,8 @@
 # met was another world's scan) was no better after its first epoch (validation: 6 cells better, 6 worse,
 # cross-sensor R@1 73.3 against 76.9) and was stopped. This run (v10) goes back to batches from all worlds and
 # adds a quarter more places: 80 training worlds (101-180, 56,588 scans, 58 GB of cache; the 16 new worlds took
-# 18 min to render beside v9's training), the same schedule.
+# 18 min to render beside v9's training), the same schedule. Better than stage 8 in 10 of 13 validation cells after
+# each of 3 epochs but lower in the VLP-16's Recall@1% by 2-3 queries: not shipped (model card).
 # Run in the background:  make campaign   (nice 19; `touch OUT_DIR/PAUSE` holds it)
 # Then:  python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v10/final.pt
 seed: 46
