@@ -9,7 +9,8 @@ run draw the same batches as an uninterrupted one.
 With ``worlds`` and ``worlds_per_batch``, each batch draws its pairs from a few worlds only (chosen with
 probability proportional to what is left of them, so they drain together). Over many worlds a batch drawn from
 all of them pits each query against other worlds' scans, told apart by their style; retrieval ranks a query
-against its own world's places, and grouped batches make those the negatives the loss sees.
+against its own world's places, and grouped batches make those the negatives the loss sees (on the simulated
+campuses two worlds per batch were no better than all: model card, v9).
 """
 
 from __future__ import annotations
