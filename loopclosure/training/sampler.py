@@ -73,8 +73,8 @@ class PositivePairBatchSampler:
             raise ConfigError(f"batch_size must be even and >= 4, got {batch_size}")
         if multiple_of < 2 or multiple_of % 2 or batch_size % multiple_of:
             raise ConfigError(f"multiple_of={multiple_of} must be even and divide batch_size={batch_size}")
-        if worlds_per_batch < 0 or worlds_per_batch > batch_size // 2:
-            pairs = batch_size // 2
+        pairs = batch_size // 2
+        if not 0 <= worlds_per_batch <= pairs:
             raise ConfigError(f"worlds_per_batch must be 0..{pairs} (the pairs of a batch), got {worlds_per_batch}")
         if worlds is not None and np.shape(worlds) != (len(tuples),):
             raise ConfigError(f"worlds has shape {np.shape(worlds)}, expected ({len(tuples)},): one per element")
