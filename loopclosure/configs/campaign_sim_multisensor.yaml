@@ -12,11 +12,13 @@
 # cross-sensor R@1 73.3 against 76.9) and was stopped. This run (v10) goes back to batches from all worlds and
 # adds a quarter more places: 80 training worlds (101-180, 56,588 scans, 58 GB of cache; the 16 new worlds took
 # 18 min to render beside v9's training), the same schedule. Better than stage 8 in 10 of 13 validation cells after
-# each of 3 epochs but lower in the VLP-16's Recall@1% by 2-3 queries: not shipped (model card).
+# each of 3 epochs but lower in the VLP-16's Recall@1% by 2-3 queries: not shipped (model card). Campaign v11
+# resumes v10's state for epochs 4 and 5 at 1e-5 (`epochs: 5`), chosen on the validation worlds by the rule set
+# before it ran: higher mean R@1 over the LiDARs and over the conditions, no cell lower by more than three queries.
 # Run in the background:  make campaign   (nice 19; `touch OUT_DIR/PAUSE` holds it)
 # Then:  python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v10/final.pt
 seed: 46
-epochs: 2
+epochs: 5
 batch_size: 128
 chunk_size: 32
 val_chunk_size: 16
