@@ -15,6 +15,7 @@
 # each of 3 epochs but lower in the VLP-16's Recall@1% by 2-3 queries: not shipped (model card). Campaign v11
 # resumes v10's state for epochs 4 and 5 at 1e-5 (`epochs: 5`), chosen on the validation worlds by the rule set
 # before it ran: higher mean R@1 over the LiDARs and over the conditions, no cell lower by more than three queries.
+# Both epochs met it; epoch 4 (the higher means) is stage 9, the shipped weights (model card).
 # Run in the background:  make campaign   (nice 19; `touch OUT_DIR/PAUSE` holds it)
 # Then:  python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v10/final.pt
 seed: 46
