@@ -258,6 +258,25 @@ def train(
         console.print(f"trained {len(results)} epoch(s); last loss {results[-1].loss:.4f}")
 
 
+@app.command("export-weights")
+def export_weights(
+    checkpoint: Path = typer.Argument(..., help="a training run's state, OUT_DIR/last.pt (or a copy of it)"),
+    out: Path = typer.Argument(..., help="descriptor weights to write"),
+    loop_threshold: bool = typer.Option(
+        True, help="calibrate the loop threshold on the run's validation scans, as final.pt's (builds its scan sets)"
+    ),
+) -> None:
+    """Descriptor weights from a training state: an epoch other than the last, or a stopped run."""
+    from loopclosure.training.export import export_weights as export
+
+    try:
+        threshold = export(checkpoint, out, loop_threshold=loop_threshold)
+    except LoopClosureError as err:
+        fail(err)
+    note = "no loop threshold" if threshold is None else f"loop threshold {threshold:.3f}"
+    console.print(f"wrote {out} ({note})")
+
+
 map_app = typer.Typer(cls=ClearErrors, add_completion=False, no_args_is_help=True, help="Saved keyframe maps.")
 app.add_typer(map_app, name="map")
 

@@ -67,10 +67,21 @@ def describe_data(trainer: Trainer) -> str:
     )
 
 
-def export_weights(state_path: str | Path, out: str | Path, config: TrainConfig | None = None) -> None:
-    """Write the model of a training checkpoint (``last.pt``) as descriptor weights with their header.
+def export_weights(
+    state_path: str | Path,
+    out: str | Path,
+    config: TrainConfig | None = None,
+    loop_threshold: bool = False,
+    sequences: list | None = None,
+) -> float | None:
+    """Write the model of a training checkpoint (``last.pt``) as descriptor weights with their header; returns
+    the header's loop threshold.
 
-    For a run stopped before its last epoch; the header's training text records how many epochs it had.
+    For a run stopped before its last epoch, or an epoch other than the last chosen on the validation worlds;
+    the header's training text records how many epochs it had. ``loop_threshold`` calibrates the threshold as
+    ``final.pt``'s is (`calibrate_loop_threshold`), which builds the run's scan sets (from their cache when it is
+    there, or from ``sequences``, as `Trainer` takes them); without it the header has none, and the loop
+    detector then needs ``max_descriptor_distance``.
     """
     from loopclosure.models.checkpoint import read_torch_file, save_checkpoint
     from loopclosure.models.minkunext import MinkUNeXt
@@ -83,4 +94,13 @@ def export_weights(state_path: str | Path, out: str | Path, config: TrainConfig 
         header = config.descriptor_header(int(state["epoch"]))
     except (OSError, KeyError, RuntimeError, ValueError, TypeError) as err:
         raise WeightsError(f"not a training checkpoint of this trainer: {err!r}", path=state_path) from err
-    save_checkpoint(out, model, config.preprocessing(shuffle=False), header["sensors"], header["training_data"])
+    threshold = None
+    if loop_threshold:
+        from loopclosure.training.trainer import Trainer
+
+        no_resume = config.model_copy(update={"resume": False, "init_weights": None})  # the model is the state's
+        threshold = calibrate_loop_threshold(Trainer(no_resume, model=model, sequences=sequences, quiet=True))
+    save_checkpoint(
+        out, model, config.preprocessing(shuffle=False), header["sensors"], header["training_data"], threshold
+    )
+    return threshold

@@ -82,6 +82,8 @@ CASES = [
     ),
     ("localize-out-is-a-file", app, ["localize", "{map}", "{scans}", "--out", "{file}"], "is a file, not a folder"),
     ("train-zero-epochs", app, ["train", "{config}", "--epochs", "0"], "Invalid value for '--epochs'"),
+    ("export-weights-missing", app, ["export-weights", "{root}/none.pt", "{root}/w.pt"], "file does not exist"),
+    ("export-weights-random", app, ["export-weights", "{random}", "{root}/w.pt"], "cannot read the training"),
     ("eval-trajectory-json-folder", eval_app, ["trajectory", "--gt", "{run}/poses_kitti.txt", "--est",
      "{run}/poses_kitti.txt", "--json", "{folder}"], "a folder of that name is in the way"),
     ("eval-trajectory-negative-max-diff", eval_app, ["trajectory", "--gt", "{run}/poses_kitti.txt", "--est",

@@ -126,9 +126,11 @@ def test_smoke_training_with_compact_minkunext_decreases_the_loss(tmp_path):
     from loopclosure.models.minkunext import MinkUNeXt, MinkUNeXtConfig
 
     torch.manual_seed(0)
-    model = MinkUNeXt(MinkUNeXtConfig(width=0.125, out_channels=32, decoder_stages=1, keep_unused=False), seed=0)
+    compact = MinkUNeXtConfig(width=0.125, out_channels=32, decoder_stages=1, keep_unused=False)
+    model = MinkUNeXt(compact, seed=0)
     config = small_config(
         tmp_path,
+        model=compact.to_dict(),
         epochs=3,
         batch_size=16,
         chunk_size=16,
@@ -162,6 +164,17 @@ def test_smoke_training_with_compact_minkunext_decreases_the_loss(tmp_path):
 
     descriptor = load_descriptor("minkunext-si", weights=tmp_path / "run" / "final.pt")
     assert LoopDetector(descriptor).threshold == pytest.approx(loaded.header.loop_threshold)
+    # The last epoch's state exported with a calibrated threshold is final.pt: the same weights and threshold.
+    from loopclosure.training.export import export_weights
+
+    frames = [FakeSession(k, frames=8) for k in range(2)]
+    threshold = export_weights(tmp_path / "run" / "last.pt", tmp_path / "w.pt", loop_threshold=True, sequences=frames)
+    exported = load_checkpoint(tmp_path / "w.pt")
+    assert threshold == exported.header.loop_threshold == loaded.header.loop_threshold
+    for key, value in loaded.model.state_dict().items():
+        assert torch.equal(exported.model.state_dict()[key], value)
+    assert export_weights(tmp_path / "run" / "last.pt", tmp_path / "bare.pt", sequences=frames) is None
+    assert load_checkpoint(tmp_path / "bare.pt").header.loop_threshold is None
 
 
 def test_train_command_reports_a_bad_config(tmp_path):
