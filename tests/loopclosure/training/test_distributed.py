@@ -29,6 +29,9 @@ def worker(rank, world, init_file, out_dir):
         clouds = random_clouds(N, seed=5)[local_rows(N, DistInfo(rank=rank, world_size=world))]
         loss = step(model, clouds)
         torch.save({"state": unwrap(model).state_dict(), "loss": loss}, f"{out_dir}/rank{rank}.pt")
+        # Neither rank tears gloo down while the other still talks to it: a rank that did once aborted the
+        # other ("terminate called without an active exception", SIGABRT) on a fresh-clone CI run.
+        dist.barrier()
     finally:
         dist.destroy_process_group()
 
