@@ -11,10 +11,11 @@
 # met was another world's scan) was no better after its first epoch (validation: 6 cells better, 6 worse,
 # cross-sensor R@1 73.3 against 76.9) and was stopped. This run (v10) goes back to batches from all worlds and
 # adds a quarter more places: 80 training worlds (101-180, 56,588 scans, 58 GB of cache; the 16 new worlds took
-# 18 min to render beside v9's training), the same schedule. Better than stage 8 in 10 of 13 validation cells after
-# each of 3 epochs but lower in the VLP-16's Recall@1% by 2-3 queries: not shipped (model card). Campaign v11
-# resumes v10's state for epochs 4 and 5 at 1e-5 (`epochs: 5`), chosen on the validation worlds by the rule set
-# before it ran: higher mean R@1 over the LiDARs and over the conditions, no cell lower by more than three queries.
+# 18 min to render beside v9's training), the same schedule. Its epochs 1-3 were better than stage 8 in 10 of 13
+# validation cells but lower in the VLP-16's Recall@1% by 2-3 queries, so they were not shipped (model card).
+# Campaign v11 resumes v10's state for epochs 4 and 5 at 1e-5 (`epochs: 5`), chosen on the validation worlds by
+# the rule set before it ran: higher mean R@1 over the LiDARs and over the conditions, no cell lower by more
+# than three queries.
 # Both epochs met it; epoch 4 (the higher means) is stage 9, the shipped weights (model card).
 # Run in the background:  make campaign   (nice 19; `touch OUT_DIR/PAUSE` holds it)
 # Then:  python -m eval.bench.recall --split val --weights ~/.cache/loopclosure/campaign/sim_multisensor_v10/final.pt
